@@ -1,0 +1,178 @@
+"""Run checkpoints: ``weights_N/`` folders, written atomically, loaded strictly.
+
+A ``weights_N`` folder holds
+
+- ``opts.json``: the resolved options, enough to rebuild every network (``options.load_options``);
+- ``<name>.pth`` for each network (``depth``, ``decomposition``, ``pose``, ``adjust``): either the full state
+  dict or, with ``trainable_only``, ``{"trainable": {...}, "base_weights": [names], "base_sources": {...}}``
+  (an adapter checkpoint of a few MB; the frozen base weights are rebuilt from the pretrained files named in
+  the options, or from the seeded random initialisation when there were none);
+- ``training_state.pth`` (training checkpoints only): optimiser, scheduler, epoch, step, RNG states.
+
+Folders are written to a temporary sibling and renamed into place, so a killed process never leaves a
+half-written ``weights_N``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import random
+import shutil
+import tempfile
+from typing import Any, Dict, Iterable, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from .options import load_options, save_options
+from .pretrained.common import CheckpointKeyError, load_strict
+
+PRETRAINED_OPTIONS = {"depth": "depth_anything_ckpt", "decomposition": "medsam_ckpt", "pose": "pose_ckpt"}
+NETWORK_NAMES = ("depth", "decomposition", "pose", "adjust")
+
+
+def _unwrap(net: nn.Module) -> nn.Module:
+    return net.module if hasattr(net, "module") and isinstance(net, nn.parallel.DistributedDataParallel) else net
+
+
+def _atomic_folder(folder: str):
+    """A context manager: yields a temporary folder that replaces ``folder`` on success."""
+
+    class _Ctx:
+        def __enter__(self):
+            parent = os.path.dirname(os.path.abspath(folder))
+            os.makedirs(parent, exist_ok=True)
+            self.tmp = tempfile.mkdtemp(prefix="." + os.path.basename(folder) + ".tmp-", dir=parent)
+            return self.tmp
+
+        def __exit__(self, exc_type, exc, tb):
+            if exc_type is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                return False
+            old = None
+            if os.path.exists(folder):
+                old = folder + ".old"
+                if os.path.exists(old):
+                    shutil.rmtree(old)
+                os.replace(folder, old)
+            os.replace(self.tmp, folder)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+            return False
+
+    return _Ctx()
+
+
+def network_state(net: nn.Module, trainable_only: bool, base_source: Optional[str]) -> Dict[str, Any]:
+    """What ``<name>.pth`` holds for one network."""
+    net = _unwrap(net)
+    state = net.state_dict()
+    if not trainable_only:
+        return state
+    ids = {id(p) for p in net.trainable_parameters()}
+    names = {n for n, p in net.named_parameters() if id(p) in ids}
+    return {
+        "trainable": {k: v for k, v in state.items() if k in names},
+        "base_weights": sorted(k for k in state if k not in names),
+        "base_source": base_source,
+    }
+
+
+def save_networks(folder: str, nets: Dict[str, nn.Module], opts: argparse.Namespace,
+                  trainable_only: bool = False, training_state: Optional[Dict[str, Any]] = None) -> str:
+    """Write ``folder`` (a ``weights_N``) atomically: options, one file per network, optional training state."""
+    with _atomic_folder(folder) as tmp:
+        save_options(opts, tmp)
+        for name, net in nets.items():
+            source = getattr(opts, PRETRAINED_OPTIONS.get(name, ""), None) if name in PRETRAINED_OPTIONS else None
+            torch.save(network_state(net, trainable_only, source), os.path.join(tmp, f"{name}.pth"))
+        if training_state is not None:
+            torch.save(training_state, os.path.join(tmp, "training_state.pth"))
+    return folder
+
+
+def build_seeded(opts: argparse.Namespace, names: Iterable[str]) -> Dict[str, nn.Module]:
+    """Build networks under ``torch.manual_seed(opts.seed)``: random weights are reproducible."""
+    from .networks.build import build_networks
+
+    state = torch.random.get_rng_state()
+    torch.manual_seed(opts.seed)
+    try:
+        return build_networks(opts, tuple(names))
+    finally:
+        torch.random.set_rng_state(state)
+
+
+def load_network_state(net: nn.Module, path: str) -> None:
+    """Load ``<name>.pth`` (full or trainable-only) into ``net``; every key mismatch is an error."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"network weights not found: {path}")
+    obj = torch.load(path, map_location="cpu", weights_only=True)
+    net = _unwrap(net)
+    if isinstance(obj, dict) and "trainable" in obj and "base_weights" in obj:
+        own = net.state_dict()
+        base = set(obj["base_weights"])
+        expected_base = set(own) - set(obj["trainable"])
+        if base != expected_base:
+            diff = sorted(base ^ expected_base)[:10]
+            raise CheckpointKeyError(f"{path}: its base-weight names do not match the rebuilt network "
+                                     f"(architecture differs), e.g. {diff}")
+        load_strict(net, obj["trainable"], path, ignore_missing=base)
+    else:
+        load_strict(net, obj, path)
+
+
+def load_networks(folder: str, names: Iterable[str] = ("depth",), device: Any = "cpu"
+                  ) -> Tuple[argparse.Namespace, Dict[str, nn.Module]]:
+    """Rebuild the named networks from ``folder/opts.json`` and load ``folder/<name>.pth`` strictly.
+
+    Full checkpoints do not need the pretrained files named in the options; trainable-only ones rebuild the
+    frozen base from them (an error names the missing file).
+    """
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"weights folder not found: {folder}")
+    opts = load_options(folder)
+    names = tuple(names)
+    build_opts = copy.copy(opts)
+    for name in names:
+        path = os.path.join(folder, f"{name}.pth")
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{folder} has no {name}.pth (networks present: "
+                                    f"{sorted(f[:-4] for f in os.listdir(folder) if f.endswith('.pth'))})")
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+        trainable_only = isinstance(obj, dict) and "base_weights" in obj
+        opt = PRETRAINED_OPTIONS.get(name)
+        if opt is not None and not trainable_only:
+            setattr(build_opts, opt, None)  # the full state dict overwrites the pretrained weights anyway
+        elif opt is not None and getattr(opts, opt):
+            if not os.path.isfile(getattr(opts, opt)):
+                raise FileNotFoundError(f"{path} holds trainable tensors only; its base weights come from "
+                                        f"--{opt} {getattr(opts, opt)}, which does not exist here")
+    nets = build_seeded(build_opts, names)
+    for name, net in nets.items():
+        load_network_state(net, os.path.join(folder, f"{name}.pth"))
+        net.to(device).eval()
+    return opts, nets
+
+
+# --------------------------------------------------------------------------------------------------
+# RNG state (exact resume)
+# --------------------------------------------------------------------------------------------------
+
+
+def rng_state() -> Dict[str, Any]:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.random.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: Dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.random.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

@@ -1,0 +1,1 @@
+"""The networks of EndoUFM; ``build.build_networks(opts)`` assembles them from options."""

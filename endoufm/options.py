@@ -1,0 +1,378 @@
+"""Every command-line option of EndoUFM, defined once.
+
+Options come from three places, later ones winning:
+
+1. the defaults below (the paper's SCARED settings where the paper has one),
+2. ``--config FILE`` (YAML, keys are option names without the leading dashes),
+3. options given on the command line.
+
+Each entry point composes the option groups it needs (``build_parser(groups)``); the resolved options
+are saved with every run (``save_options``) and a ``weights_N`` folder carries them so evaluation can
+rebuild the model (``load_options``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
+
+import yaml
+
+__all__ = [
+    "GROUPS",
+    "build_parser",
+    "parse_options",
+    "options_from_dict",
+    "save_options",
+    "load_options",
+    "load_config_file",
+    "OptionsError",
+]
+
+
+class OptionsError(ValueError):
+    """A configuration file or an option value is not what EndoUFM expects."""
+
+
+def _bool(text: str) -> bool:
+    if isinstance(text, bool):
+        return text
+    low = str(text).strip().lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {text!r}")
+
+
+# --------------------------------------------------------------------------------------------------
+# option groups
+# --------------------------------------------------------------------------------------------------
+
+
+def add_general_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("general")
+    g.add_argument("--config", type=str, action="append", default=None,
+                   help="YAML file of option values (keys = option names); may be given several times (later "
+                        "files override earlier ones, e.g. a paper config then an ablation overlay); "
+                        "command-line options override them all")
+    g.add_argument("--seed", type=int, default=314, help="random seed (ref: 314)")
+    g.add_argument("--device", type=str, default="auto",
+                   help="'auto' (cuda if available, else cpu), 'cpu', 'cuda' or 'cuda:N'")
+    g.add_argument("--num_threads", type=int, default=0,
+                   help="torch CPU threads (0 = leave torch's default)")
+
+
+def add_data_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("data")
+    g.add_argument("--data_path", type=str, default=None, help="root folder of the dataset")
+    g.add_argument("--dataset", type=str, default="scared",
+                   choices=["scared", "hamlyn", "servct", "endonerf"],
+                   help="dataset the split lines refer to")
+    g.add_argument("--layout", type=str, default="af",
+                   help="SCARED frame layout: a preset (af, iid, endoufm, endodac) or a path template with "
+                        "{folder}, {frame} (split frame number), {frame0} (frame-1), {side}, {ext}, e.g. "
+                        "'{folder}/image_02/data/{frame:010d}{ext}'")
+    g.add_argument("--split", type=str, default="endovis",
+                   help="training split: a name under splits/ or a folder holding train_files.txt and val_files.txt")
+    g.add_argument("--eval_split", type=str, default="endovis",
+                   help="evaluation split: a name under splits/, a folder holding test_files.txt, or a split file")
+    g.add_argument("--img_ext", type=str, default=".png", help="image file extension of the frames")
+    g.add_argument("--height", type=int, default=256, help="input height (multiple of 32)")
+    g.add_argument("--width", type=int, default=320, help="input width (multiple of 32)")
+    g.add_argument("--frame_ids", type=int, nargs="+", default=[0, -1, 1],
+                   help="frames of a sample, target first (ref: 0 -1 1)")
+    g.add_argument("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="output scales used in the loss")
+    g.add_argument("--mask_dir", type=str, default=None,
+                   help="folder of SAM label maps (scripts/generate_masks.py); default <data_path>/sam_masks")
+    g.add_argument("--num_workers", type=int, default=4, help="data-loading worker processes")
+
+
+def add_depth_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("depth network")
+    g.add_argument("--depth_encoder", type=str, default="vitb", choices=["vits", "vitb", "vitl", "tiny"],
+                   help="DINOv2 ViT size of the Depth Anything depth network ('tiny' = test-size model)")
+    g.add_argument("--depth_anything_version", type=str, default="v1", choices=["v1", "v2"],
+                   help="v1 taps the last 4 blocks, v2 the blocks its checkpoints expect (2,5,8,11 for S/B)")
+    g.add_argument("--depth_anything_ckpt", type=str, default=None,
+                   help="official Depth Anything V1/V2 checkpoint (.pth); none = random weights")
+    g.add_argument("--depth_adapter", type=str, default="rvlora",
+                   choices=["rvlora", "lora", "vera", "dvlora", "none"], help="adapter of the depth ViT")
+    g.add_argument("--adapter_rank", type=int, default=4, help="adapter rank r (depth ViT)")
+    g.add_argument("--adapter_alpha", type=float, default=4.0,
+                   help="adapter scale numerator: s = alpha / r (ref RVLoRA: 4 -> s = 1; ref LoRA: 1)")
+    g.add_argument("--adapter_init", type=str, default="kaiming_uniform",
+                   choices=["kaiming_uniform", "kaiming_normal", "uniform"],
+                   help="initialisation of the a/b (u/v) vectors of RVLoRA / DV-LoRA")
+    g.add_argument("--adapter_targets", type=str, default="mlp", choices=["mlp", "attn", "attn_mlp"],
+                   help="linear layers adapted in every ViT block: mlp (fc1, fc2), attn (qkv) or both")
+    g.add_argument("--dvlora_warmup_steps", type=int, default=20000,
+                   help="DV-LoRA: steps training A,B before they freeze and u,v train (ref: 20000)")
+    g.add_argument("--res_dsc_blocks", type=int, nargs="*", default=[2, 5, 8, 11],
+                   help="0-based ViT blocks followed by a Res-DSC module (none: empty list)")
+    g.add_argument("--train_dpt", type=_bool, default=False,
+                   help="train the DPT reassemble/fusion layers (ref: false, frozen)")
+    g.add_argument("--min_depth", type=float, default=0.1, help="disparity-to-depth minimum depth")
+    g.add_argument("--max_depth", type=float, default=150.0, help="disparity-to-depth maximum depth")
+
+
+def add_decomposition_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("decomposition network")
+    g.add_argument("--decomp_encoder", type=str, default="sam_vit_b", choices=["sam_vit_b", "tiny"],
+                   help="SAM image encoder of the decomposition network ('tiny' = test-size model)")
+    g.add_argument("--medsam_ckpt", type=str, default=None,
+                   help="MedSAM (medsam_vit_b.pth) or SAM ViT-B checkpoint; none = random weights")
+    g.add_argument("--decomp_adapter", type=str, default="rvlora",
+                   choices=["rvlora", "lora", "vera", "dvlora", "none"], help="adapter of the SAM encoder")
+    g.add_argument("--decomp_adapter_rank", type=int, default=4, help="adapter rank of the SAM encoder")
+    g.add_argument("--decomp_adapter_alpha", type=float, default=4.0, help="SAM adapter alpha (s = alpha / r)")
+    g.add_argument("--decomp_adapter_blocks", type=int, default=3,
+                   help="number of last SAM blocks whose mlp.lin1/lin2 are adapted (ref: 3 = blocks 9,10,11)")
+    g.add_argument("--decomp_res_dsc_blocks", type=int, nargs="*", default=[],
+                   help="SAM blocks followed by Res-DSC (paper ablation; ref: none)")
+    g.add_argument("--decomp_decoder_train", type=str, default="heads", choices=["heads", "all"],
+                   help="'heads' (ref: reassemble/fusion random and frozen) or 'all'")
+    g.add_argument("--sam_input_size", type=int, nargs=2, default=[1024, 1024], metavar=("H", "W"),
+                   help="SAM encoder input size (ref 1024 1024; e.g. 512 640 for the fast mode)")
+
+
+def add_pose_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("pose network")
+    g.add_argument("--pose_ckpt", type=str, default=None,
+                   help="torchvision ImageNet resnet18-*.pth for the pose encoder; none = random weights")
+    g.add_argument("--pose_encoder", type=str, default="resnet18", choices=["resnet18", "tiny"],
+                   help="pose encoder ('tiny' = test-size model)")
+
+
+def add_loss_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("losses")
+    g.add_argument("--lambda_ms", type=float, default=1.0, help="weight of L_ms (image synthesis)")
+    g.add_argument("--lambda_a", type=float, default=0.2, help="weight of L_a (reflectance alignment)")
+    g.add_argument("--lambda_ds", type=float, default=0.2, help="weight of L_ds (decomposition reconstruction)")
+    g.add_argument("--lambda_mes", type=float, default=0.003,
+                   help="weight of L_mes (mask-guided smoothness; 0 disables it and no masks are loaded)")
+    g.add_argument("--mes_variant", type=str, default="reference", choices=["reference", "paper"],
+                   help="L_mes as the authors' code computes it, or the paper's no-smoothing-across-regions")
+    g.add_argument("--mes_scale_by_num_scales", type=_bool, default=True,
+                   help="divide L_mes by the number of scales as ref does (effective 0.00075 at 0.003)")
+    g.add_argument("--mes_min_pixels", type=int, default=10, help="L_mes ignores regions smaller than this")
+    g.add_argument("--ssim_weight", type=float, default=0.85, help="SSIM share of the photometric error")
+
+
+def add_training_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("training")
+    g.add_argument("--log_dir", type=str, default="runs", help="folder of run folders")
+    g.add_argument("--model_name", type=str, default="endoufm", help="run folder name under --log_dir")
+    g.add_argument("--batch_size", type=int, default=8, help="global batch size (split across DDP processes)")
+    g.add_argument("--learning_rate", type=float, default=1e-4, help="Adam learning rate")
+    g.add_argument("--num_epochs", type=int, default=30, help="training epochs")
+    g.add_argument("--scheduler_step_size", type=int, default=10, help="epochs between lr x gamma steps")
+    g.add_argument("--scheduler_gamma", type=float, default=0.1, help="MultiStepLR factor")
+    g.add_argument("--max_steps", type=int, default=0, help="stop after this many optimiser steps (0 = no limit)")
+    g.add_argument("--log_frequency", type=int, default=200, help="steps between TensorBoard logs")
+    g.add_argument("--save_frequency", type=int, default=1, help="epochs between weights_N folders")
+    g.add_argument("--load_weights_folder", type=str, default=None,
+                   help="weights_N folder to initialise the networks from (fine-tuning)")
+    g.add_argument("--resume", type=str, nargs="?", const="last", default=None,
+                   help="continue a run: a weights_N folder, or no value for <run>/models/weights_last")
+    g.add_argument("--save_trainable_only", type=_bool, default=False,
+                   help="checkpoints hold trainable tensors only, plus the names of the frozen base weights")
+    g.add_argument("--skip_nonfinite", action="store_true",
+                   help="skip a step with a non-finite loss instead of stopping the run")
+    g.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA")
+    g.add_argument("--checkpoint_sam", action="store_true",
+                   help="activation checkpointing of the trainable SAM blocks")
+    g.add_argument("--optimized", type=_bool, default=True,
+                   help="exact-math speed-ups (fused attention, no SAM neck); false = the authors' execution")
+
+
+def add_eval_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("evaluation")
+    g.add_argument("--eval_min_depth", type=float, default=None,
+                   help="minimum valid GT depth (default per dataset: 1e-3 SCARED, 1 Hamlyn/SERV-CT)")
+    g.add_argument("--eval_max_depth", type=float, default=None,
+                   help="maximum valid GT depth (default per dataset: 150 SCARED/Hamlyn, 180 SERV-CT)")
+    g.add_argument("--disable_median_scaling", action="store_true", help="evaluate without median scaling")
+
+
+GROUPS: Dict[str, Callable[[argparse.ArgumentParser], None]] = {
+    "general": add_general_options,
+    "data": add_data_options,
+    "depth": add_depth_options,
+    "decomposition": add_decomposition_options,
+    "pose": add_pose_options,
+    "loss": add_loss_options,
+    "training": add_training_options,
+    "eval": add_eval_options,
+}
+
+MODEL_GROUPS = ("depth", "decomposition", "pose")
+TRAIN_GROUPS = ("general", "data", "depth", "decomposition", "pose", "loss", "training")
+
+
+# --------------------------------------------------------------------------------------------------
+# parsing
+# --------------------------------------------------------------------------------------------------
+
+
+def build_parser(groups: Iterable[str] = TRAIN_GROUPS, description: Optional[str] = None,
+                 extra: Optional[Callable[[argparse.ArgumentParser], None]] = None) -> argparse.ArgumentParser:
+    """An argparse parser holding the named option groups (and ``extra`` options of one script)."""
+    p = argparse.ArgumentParser(description=description,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    groups = list(groups)
+    if "general" not in groups:
+        groups.insert(0, "general")
+    for name in groups:
+        GROUPS[name](p)
+    if extra is not None:
+        extra(p)
+    return p
+
+
+def _actions(parser: argparse.ArgumentParser) -> Dict[str, argparse.Action]:
+    return {a.dest: a for a in parser._actions if a.dest not in ("help",)}
+
+
+def _convert(action: argparse.Action, value: Any, where: str) -> Any:
+    """Convert a YAML value with the option's own type and check its choices."""
+    if value is None:
+        return None
+
+    def one(v: Any) -> Any:
+        if action.type is not None and not (isinstance(v, bool) and action.type is not _bool):
+            try:
+                v = action.type(v)
+            except (TypeError, ValueError, argparse.ArgumentTypeError) as exc:
+                raise OptionsError(f"{where}: {exc}") from None
+        if action.choices is not None and v not in action.choices:
+            raise OptionsError(f"{where}: {v!r} is not one of {list(action.choices)}")
+        return v
+
+    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+        if not isinstance(value, bool):
+            raise OptionsError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if action.nargs in ("+", "*") or isinstance(action.nargs, int) and action.nargs > 1:
+        if not isinstance(value, (list, tuple)):
+            value = [value]
+        if action.nargs == "+" and len(value) == 0:
+            raise OptionsError(f"{where}: expected at least one value")
+        if isinstance(action.nargs, int) and len(value) != action.nargs:
+            raise OptionsError(f"{where}: expected {action.nargs} values, got {len(value)}")
+        return [one(v) for v in value]
+    if isinstance(value, (list, dict)):
+        raise OptionsError(f"{where}: expected a single value, got {value!r}")
+    return one(value)
+
+
+def load_config_file(path: str, parser: argparse.ArgumentParser) -> Dict[str, Any]:
+    """Read a YAML config and check every key against ``parser``'s options.
+
+    Raises ``OptionsError`` naming the file and the key for an unknown key or a bad value. A config may
+    hold options of groups the parser does not have (a training config read by an evaluation script):
+    those are returned under the key ``"__other__"`` and not applied.
+    """
+    if not os.path.isfile(path):
+        raise OptionsError(f"config file not found: {path}")
+    with open(path, "r") as f:
+        try:
+            data = yaml.safe_load(f) or {}
+        except yaml.YAMLError as exc:
+            raise OptionsError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise OptionsError(f"{path}: expected a mapping of option names to values, got {type(data).__name__}")
+    known = _actions(parser)
+    all_known = _actions(build_parser(GROUPS.keys()))
+    out: Dict[str, Any] = {}
+    other: Dict[str, Any] = {}
+    for key, value in data.items():
+        key = str(key).lstrip("-").replace("-", "_")
+        if key == "config":
+            raise OptionsError(f"{path}: a config file cannot name another config (key 'config')")
+        if key in known:
+            out[key] = _convert(known[key], value, f"{path}: option '{key}'")
+        elif key in all_known:
+            other[key] = _convert(all_known[key], value, f"{path}: option '{key}'")
+        else:
+            raise OptionsError(f"{path}: unknown option '{key}' (see --help for the option names)")
+    out["__other__"] = other
+    return out
+
+
+def parse_options(argv: Optional[Sequence[str]] = None, groups: Iterable[str] = TRAIN_GROUPS,
+                  description: Optional[str] = None,
+                  extra: Optional[Callable[[argparse.ArgumentParser], None]] = None) -> argparse.Namespace:
+    """Defaults, then ``--config FILE``, then the command line."""
+    parser = build_parser(groups, description, extra)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config", type=str, action="append", default=None)
+    known, _ = pre.parse_known_args(argv)
+    for path in known.config or []:
+        values = load_config_file(path, parser)
+        values.pop("__other__")
+        parser.set_defaults(**values)
+    opts = parser.parse_args(argv)
+    return opts
+
+
+def options_from_dict(values: Dict[str, Any], groups: Iterable[str] = GROUPS.keys(),
+                      strict: bool = True) -> argparse.Namespace:
+    """Defaults of ``groups`` updated with ``values`` (for tests and for stored run options).
+
+    With ``strict`` an unknown key raises ``OptionsError``.
+    """
+    parser = build_parser(groups)
+    opts = parser.parse_args([])
+    known = _actions(parser)
+    for key, value in values.items():
+        if key not in known:
+            if strict:
+                raise OptionsError(f"unknown option '{key}'")
+            continue
+        setattr(opts, key, _convert(known[key], value, f"option '{key}'"))
+    return opts
+
+
+def save_options(opts: argparse.Namespace, folder: str, name: str = "opts.json") -> str:
+    """Write the resolved options as JSON (atomically) and return the file path."""
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, name)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(vars(opts), f, indent=2, sort_keys=True)
+    os.replace(tmp, path)
+    return path
+
+
+def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> argparse.Namespace:
+    """Options saved by ``save_options`` (a run folder, a weights_N folder or the JSON file itself).
+
+    Options unknown to this version are an error naming them (a checkpoint of another architecture).
+    """
+    path = folder_or_file
+    if os.path.isdir(path):
+        path = os.path.join(path, "opts.json")
+    if not os.path.isfile(path):
+        raise OptionsError(f"no stored options: {path} not found")
+    with open(path) as f:
+        values = json.load(f)
+    known = _actions(build_parser(groups))
+    unknown = sorted(k for k in values if k not in known)
+    if unknown:
+        raise OptionsError(f"{path}: options unknown to this version of EndoUFM: {unknown}")
+    return options_from_dict(values, groups)
+
+
+def resolve_device(opts: argparse.Namespace):
+    import torch
+
+    if opts.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(opts.device)
+
+
+def list_options(groups: Iterable[str] = GROUPS.keys()) -> List[str]:
+    return sorted(_actions(build_parser(groups)).keys())

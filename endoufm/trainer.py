@@ -1,0 +1,449 @@
+"""The EndoUFM Trainer (monodepth2's ``Trainer``, with resume, seeds and DDP).
+
+One step, as data sees it (paper §III, REFERENCE §4-5):
+
+    disp_s           = DepthNet(I_0)                                  s = 0..3
+    T_{0->f}         = PoseNet(I_f, I_0)^-1  (f < 0)  |  PoseNet(I_0, I_f)  (f > 0)
+    R_f, S_f         = DecompositionNet(I_f)                          f in frame_ids
+    grid_{f,s}       = project(backproject(depth(disp_s), K^-1), K, T_{0->f})
+    I^_{f->0}        = warp(R_f) * clamp(warp(S_f) + Phi_L(|I_0 - warp(I_f)| * M), 0, 1)
+    total            = endoufm.losses.total_loss(...)
+
+Run folder ``<log_dir>/<model_name>/``: ``opts.json``, TensorBoard events, ``models/weights_<epoch>/``,
+``models/weights_last/`` and ``models/best.json`` (model selection on the val split).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import time
+from typing import Any, Dict, Iterator, List, Optional
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from . import geometry, losses
+from .checkpoints import (NETWORK_NAMES, build_seeded, load_network_state, rng_state, save_networks,
+                          set_rng_state)
+from .options import resolve_device, save_options
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss term became NaN or infinite; the message names the step and the terms."""
+
+
+# --------------------------------------------------------------------------------------------------
+# data order: the same global batches for 1 or N processes, and for a resumed run
+# --------------------------------------------------------------------------------------------------
+
+
+class GlobalBatchSampler(Sampler):
+    """Yields ``(index, sample_seed)`` pairs of this rank's share of each global batch.
+
+    The permutation of epoch ``e`` is drawn from ``(seed, e)``; global batch ``k`` is ``perm[kB:(k+1)B]`` and
+    rank ``r`` of ``W`` takes its positions ``r, r+W, ...``. So one process with batch ``B`` and ``W``
+    processes with ``B/W`` each see the same samples, with the same per-sample augmentation seeds, and a
+    resumed run can skip the batches it already did (``start_batch``).
+    """
+
+    def __init__(self, num_samples: int, global_batch: int, seed: int, shuffle: bool = True,
+                 rank: int = 0, world_size: int = 1, drop_last: bool = True):
+        if global_batch % world_size:
+            raise ValueError(f"--batch_size {global_batch} is not divisible by the {world_size} processes")
+        self.n, self.batch, self.seed, self.shuffle = num_samples, global_batch, seed, shuffle
+        self.rank, self.world, self.drop_last = rank, world_size, drop_last
+        self.epoch, self.start_batch = 0, 0
+
+    def set_epoch(self, epoch: int, start_batch: int = 0) -> None:
+        self.epoch, self.start_batch = epoch, start_batch
+
+    def num_batches(self) -> int:
+        return self.n // self.batch if self.drop_last else math.ceil(self.n / self.batch)
+
+    def __len__(self) -> int:
+        return (self.num_batches() - self.start_batch) * (self.batch // self.world)
+
+    def __iter__(self) -> Iterator:
+        g = torch.Generator().manual_seed(self.seed * 1000003 + self.epoch)
+        perm = torch.randperm(self.n, generator=g) if self.shuffle else torch.arange(self.n)
+        seeds = torch.randint(0, 2**31 - 1, (self.n,), generator=g)
+        for k in range(self.start_batch, self.num_batches()):
+            batch = perm[k * self.batch:(k + 1) * self.batch]
+            for pos in range(self.rank, len(batch), self.world):
+                i = int(batch[pos])
+                yield i, int(seeds[i])
+
+
+class SeededSamples(Dataset):
+    """Wraps a dataset: item ``(index, seed)`` seeds Python, NumPy and torch, then returns ``dataset[index]``.
+
+    The augmentation of a sample therefore depends only on its seed, not on the worker or process.
+    """
+
+    def __init__(self, dataset: Dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, item):
+        index, seed = item if isinstance(item, tuple) else (item, item)
+        random.seed(seed)
+        np.random.seed(seed % (2**32))
+        torch.manual_seed(seed)
+        return self.dataset[index]
+
+
+# --------------------------------------------------------------------------------------------------
+# distributed helpers
+# --------------------------------------------------------------------------------------------------
+
+
+def distributed_env() -> Dict[str, int]:
+    return {"rank": int(os.environ.get("RANK", 0)), "world_size": int(os.environ.get("WORLD_SIZE", 1)),
+            "local_rank": int(os.environ.get("LOCAL_RANK", 0))}
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+# --------------------------------------------------------------------------------------------------
+# the model step
+# --------------------------------------------------------------------------------------------------
+
+
+def predict_poses(pose_net: nn.Module, inputs: Dict, frame_ids: List[int]) -> Dict[int, torch.Tensor]:
+    """``T_{0->f}`` (B×4×4) for every source frame, monodepth2's convention (REFERENCE §4)."""
+    poses = {}
+    for f in frame_ids[1:]:
+        if f < 0:
+            axisangle, translation = pose_net(inputs[("color_aug", f, 0)], inputs[("color_aug", 0, 0)])
+        else:
+            axisangle, translation = pose_net(inputs[("color_aug", 0, 0)], inputs[("color_aug", f, 0)])
+        poses[f] = geometry.transformation_from_parameters(axisangle, translation, invert=f < 0)
+    return poses
+
+
+def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace
+                  ) -> (Dict[str, Any], torch.Tensor, Dict[str, torch.Tensor]):
+    """Forward all networks on one batch; returns (outputs, total loss, named loss terms)."""
+    frame_ids = list(opts.frame_ids)
+    sources = frame_ids[1:]
+    target = inputs[("color_aug", 0, 0)]
+    B, _, H, W = target.shape
+    outputs: Dict[Any, Any] = dict(nets["depth"](target))
+    poses = predict_poses(nets["pose"], inputs, frame_ids)
+
+    # decomposition of every frame in one batched call
+    frames = torch.cat([inputs[("color_aug", f, 0)] for f in frame_ids], 0)
+    reflectance, shading = nets["decomposition"](frames)
+    for i, f in enumerate(frame_ids):
+        outputs[("reflectance", f)] = reflectance[i * B:(i + 1) * B]
+        outputs[("shading", f)] = shading[i * B:(i + 1) * B]
+    l_ds = torch.stack([losses.decomposition_loss(inputs[("color_aug", f, 0)], outputs[("reflectance", f)],
+                                                  outputs[("shading", f)], opts.ssim_weight)
+                        for f in frame_ids]).mean()
+
+    K, inv_K = inputs[("K", 0)], inputs[("inv_K", 0)]
+    per_scale = []
+    for s in opts.scales:
+        ms_terms, a_terms = [], []
+        for f in sources:
+            grid, _ = geometry.source_grid(outputs[("disp", s)], K, inv_K, poses[f], opts.min_depth,
+                                           opts.max_depth, H, W)
+            valid = geometry.valid_mask(grid)
+            r_w = geometry.warp(outputs[("reflectance", f)], grid)
+            s_w = geometry.warp(outputs[("shading", f)], grid)
+            i_w = geometry.warp(inputs[("color_aug", f, 0)], grid)
+            synth = losses.synthesize_target(r_w, s_w, target, i_w, valid, nets["adjust"])
+            ms_terms.append(losses.synthesis_loss(target, synth["image"], valid, opts.ssim_weight))
+            a_terms.append(losses.reflectance_alignment_loss(outputs[("reflectance", 0)], r_w, valid))
+            if s == 0:
+                outputs[("synth", f)] = synth["image"]
+                outputs[("valid", f)] = valid
+        per_scale.append({"ms": torch.stack(ms_terms).mean(), "a": torch.stack(a_terms).mean()})
+
+    l_mes = None
+    if opts.lambda_mes > 0:
+        l_mes = losses.mask_guided_smoothness(outputs[("disp", 0)], target, inputs[("mask", 0)],
+                                              variant=opts.mes_variant, min_pixels=opts.mes_min_pixels)
+    total, terms = losses.total_loss(per_scale, l_ds, l_mes, opts)
+    return outputs, total, terms
+
+
+class EndoUFMModel(nn.Module):
+    """The four networks as one module, so one DDP wrapper covers a whole step."""
+
+    def __init__(self, nets: Dict[str, nn.Module], opts: argparse.Namespace):
+        super().__init__()
+        self.nets = nn.ModuleDict(nets)
+        self.opts = opts
+
+    def forward(self, inputs: Dict):
+        return process_batch(self.nets, inputs, self.opts)
+
+
+def move_to(inputs: Dict, device: torch.device) -> Dict:
+    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in inputs.items()}
+
+
+# --------------------------------------------------------------------------------------------------
+# Trainer
+# --------------------------------------------------------------------------------------------------
+
+
+class Trainer:
+    """Trains EndoUFM from options (see ``endoufm.options``); ``Trainer(opts).train()``."""
+
+    def __init__(self, opts: argparse.Namespace, datasets: Optional[Dict[str, Dataset]] = None):
+        self.opts = opts
+        env = distributed_env()
+        self.rank, self.world_size = env["rank"], env["world_size"]
+        self.distributed = self.world_size > 1
+        if opts.device == "auto" and torch.cuda.is_available():
+            self.device = torch.device("cuda", env["local_rank"])
+        else:
+            self.device = resolve_device(opts)
+        if self.distributed and not dist.is_initialized():
+            backend = "nccl" if self.device.type == "cuda" else "gloo"
+            if self.device.type == "cuda":
+                torch.cuda.set_device(self.device)
+            dist.init_process_group(backend)
+        if opts.num_threads > 0:
+            torch.set_num_threads(opts.num_threads)
+        torch.set_flush_denormal(True)  # saturated sigmoids make denormals that slow CPU steps 2-3x
+        seed_everything(opts.seed)
+
+        self.run_dir = os.path.join(opts.log_dir, opts.model_name)
+        self.models_dir = os.path.join(self.run_dir, "models")
+        self.is_main = self.rank == 0
+
+        self.nets = build_seeded(opts, NETWORK_NAMES)
+        if opts.load_weights_folder:
+            for name, net in self.nets.items():
+                load_network_state(net, os.path.join(opts.load_weights_folder, f"{name}.pth"))
+        for net in self.nets.values():
+            net.to(self.device)
+        self.params = [p for net in self.nets.values() for p in net.trainable_parameters()]
+        self.optimizer = torch.optim.Adam(self.params, lr=opts.learning_rate, betas=(0.9, 0.999))
+        milestones = list(range(opts.scheduler_step_size, max(opts.num_epochs, opts.scheduler_step_size) + 1,
+                                opts.scheduler_step_size))
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, milestones, opts.scheduler_gamma)
+        self.model = EndoUFMModel(self.nets, opts)
+        self.step_model: nn.Module = self.model
+        if self.distributed:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            # DV-LoRA switches which tensors train mid-run: DDP must then tolerate unused parameters
+            phased = "dvlora" in (opts.depth_adapter, opts.decomp_adapter)
+            self.step_model = nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
+                                                                  find_unused_parameters=phased)
+
+        if datasets is None:
+            from .datasets import build_dataset
+
+            datasets = {"train": build_dataset(opts, "train", is_train=True),
+                        "val": build_dataset(opts, "val", is_train=False)}
+        self.datasets = datasets
+        self.sampler = GlobalBatchSampler(len(datasets["train"]), opts.batch_size, opts.seed, shuffle=True,
+                                          rank=self.rank, world_size=self.world_size)
+        if self.sampler.num_batches() == 0:
+            raise ValueError(f"the training split has {len(datasets['train'])} samples, fewer than "
+                             f"--batch_size {opts.batch_size}")
+        self.epoch, self.step, self.start_batch = 0, 0, 0
+        self.best = None
+        if opts.resume:
+            self._resume(opts.resume)
+        self.writer = None
+        if self.is_main:
+            os.makedirs(self.models_dir, exist_ok=True)
+            save_options(opts, self.run_dir)
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(self.run_dir)
+        self.history: List[Dict[str, float]] = []  # per-step losses of this process (tests, resume checks)
+
+    # ---------------------------------------------------------------------------------------------
+
+    def _loader(self, dataset: Dataset, sampler, batch_size: int) -> DataLoader:
+        workers = self.opts.num_workers
+        return DataLoader(SeededSamples(dataset), batch_size=batch_size, sampler=sampler, num_workers=workers,
+                          pin_memory=self.device.type == "cuda", persistent_workers=False,
+                          drop_last=False)
+
+    def set_train(self, train: bool = True) -> None:
+        for net in self.nets.values():
+            net.train(train)
+
+    def train(self) -> List[Dict[str, float]]:
+        opts = self.opts
+        start = time.time()
+        done = False
+        for epoch in range(self.epoch, opts.num_epochs):
+            self.epoch = epoch
+            done = self.run_epoch()
+            if done:
+                break
+            self.epoch = epoch + 1
+            self.scheduler.step()
+            self.start_batch = 0
+            val = self.validate()
+            if self.is_main:
+                if (epoch + 1) % opts.save_frequency == 0:
+                    self.save_checkpoint(os.path.join(self.models_dir, f"weights_{epoch}"))
+                self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
+                self._select(epoch, val)
+        if done and self.is_main:
+            self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
+        if self.is_main:
+            print(f"training finished: {self.step} steps in {time.time() - start:.1f} s; run folder {self.run_dir}")
+        if self.writer is not None:
+            self.writer.close()
+        return self.history
+
+    def run_epoch(self) -> bool:
+        """One epoch (from ``self.start_batch``); returns True when ``--max_steps`` is reached."""
+        from tqdm import tqdm
+
+        opts = self.opts
+        self.set_train(True)
+        self.sampler.set_epoch(self.epoch, self.start_batch)
+        loader = self._loader(self.datasets["train"], self.sampler, opts.batch_size // self.world_size)
+        bar = tqdm(loader, total=self.sampler.num_batches() - self.start_batch, disable=not self.is_main,
+                   desc=f"epoch {self.epoch}", dynamic_ncols=True)
+        for inputs in bar:
+            if opts.max_steps and self.step >= opts.max_steps:
+                return True
+            for net in self.nets.values():
+                net.set_step(self.step)
+            inputs = move_to(inputs, self.device)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16,
+                                enabled=opts.amp and self.device.type == "cuda"):
+                outputs, total, terms = self.step_model(inputs)
+            bad = [k for k, v in terms.items() if not torch.isfinite(v.detach()).all()]
+            if not torch.isfinite(total.detach()):
+                bad = bad or ["total"]
+            if bad:
+                msg = f"non-finite loss at step {self.step} (epoch {self.epoch}) in {', '.join(bad)}"
+                if opts.skip_nonfinite:
+                    if self.is_main:
+                        print(msg + ": step skipped (--skip_nonfinite)")
+                    self.optimizer.zero_grad(set_to_none=True)
+                    self.step += 1
+                    continue
+                if self.is_main:
+                    self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
+                raise NonFiniteLossError(msg + f"; the last good weights are in {self.models_dir}/weights_last")
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            self.optimizer.step()
+            self.step += 1
+            self.start_batch += 1
+            record = {k: float(v.detach()) for k, v in terms.items()}
+            record["total"] = float(total.detach())
+            self.history.append(record)
+            bar.set_postfix(loss=f"{record['total']:.4f}", step=self.step)
+            if self.is_main and (self.step % opts.log_frequency == 0 or self.step == 1):
+                self.log("train", record, inputs, outputs)
+        return False
+
+    @torch.no_grad()
+    def validate(self) -> Optional[Dict[str, float]]:
+        """Mean losses (no augmentation) over the val split; depth metrics where the split has GT."""
+        opts = self.opts
+        dataset = self.datasets.get("val")
+        if dataset is None or len(dataset) == 0:
+            return None
+        self.set_train(False)
+        sampler = GlobalBatchSampler(len(dataset), self.world_size, opts.seed, shuffle=False, rank=self.rank,
+                                     world_size=self.world_size, drop_last=False)
+        sums: Dict[str, float] = {}
+        count = 0
+        for inputs in self._loader(dataset, sampler, 1):
+            inputs = move_to(inputs, self.device)
+            _, total, terms = process_batch(self.nets, inputs, opts)
+            terms = dict(terms, total=total)
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v)
+            count += 1
+        if self.distributed:
+            keys = sorted(sums)
+            t = torch.tensor([sums[k] for k in keys] + [count], dtype=torch.float64, device=self.device)
+            dist.all_reduce(t)
+            sums = dict(zip(keys, t[:-1].tolist()))
+            count = int(t[-1])
+        result = {k: v / max(count, 1) for k, v in sums.items()}
+        if self.is_main:
+            self.log("val", result)
+            print(f"epoch {self.epoch - 1} val: " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(result.items())))
+        self.set_train(True)
+        return result
+
+    def _select(self, epoch: int, val: Optional[Dict[str, float]]) -> None:
+        """Model selection on the val split (lowest total val loss), never on test."""
+        if val is None:
+            return
+        if self.best is None or val["total"] < self.best["val_total"]:
+            self.best = {"epoch": epoch, "weights": f"weights_{epoch}", "val_total": val["total"]}
+            tmp = os.path.join(self.models_dir, "best.json.tmp")
+            with open(tmp, "w") as f:
+                json.dump(self.best, f, indent=2)
+            os.replace(tmp, os.path.join(self.models_dir, "best.json"))
+
+    # ---------------------------------------------------------------------------------------------
+
+    def log(self, mode: str, terms: Dict[str, float], inputs: Optional[Dict] = None,
+            outputs: Optional[Dict] = None) -> None:
+        if self.writer is None:
+            return
+        for k, v in terms.items():
+            self.writer.add_scalar(f"{mode}/{k}", v, self.step)
+        self.writer.add_scalar(f"{mode}/lr", self.optimizer.param_groups[0]["lr"], self.step)
+        if inputs is None or outputs is None:
+            return
+        j = 0
+        self.writer.add_image(f"{mode}/input", inputs[("color_aug", 0, 0)][j].clamp(0, 1), self.step)
+        disp = outputs[("disp", 0)][j]
+        self.writer.add_image(f"{mode}/disp", disp / disp.max().clamp_min(1e-8), self.step)
+        self.writer.add_image(f"{mode}/reflectance", outputs[("reflectance", 0)][j].clamp(0, 1), self.step)
+        self.writer.add_image(f"{mode}/shading", outputs[("shading", 0)][j].clamp(0, 1), self.step)
+        for f in self.opts.frame_ids[1:]:
+            self.writer.add_image(f"{mode}/synth_{f}", outputs[("synth", f)][j].clamp(0, 1), self.step)
+        if ("mask", 0) in inputs:
+            labels = inputs[("mask", 0)][j].float()
+            self.writer.add_image(f"{mode}/mask", (labels % 17 / 16.0)[None], self.step)
+
+    def training_state(self) -> Dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "epoch": self.epoch, "step": self.step, "start_batch": self.start_batch, "best": self.best,
+                "rng": rng_state()}
+
+    def save_checkpoint(self, folder: str) -> None:
+        save_networks(folder, self.nets, self.opts, trainable_only=self.opts.save_trainable_only,
+                      training_state=self.training_state())
+
+    def _resume(self, which: str) -> None:
+        folder = os.path.join(self.models_dir, "weights_last") if which == "last" else which
+        state_path = os.path.join(folder, "training_state.pth")
+        if not os.path.isfile(state_path):
+            raise FileNotFoundError(f"--resume: {state_path} not found (a training checkpoint has "
+                                    "models/weights_last/training_state.pth)")
+        for name, net in self.nets.items():
+            load_network_state(net, os.path.join(folder, f"{name}.pth"))
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.epoch, self.step, self.start_batch = state["epoch"], state["step"], state["start_batch"]
+        self.best = state.get("best")
+        set_rng_state(state["rng"])
+        if self.is_main:
+            print(f"resumed from {folder}: epoch {self.epoch}, step {self.step}")
