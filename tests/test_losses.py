@@ -1,0 +1,363 @@
+"""Loss terms against hand computations (plain numpy / Python loops) on small tensors."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+from endoufm import geometry as G
+from endoufm import losses as L
+
+C1, C2 = 0.01 ** 2, 0.03 ** 2
+
+
+# ---------------------------------------------------------------- plain-numpy references
+
+def np_ssim_loss(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """clamp((1 − SSIM)/2, 0, 1) with 3×3 windows on reflection-padded B×C×H×W arrays, by loops."""
+    b, c, h, w = x.shape
+    xp = np.pad(x, ((0, 0), (0, 0), (1, 1), (1, 1)), mode="reflect")
+    yp = np.pad(y, ((0, 0), (0, 0), (1, 1), (1, 1)), mode="reflect")
+    out = np.zeros_like(x, dtype=np.float64)
+    for n in range(b):
+        for k in range(c):
+            for i in range(h):
+                for j in range(w):
+                    wx = xp[n, k, i:i + 3, j:j + 3].astype(np.float64)
+                    wy = yp[n, k, i:i + 3, j:j + 3].astype(np.float64)
+                    mx, my = wx.mean(), wy.mean()
+                    vx, vy = ((wx - mx) ** 2).mean(), ((wy - my) ** 2).mean()
+                    cxy = ((wx - mx) * (wy - my)).mean()
+                    s = (2 * mx * my + C1) * (2 * cxy + C2) / ((mx ** 2 + my ** 2 + C1) * (vx + vy + C2))
+                    out[n, k, i, j] = min(max((1 - s) / 2, 0.0), 1.0)
+    return out
+
+
+def np_pe(pred: np.ndarray, target: np.ndarray, alpha: float = 0.85) -> np.ndarray:
+    return (alpha * np_ssim_loss(pred, target).mean(1, keepdims=True)
+            + (1 - alpha) * np.abs(pred - target).mean(1, keepdims=True))
+
+
+def loop_mes(disp: np.ndarray, image: np.ndarray, labels: np.ndarray, variant: str, min_pixels: int,
+             disp_mean: str = "batch") -> float:
+    """L_mes by a direct per-label, per-pixel loop (REFERENCE §5 description)."""
+    disp = disp.astype(np.float64)
+    image = image.astype(np.float64)
+    if disp_mean == "batch":
+        d = disp / disp.mean()
+    else:
+        d = disp / disp.mean(axis=(2, 3), keepdims=True)
+    b, _, h, w = disp.shape
+    num = int(labels.max()) + 1
+    total = 0.0
+    for i in range(num):
+        count = int((labels == i).sum())
+        if count < min_pixels:
+            continue
+        s = 0.0
+        for n in range(b):
+            for y in range(h):
+                for x in range(w):
+                    if labels[n, y, x] != i:
+                        continue
+                    if x < w - 1 and (variant == "reference" or labels[n, y, x + 1] == i):
+                        gi = np.abs(image[n, :, y, x] - image[n, :, y, x + 1]).mean()
+                        s += abs(d[n, 0, y, x] - d[n, 0, y, x + 1]) * np.exp(-gi)
+                    if y < h - 1 and (variant == "reference" or labels[n, y + 1, x] == i):
+                        gi = np.abs(image[n, :, y, x] - image[n, :, y + 1, x]).mean()
+                        s += abs(d[n, 0, y, x] - d[n, 0, y + 1, x]) * np.exp(-gi)
+        total += s / count
+    return total / num
+
+
+# ---------------------------------------------------------------- SSIM and pe
+
+def test_ssim_constant_images_closed_form():
+    a, b = 0.3, 0.7
+    x = torch.full((1, 1, 4, 4), a, dtype=torch.float64)
+    y = torch.full((1, 1, 4, 4), b, dtype=torch.float64)
+    ssim = (2 * a * b + C1) / (a * a + b * b + C1)             # the σ terms cancel: (C2)/(C2)
+    expected = (1 - ssim) / 2
+    torch.testing.assert_close(L.ssim_loss(x, y), torch.full((1, 1, 4, 4), expected, dtype=torch.float64),
+                               atol=1e-12, rtol=0)
+    torch.testing.assert_close(L.ssim_loss(x, x), torch.zeros(1, 1, 4, 4, dtype=torch.float64), atol=1e-12, rtol=0)
+    # float32: E[x²] − μ² cancels to ~1e-8, i.e. ~1e-5 of C2 (monodepth2's formula, kept)
+    torch.testing.assert_close(L.ssim_loss(x.float(), y.float()), torch.full((1, 1, 4, 4), expected),
+                               atol=2e-5, rtol=0)
+
+
+def test_ssim_matches_loop_reference():
+    x = torch.rand(1, 1, 4, 4, dtype=torch.float64)
+    y = torch.rand(1, 1, 4, 4, dtype=torch.float64)
+    np.testing.assert_allclose(L.ssim_loss(x, y).numpy(), np_ssim_loss(x.numpy(), y.numpy()), atol=1e-12)
+    x3 = torch.rand(2, 3, 5, 6, dtype=torch.float64)
+    y3 = torch.rand(2, 3, 5, 6, dtype=torch.float64)
+    np.testing.assert_allclose(L.ssim_loss(x3, y3).numpy(), np_ssim_loss(x3.numpy(), y3.numpy()), atol=1e-12)
+
+
+def test_photometric_error_matches_hand_formula():
+    pred = torch.rand(2, 3, 4, 5, dtype=torch.float64)
+    target = torch.rand(2, 3, 4, 5, dtype=torch.float64)
+    pe = L.photometric_error(pred, target, 0.85)
+    assert pe.shape == (2, 1, 4, 5)
+    np.testing.assert_allclose(pe.numpy(), np_pe(pred.numpy(), target.numpy()), atol=1e-12)
+    l1 = L.photometric_error(pred, target, 0.0)
+    np.testing.assert_allclose(l1.numpy(), np.abs(pred.numpy() - target.numpy()).mean(1, keepdims=True))
+
+
+# ---------------------------------------------------------------- L_ds, L_a, L_ms
+
+def test_decomposition_loss_is_mean_pe_of_reconstruction():
+    frames = [(torch.rand(2, 3, 4, 4, dtype=torch.float64), torch.rand(2, 3, 4, 4, dtype=torch.float64),
+               torch.rand(2, 1, 4, 4, dtype=torch.float64)) for _ in range(3)]
+    per_frame = []
+    for image, refl, shade in frames:
+        expected = np_pe(refl.numpy() * shade.numpy(), image.numpy()).mean()
+        value = L.decomposition_loss(image, refl, shade, 0.85)
+        assert value.dim() == 0 and float(value) == pytest.approx(expected, abs=1e-12)
+        per_frame.append(expected)
+    l_ds = L.decomposition_loss_frames(*zip(*frames), ssim_weight=0.85)
+    assert float(l_ds) == pytest.approx(np.mean(per_frame), abs=1e-12)
+    # a perfect decomposition gives 0
+    r, s = torch.rand(1, 3, 4, 4), torch.rand(1, 1, 4, 4)
+    assert float(L.decomposition_loss(r * s, r, s)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_reflectance_alignment_loss_hand_value():
+    R_t = torch.rand(2, 3, 4, 4, dtype=torch.float64)
+    R_w = torch.rand(2, 3, 4, 4, dtype=torch.float64)
+    M = (torch.rand(2, 1, 4, 4) > 0.4).double()
+    num, den = 0.0, 0.0
+    for n in range(2):
+        for y in range(4):
+            for x in range(4):
+                diff = sum(abs(R_t[n, c, y, x].item() - R_w[n, c, y, x].item()) for c in range(3)) / 3
+                num += diff * M[n, 0, y, x].item()
+                den += M[n, 0, y, x].item()
+    assert float(L.reflectance_alignment_loss(R_t, R_w, M)) == pytest.approx(num / den, abs=1e-12)
+    # no valid pixel: 0, not NaN
+    assert float(L.reflectance_alignment_loss(R_t, R_w, torch.zeros_like(M))) == 0.0
+
+
+def test_synthesis_loss_hand_value():
+    I_t = torch.rand(1, 3, 4, 4, dtype=torch.float64)
+    I_hat = torch.rand(1, 3, 4, 4, dtype=torch.float64)
+    M = torch.ones(1, 1, 4, 4, dtype=torch.float64)
+    M[0, 0, :, 3] = 0
+    pe = np_pe(I_hat.numpy(), I_t.numpy())
+    expected = (pe * M.numpy()).sum() / M.numpy().sum()
+    assert float(L.synthesis_loss(I_t, I_hat, M, 0.85)) == pytest.approx(expected, abs=1e-12)
+    # the SSIM window still sees the masked column (the mask applies to pe, as in ref)
+    assert float(L.synthesis_loss(I_t, I_hat, M, 0.85)) != pytest.approx(
+        float(L.synthesis_loss(I_t[..., :3], I_hat[..., :3], M[..., :3], 0.85)), abs=1e-9)
+
+
+class _RecordingAdjust(nn.Module):
+    """Φ_L stand-in: a fixed 1×1 conv + tanh; records its input."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(3, 1, 1)
+        with torch.no_grad():
+            self.conv.weight.copy_(torch.tensor([0.5, -0.3, 0.2]).view(1, 3, 1, 1))
+            self.conv.bias.fill_(0.05)
+        self.seen = None
+
+    def forward(self, x):
+        self.seen = x
+        return torch.tanh(self.conv(x))
+
+
+def test_synthesize_target_formula_and_gradients():
+    b, h, w = 2, 4, 5
+    R_w = torch.rand(b, 3, h, w, requires_grad=True)
+    S_w = torch.rand(b, 1, h, w, requires_grad=True)
+    I_t = torch.rand(b, 3, h, w, requires_grad=True)
+    I_w = torch.rand(b, 3, h, w, requires_grad=True)
+    M = (torch.rand(b, 1, h, w) > 0.3).float()
+    net = _RecordingAdjust()
+    out = L.synthesize_target(R_w, S_w, I_t, I_w, M, net)
+    torch.testing.assert_close(net.seen, (I_t - I_w).abs() * M)
+    dS = torch.tanh(0.5 * net.seen[:, 0:1] - 0.3 * net.seen[:, 1:2] + 0.2 * net.seen[:, 2:3] + 0.05)
+    torch.testing.assert_close(out["delta_shading"], dS)
+    torch.testing.assert_close(out["shading"], torch.clamp(S_w + dS, 0, 1))
+    torch.testing.assert_close(out["image"], R_w * torch.clamp(S_w + dS, 0, 1))
+    assert out["image"].shape == (b, 3, h, w) and out["shading"].shape == (b, 1, h, w)
+    out["image"].sum().backward()
+    for name, t in (("R_w", R_w), ("S_w", S_w), ("I_t", I_t), ("I_w", I_w)):
+        assert t.grad is not None and t.grad.abs().sum() > 0, f"no gradient to {name}"
+    assert net.conv.weight.grad is not None and net.conv.weight.grad.abs().sum() > 0
+
+
+def test_source_terms_identity_pose_perfect_decomposition():
+    b, h, w = 2, 8, 10
+    K = torch.eye(4).repeat(b, 1, 1)
+    K[:, 0, 0], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2] = 0.82 * w, 0.5 * w, 1.02 * h, 0.5 * h
+    R = torch.rand(b, 3, h, w)
+    S = torch.rand(b, 1, h, w)
+    I = R * S
+
+    def zero_adjust(x):
+        return torch.zeros_like(x[:, :1])
+
+    disp = torch.rand(b, 1, h // 2, w // 2, requires_grad=True)
+    out = L.source_terms(disp, K, torch.linalg.inv(K), torch.eye(4).repeat(b, 1, 1), I, R, I, R, S,
+                         zero_adjust, 0.1, 150.0, 0.85)
+    assert float(out["a"].detach()) < 1e-5 and float(out["ms"].detach()) < 1e-4
+    assert out["valid"].min() == 1 and out["grid"].shape == (b, h, w, 2)
+    # with a real motion the terms are positive and carry gradient to the disparity
+    T = G.transformation_from_parameters(torch.zeros(b, 3), torch.tensor([[0.3, 0.0, 0.0]] * b))
+    out = L.source_terms(disp, K, torch.linalg.inv(K), T, I, R, torch.rand(b, 3, h, w), torch.rand(b, 3, h, w),
+                         S, zero_adjust, 0.1, 10.0)
+    (out["ms"] + out["a"]).backward()
+    assert disp.grad is not None and disp.grad.abs().sum() > 0
+
+
+# ---------------------------------------------------------------- L_mes
+
+def _labels_with_absent_and_small():
+    """2×6×7 label map with labels 0..5: 3 absent, 5 has 3 pixels (< 10) → denominator 6."""
+    lab = np.zeros((2, 6, 7), dtype=np.int64)
+    lab[0, :, 4:] = 1
+    lab[0, 3:, :4] = 2
+    lab[1, :3, :] = 4
+    lab[1, 3:, 2:] = 1
+    lab[1, 5, 4:7] = 5
+    return torch.from_numpy(lab)
+
+
+@pytest.mark.parametrize("variant", ["reference", "paper"])
+@pytest.mark.parametrize("disp_mean", ["batch", "image"])
+def test_mask_guided_smoothness_matches_loop(variant, disp_mean):
+    labels = _labels_with_absent_and_small()
+    disp = torch.rand(2, 1, 6, 7, dtype=torch.float64)
+    image = torch.rand(2, 3, 6, 7, dtype=torch.float64)
+    value = L.mask_guided_smoothness(disp, image, labels, variant=variant, min_pixels=10, disp_mean=disp_mean)
+    expected = loop_mes(disp.numpy(), image.numpy(), labels.numpy(), variant, 10, disp_mean)
+    assert value.dim() == 0
+    assert float(value) == pytest.approx(expected, rel=1e-12, abs=1e-14)
+
+
+def test_mask_guided_smoothness_skipped_labels_still_counted():
+    labels = _labels_with_absent_and_small()
+    disp = torch.rand(2, 1, 6, 7, dtype=torch.float64)
+    image = torch.rand(2, 3, 6, 7, dtype=torch.float64)
+    value = float(L.mask_guided_smoothness(disp, image, labels, "reference", min_pixels=10))
+    # by hand: labels 0, 1, 2, 4 kept, 3 absent and 5 (3 px) skipped, the sum divided by max label + 1 = 6
+    d = disp.numpy() / disp.numpy().mean()
+    im = image.numpy()
+    lab = labels.numpy()
+    per_label = []
+    for i in (0, 1, 2, 4):
+        pix = np.argwhere(lab == i)
+        s = 0.0
+        for n, y, x in pix:
+            if x < 6:
+                s += abs(d[n, 0, y, x] - d[n, 0, y, x + 1]) * np.exp(-np.abs(im[n, :, y, x] - im[n, :, y, x + 1]).mean())
+            if y < 5:
+                s += abs(d[n, 0, y, x] - d[n, 0, y + 1, x]) * np.exp(-np.abs(im[n, :, y, x] - im[n, :, y + 1, x]).mean())
+        per_label.append(s / len(pix))
+    assert value == pytest.approx(sum(per_label) / 6, rel=1e-12)        # 6 = max label 5 + 1, not 4 kept
+    assert value != pytest.approx(sum(per_label) / 4, rel=1e-6)
+    # labels pool the batch: label 0 (12 px in image 0, 6 in image 1) and label 1 (18 + 12) span both images
+    counts = np.bincount(lab.reshape(-1))
+    assert counts.tolist() == [18, 30, 12, 0, 21, 3]
+    # min_pixels 13 also drops label 2 (12 px); the denominator stays 6
+    value_13 = float(L.mask_guided_smoothness(disp, image, labels, "reference", min_pixels=13))
+    assert value_13 == pytest.approx((per_label[0] + per_label[1] + per_label[3]) / 6, rel=1e-12)
+
+
+def test_mask_guided_smoothness_paper_variant_excludes_border_pairs():
+    # two regions split between columns 1 and 2; disparity jumps only across that border
+    labels = torch.zeros(1, 4, 4, dtype=torch.int64)
+    labels[0, :, 2:] = 1
+    disp = torch.ones(1, 1, 4, 4, dtype=torch.float64)
+    disp[0, 0, :, 2:] = 3.0
+    image = torch.zeros(1, 3, 4, 4, dtype=torch.float64)
+    paper = float(L.mask_guided_smoothness(disp, image, labels, "paper", min_pixels=1))
+    ref = float(L.mask_guided_smoothness(disp, image, labels, "reference", min_pixels=1))
+    assert paper == pytest.approx(0.0, abs=1e-15)
+    # ref: d̄ = disp / 2; the 4 border pairs (|1/2 − 3/2| = 1, e^0 = 1) belong to label 0 (left pixel, 8 px)
+    assert ref == pytest.approx((4 * 1.0 / 8 + 0.0) / 2, rel=1e-12)
+    # with one region both variants agree
+    one = torch.zeros_like(labels)
+    assert float(L.mask_guided_smoothness(disp, image, one, "paper", 1)) == pytest.approx(
+        float(L.mask_guided_smoothness(disp, image, one, "reference", 1)), rel=1e-12)
+
+
+def test_mask_guided_smoothness_many_labels_vectorised_and_differentiable():
+    b, h, w = 2, 64, 80
+    labels = torch.randint(0, 3000, (b, h, w))
+    disp = torch.rand(b, 1, h, w, requires_grad=True)
+    image = torch.rand(b, 3, h, w)
+    value = L.mask_guided_smoothness(disp, image, labels, "paper", min_pixels=1)
+    value.backward()
+    assert torch.isfinite(value) and disp.grad.abs().sum() > 0
+
+
+def test_mask_guided_smoothness_errors():
+    disp, image = torch.rand(1, 1, 4, 4), torch.rand(1, 3, 4, 4)
+    with pytest.raises(ValueError, match="variant"):
+        L.mask_guided_smoothness(disp, image, torch.zeros(1, 4, 4, dtype=torch.int64), "other")
+    with pytest.raises(ValueError, match="int64"):
+        L.mask_guided_smoothness(disp, image, torch.zeros(1, 4, 4, dtype=torch.int32))
+    with pytest.raises(ValueError, match="labels"):
+        L.mask_guided_smoothness(disp, image, torch.zeros(1, 5, 4, dtype=torch.int64))
+
+
+def test_edge_aware_smoothness_hand_value():
+    disp = torch.tensor([[[[0.0, 1.0], [2.0, 4.0]]]], dtype=torch.float64)
+    image = torch.zeros(1, 3, 2, 2, dtype=torch.float64)
+    image[0, :, 0, 1] = 1.0                                 # |∂x I| = 1 on the top row
+    gx = (1.0 * np.exp(-1.0) + 2.0) / 2
+    gy = (2.0 + 3.0 * np.exp(-1.0)) / 2
+    assert float(L.edge_aware_smoothness(disp, image)) == pytest.approx(gx + gy, rel=1e-12)
+
+
+# ---------------------------------------------------------------- total
+
+def _per_scale():
+    return [{"ms": torch.tensor(0.1 * (k + 1)), "a": torch.tensor(0.01 * (k + 2))} for k in range(4)]
+
+
+def test_total_loss_formula_reference_weights():
+    per_scale, ds, mes = _per_scale(), torch.tensor(0.3), torch.tensor(2.0)
+    w = L.LossWeights(lambda_ms=1.0, lambda_a=0.2, lambda_ds=0.2, lambda_mes=0.003, mes_scale_by_num_scales=True)
+    total, terms = L.total_loss(per_scale, ds, mes, w)
+    expected = sum(1.0 * 0.1 * (k + 1) + 0.2 * 0.01 * (k + 2) + 0.2 * 0.3 for k in range(4)) / 4 + 0.003 * 2.0 / 4
+    assert float(total) == pytest.approx(expected, rel=1e-6)
+    assert float(terms["total"]) == pytest.approx(expected, rel=1e-6)
+    assert float(terms["L_ms"]) == pytest.approx(0.25, rel=1e-6)
+    assert float(terms["L_a/scale3"]) == pytest.approx(0.05, rel=1e-6)
+    assert float(terms["L_ds"]) == pytest.approx(0.3) and float(terms["L_mes"]) == 2.0
+    w.mes_scale_by_num_scales = False
+    total_unscaled, _ = L.total_loss(per_scale, ds, mes, w)
+    assert float(total_unscaled) == pytest.approx(expected + 0.003 * 2.0 * (1 - 1 / 4), rel=1e-6)
+
+
+def test_total_loss_without_mes_and_from_options():
+    class Opts:
+        lambda_ms, lambda_a, lambda_ds, lambda_mes, mes_scale_by_num_scales = 0.5, 1.0, 2.0, 0.0, True
+
+    per_scale, ds = _per_scale()[:2], torch.tensor(0.3)
+    total, terms = L.total_loss(per_scale, ds, None, Opts())
+    expected = (0.5 * 0.1 + 1.0 * 0.02 + 2.0 * 0.3 + 0.5 * 0.2 + 1.0 * 0.03 + 2.0 * 0.3) / 2
+    assert float(total) == pytest.approx(expected, rel=1e-6)
+    assert "L_mes" not in terms
+    assert L.LossWeights.from_options(Opts()) == L.LossWeights(0.5, 1.0, 2.0, 0.0, True)
+    with pytest.raises(ValueError, match="no L_mes"):
+        L.total_loss(per_scale, ds, None, L.LossWeights())
+    with pytest.raises(ValueError, match="'ms', 'a'"):
+        L.total_loss([{"ms": torch.tensor(1.0)}], ds, None, Opts())
+
+
+def test_total_loss_keeps_graph():
+    ms = torch.tensor(0.5, requires_grad=True)
+    a = torch.tensor(0.1, requires_grad=True)
+    ds = torch.tensor(0.2, requires_grad=True)
+    mes = torch.tensor(1.0, requires_grad=True)
+    total, terms = L.total_loss([{"ms": ms, "a": a}] * 4, ds, mes, L.LossWeights())
+    total.backward()
+    assert float(ms.grad) == pytest.approx(1.0) and float(a.grad) == pytest.approx(0.2)
+    assert float(ds.grad) == pytest.approx(0.2) and float(mes.grad) == pytest.approx(0.003 / 4)
+    assert not terms["total"].requires_grad
