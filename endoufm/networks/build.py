@@ -23,19 +23,118 @@ def freeze_for_training(net: nn.Module) -> nn.Module:
 
 
 def build_depth_net(opts: argparse.Namespace) -> nn.Module:  # filled in by the depth-network work
-    raise NotImplementedError
+    """DepthNet from the depth options: ViT + Res-DSC + DPT + heads, the Depth Anything checkpoint loaded
+    (strictly, before the adapters attach), adapters attached, attention implementation set, trainable
+    tensors marked. Bad option values raise ValueError naming the option."""
+    from .adapters import ADAPTER_KINDS, VECTOR_INITS
+    from .depth_net import ADAPTER_TARGETS, DepthNet, depth_taps
+    from .vit import VIT_PRESETS, set_attention_impl
+
+    encoder = opts.depth_encoder
+    if encoder not in VIT_PRESETS:
+        raise ValueError(f"option depth_encoder: {encoder!r} is not one of {sorted(VIT_PRESETS)}")
+    depth = VIT_PRESETS[encoder].depth
+    try:
+        taps = depth_taps(encoder, opts.depth_anything_version, depth)
+    except ValueError as exc:
+        raise ValueError(f"option depth_anything_version: {exc}") from None
+    res_dsc_blocks = list(opts.res_dsc_blocks or [])
+    bad = [b for b in res_dsc_blocks if not 0 <= b < depth]
+    if bad:
+        raise ValueError(f"option res_dsc_blocks: block(s) {bad} do not exist in {encoder} "
+                         f"({depth} blocks, 0-based indices 0..{depth - 1})")
+    if len(set(res_dsc_blocks)) != len(res_dsc_blocks):
+        raise ValueError(f"option res_dsc_blocks: a block is listed twice: {res_dsc_blocks}")
+    late = [b for b in res_dsc_blocks if b > max(taps)]
+    if late:
+        raise ValueError(f"option res_dsc_blocks: block(s) {late} follow the last block the DPT reads "
+                         f"({max(taps)}, depth_anything_version {opts.depth_anything_version}): no effect")
+    if opts.depth_adapter not in ADAPTER_KINDS:
+        raise ValueError(f"option depth_adapter: {opts.depth_adapter!r} is not one of {list(ADAPTER_KINDS)}")
+    if opts.depth_adapter != "none":
+        if opts.adapter_rank < 1:
+            raise ValueError(f"option adapter_rank: must be >= 1, got {opts.adapter_rank}")
+        if opts.adapter_targets not in ADAPTER_TARGETS:
+            raise ValueError(f"option adapter_targets: {opts.adapter_targets!r} is not one of {sorted(ADAPTER_TARGETS)}")
+        if opts.adapter_init not in VECTOR_INITS:
+            raise ValueError(f"option adapter_init: {opts.adapter_init!r} is not one of {list(VECTOR_INITS)}")
+        if opts.depth_adapter == "dvlora" and opts.dvlora_warmup_steps < 0:
+            raise ValueError(f"option dvlora_warmup_steps: must be >= 0, got {opts.dvlora_warmup_steps}")
+
+    net = DepthNet(encoder=encoder, version=opts.depth_anything_version, res_dsc_blocks=res_dsc_blocks,
+                   train_dpt=bool(opts.train_dpt))
+    if opts.depth_anything_ckpt:
+        from ..pretrained.depth_anything import load_depth_anything_checkpoint
+
+        load_depth_anything_checkpoint(net, opts.depth_anything_ckpt)
+    net.attach_adapters(opts.depth_adapter, rank=opts.adapter_rank, alpha=opts.adapter_alpha,
+                        targets=opts.adapter_targets, init=opts.adapter_init,
+                        dvlora_warmup_steps=opts.dvlora_warmup_steps)
+    set_attention_impl(net, "fused" if getattr(opts, "optimized", True) else "plain")
+    return freeze_for_training(net)
 
 
-def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:  # filled in by the SAM work
-    raise NotImplementedError
+def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
+    """DecompositionNet from the decomposition options: SAM encoder (``decomp_encoder``), the MedSAM/SAM
+    checkpoint loaded strictly before the adapters attach (``medsam_ckpt``), adapters on the last
+    ``decomp_adapter_blocks`` blocks, optional Res-DSC, DPT decoder + R/S heads, trainable tensors marked.
+    Bad option values raise ValueError naming the option."""
+    from .decomposition import DecompositionNet
+    from .sam_encoder import SAM_PRESETS, SAMImageEncoder
+
+    if opts.decomp_encoder not in SAM_PRESETS:
+        raise ValueError(f"option decomp_encoder: {opts.decomp_encoder!r} is not one of {sorted(SAM_PRESETS)}")
+    for name in ("height", "width"):
+        if getattr(opts, name) % 16:
+            raise ValueError(f"option {name}: {getattr(opts, name)} is not a multiple of 16 (the decomposition "
+                             f"net works on the depth net's H/16 x W/16 token grid)")
+    encoder = SAMImageEncoder(opts.decomp_encoder)
+    depth = encoder.depth
+    res_dsc_blocks = list(opts.decomp_res_dsc_blocks or [])
+    bad = [b for b in res_dsc_blocks if not 0 <= b < depth]
+    if bad:
+        raise ValueError(f"option decomp_res_dsc_blocks: block(s) {bad} do not exist in {opts.decomp_encoder} "
+                         f"({depth} blocks, 0-based indices 0..{depth - 1})")
+    if len(set(res_dsc_blocks)) != len(res_dsc_blocks):
+        raise ValueError(f"option decomp_res_dsc_blocks: a block is listed twice: {res_dsc_blocks}")
+    if not 0 <= opts.decomp_adapter_blocks <= depth:
+        raise ValueError(f"option decomp_adapter_blocks: {opts.decomp_adapter_blocks} is not in 0..{depth}")
+    size = list(opts.sam_input_size)
+    if len(size) != 2 or any(s <= 0 or s % 16 for s in size):
+        raise ValueError(f"option sam_input_size: expected two positive multiples of 16 (H W), got {size}")
+    if opts.medsam_ckpt:
+        from endoufm.pretrained.sam import load_sam_encoder
+
+        load_sam_encoder(encoder, opts.medsam_ckpt)
+    net = DecompositionNet(
+        encoder, sam_input_size=size, adapter=opts.decomp_adapter, adapter_rank=opts.decomp_adapter_rank,
+        adapter_alpha=opts.decomp_adapter_alpha, adapter_init=opts.adapter_init,
+        adapter_blocks=opts.decomp_adapter_blocks, dvlora_warmup_steps=opts.dvlora_warmup_steps,
+        res_dsc_blocks=res_dsc_blocks, decoder_train=opts.decomp_decoder_train,
+        optimized=getattr(opts, "optimized", True), checkpoint_sam=getattr(opts, "checkpoint_sam", False))
+    return freeze_for_training(net)
 
 
-def build_pose_net(opts: argparse.Namespace) -> nn.Module:  # filled in by the SAM/pose work
-    raise NotImplementedError
+def build_pose_net(opts: argparse.Namespace) -> nn.Module:
+    """PoseNet (``pose_encoder``), the torchvision ResNet-18 checkpoint loaded strictly (``pose_ckpt``;
+    conv1 duplicated and halved). Every parameter trains."""
+    from .pose import POSE_PRESETS, PoseNet
+
+    if opts.pose_encoder not in POSE_PRESETS:
+        raise ValueError(f"option pose_encoder: {opts.pose_encoder!r} is not one of {sorted(POSE_PRESETS)}")
+    net = PoseNet(opts.pose_encoder)
+    if opts.pose_ckpt:
+        from endoufm.pretrained.resnet import load_resnet_pose_encoder
+
+        load_resnet_pose_encoder(net, opts.pose_ckpt)
+    return freeze_for_training(net)
 
 
-def build_adjust_net(opts: argparse.Namespace) -> nn.Module:  # filled in by the SAM/pose work
-    raise NotImplementedError
+def build_adjust_net(opts: argparse.Namespace) -> nn.Module:
+    """ShadingAdjustNet Φ_L (3→32→32→32→1, tanh); every parameter trains."""
+    from .adjust import ShadingAdjustNet
+
+    return freeze_for_training(ShadingAdjustNet())
 
 
 def build_networks(opts: argparse.Namespace, names=("depth", "decomposition", "pose", "adjust")

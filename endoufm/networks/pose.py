@@ -1,0 +1,168 @@
+"""PoseNet: ResNet-18 on two stacked frames + monodepth2's pose decoder (IID-SfMLearner / AF-SfMLearner).
+
+The encoder uses torchvision's ResNet key layout (``conv1``, ``bn1``, ``layer1..4.N.{conv1,bn1,conv2,bn2,
+downsample.0,downsample.1}``) with a 6-channel ``conv1`` so that an ImageNet ``resnet18-*.pth`` loads
+(``endoufm.pretrained.resnet``: conv1 duplicated along the input channels and halved). No input
+normalisation (as the authors' IID-SfMLearner lineage).
+
+Decoder (monodepth2 ``PoseDecoder`` with ``num_input_features=1, num_frames_to_predict_for=2``, the way
+monodepth2 / IID-SfMLearner / EndoUFM instantiate it): Conv1×1(512→256)+ReLU, Conv3×3(256→256)+ReLU,
+Conv3×3(256→256)+ReLU, Conv1×1(256→12), spatial mean, ×0.001. The 12 outputs are 2 frames × 6 (view
+``B×2×1×6``); the trainers use only frame 0 (``axisangle[:, 0]``, ``translation[:, 0]``), so the second 6
+are computed and never used (their weights get no gradient) — kept for parity with the authors' model.
+That model also keeps torchvision's unused ``fc`` (512→1000, 513,000 parameters: 13,013,492 in all);
+ours drops it (12,500,492) and the loader ignores ``fc.*`` by name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Tuple
+
+import torch
+from torch import nn
+
+__all__ = ["PoseEncoderConfig", "POSE_PRESETS", "BasicBlock", "ResNetPairEncoder", "PoseDecoder", "PoseNet"]
+
+
+@dataclass(frozen=True)
+class PoseEncoderConfig:
+    """ResNet with BasicBlocks: ``base_width`` channels after conv1, doubled per stage; decoder width
+    ``decoder_width`` (256 for ResNet-18, scaled with the base width for test models)."""
+
+    base_width: int = 64
+    layers: Tuple[int, int, int, int] = (2, 2, 2, 2)
+    decoder_width: int = 256
+    num_input_frames: int = 2
+
+
+POSE_PRESETS: Dict[str, PoseEncoderConfig] = {
+    "resnet18": PoseEncoderConfig(base_width=64, decoder_width=256),
+    "tiny": PoseEncoderConfig(base_width=16, decoder_width=64),
+}
+
+
+class BasicBlock(nn.Module):
+    """torchvision's ResNet BasicBlock (same names): two 3×3 convs + BN, optional 1×1 downsample."""
+
+    expansion = 1
+
+    def __init__(self, inplanes: int, planes: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride=stride, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride=1, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = None
+        if stride != 1 or inplanes != planes:
+            self.downsample = nn.Sequential(nn.Conv2d(inplanes, planes, 1, stride=stride, bias=False),
+                                            nn.BatchNorm2d(planes))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class ResNetPairEncoder(nn.Module):
+    """ResNet trunk (no avgpool/fc) on ``num_input_frames`` stacked RGB frames.
+
+    ``forward(x: B×3n×H×W) -> B×8·base×H/32×W/32`` (the last stage; 512 channels for ResNet-18).
+    Initialisation as torchvision (kaiming-normal fan_out convs, BN 1/0).
+    """
+
+    def __init__(self, config: PoseEncoderConfig) -> None:
+        super().__init__()
+        self.config = config
+        w = config.base_width
+        self.num_ch_enc = [w, w, 2 * w, 4 * w, 8 * w]
+        self.conv1 = nn.Conv2d(3 * config.num_input_frames, w, kernel_size=7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(w)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
+        inplanes = w
+        for stage, (blocks, stride) in enumerate(zip(config.layers, (1, 2, 2, 2))):
+            planes = w * 2 ** stage
+            layer = [BasicBlock(inplanes, planes, stride)] + [BasicBlock(planes, planes) for _ in range(blocks - 1)]
+            inplanes = planes
+            self.add_module(f"layer{stage + 1}", nn.Sequential(*layer))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def features(self, x: torch.Tensor) -> List[torch.Tensor]:
+        """All five feature maps (monodepth2 order): conv1 (H/2), layer1 (H/4) … layer4 (H/32)."""
+        f0 = self.relu(self.bn1(self.conv1(x)))
+        f1 = self.layer1(self.maxpool(f0))
+        f2 = self.layer2(f1)
+        f3 = self.layer3(f2)
+        f4 = self.layer4(f3)
+        return [f0, f1, f2, f3, f4]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features(x)[-1]
+
+
+class PoseDecoder(nn.Module):
+    """monodepth2's PoseDecoder (1 input feature, 2 frames predicted, frame 0 used), ×0.001.
+
+    ``forward(f: B×C×h×w) -> (axisangle B×3, translation B×3)`` for frame 0 of the 2 predicted.
+    """
+
+    num_frames_to_predict_for = 2
+
+    def __init__(self, in_channels: int, width: int = 256, output_scale: float = 0.001) -> None:
+        super().__init__()
+        self.squeeze = nn.Conv2d(in_channels, width, 1)
+        self.pose_0 = nn.Conv2d(width, width, 3, 1, 1)
+        self.pose_1 = nn.Conv2d(width, width, 3, 1, 1)
+        self.pose_2 = nn.Conv2d(width, 6 * self.num_frames_to_predict_for, 1)
+        self.relu = nn.ReLU()
+        self.output_scale = output_scale
+
+    def raw(self, f: torch.Tensor) -> torch.Tensor:
+        """The 12 scaled outputs ``B×2×6`` (frame, [axis-angle, translation])."""
+        out = self.relu(self.squeeze(f))
+        out = self.relu(self.pose_0(out))
+        out = self.relu(self.pose_1(out))
+        out = self.pose_2(out).mean(3).mean(2)
+        return self.output_scale * out.view(-1, self.num_frames_to_predict_for, 6)
+
+    def forward(self, f: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        out = self.raw(f)[:, 0]
+        return out[:, :3], out[:, 3:]
+
+
+class PoseNet(nn.Module):
+    """``PoseNet(a, b)`` on two ``B×3×H×W`` frames in [0, 1] → ``(axisangle B×3, translation B×3)``.
+
+    The caller orders the pair (monodepth2: ``[I_f, I_0]`` for f < 0, then invert; ``[I_0, I_f]`` for f > 0).
+    Every parameter trains.
+    """
+
+    def __init__(self, config: "PoseEncoderConfig | str" = "resnet18") -> None:
+        super().__init__()
+        if isinstance(config, str):
+            if config not in POSE_PRESETS:
+                raise ValueError(f"unknown pose encoder preset {config!r}; expected one of {sorted(POSE_PRESETS)}")
+            config = POSE_PRESETS[config]
+        self.config = config
+        self.encoder = ResNetPairEncoder(config)
+        self.decoder = PoseDecoder(self.encoder.num_ch_enc[-1], config.decoder_width)
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        if a.shape != b.shape or a.dim() != 4 or a.shape[1] != 3:
+            raise ValueError(f"PoseNet expects two B×3×H×W frames of one shape, got {tuple(a.shape)} and "
+                             f"{tuple(b.shape)}")
+        return self.decoder(self.encoder(torch.cat([a, b], dim=1)))
+
+    def trainable_parameters(self) -> List[nn.Parameter]:
+        return list(self.parameters())
+
+    def set_step(self, step: int) -> None:
+        """No phase-dependent tensors."""

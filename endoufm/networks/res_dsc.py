@@ -1,0 +1,116 @@
+"""Res-DSC: residual depthwise-separable convolution block with CBAM (paper §III-A.2, as the authors code it).
+
+branch = LN(Conv1×1(GELU(LN(Conv1×1(GELU(LN(DWConv3×3(GELU(LN(Conv1×1(x)))))))))))  (dim→b→b→b→dim)
+out = branch · CA(branch);  out = out · SA(out);  return out + x
+All convolutions bias-free except CBAM's 7×7; MSRA init (kaiming-normal, fan_out); the last LayerNorm's
+weight and bias start at zero, so the block is the identity at init. LN = channels-first LayerNorm, eps 1e-6.
+Parameters for dim 768, bottleneck 96: 159,648 (DSC) + 73,827 (CBAM).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["LayerNorm2d", "ChannelAttention", "SpatialAttention", "CBAM", "ResDSC"]
+
+
+class LayerNorm2d(nn.Module):
+    """LayerNorm over the channels of B×C×H×W (ConvNeXt's channels_first LayerNorm)."""
+
+    def __init__(self, channels: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.permute(0, 2, 3, 1)
+        x = F.layer_norm(x, (x.shape[-1],), self.weight, self.bias, self.eps)
+        return x.permute(0, 3, 1, 2)
+
+
+class ChannelAttention(nn.Module):
+    """sigmoid(mlp(avgpool x) + mlp(maxpool x)), shared bias-free MLP C→C/r→C; returns B×C×1×1."""
+
+    def __init__(self, channels: int, reduction: int = 16) -> None:
+        super().__init__()
+        hidden = max(1, channels // reduction)
+        self.mlp = nn.Sequential(
+            nn.Conv2d(channels, hidden, kernel_size=1, bias=False),
+            nn.ReLU(inplace=False),
+            nn.Conv2d(hidden, channels, kernel_size=1, bias=False),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        avg = self.mlp(F.adaptive_avg_pool2d(x, 1))
+        mx = self.mlp(F.adaptive_max_pool2d(x, 1))
+        return torch.sigmoid(avg + mx)
+
+
+class SpatialAttention(nn.Module):
+    """sigmoid(Conv7×7([max_c x, mean_c x])); returns B×1×H×W."""
+
+    def __init__(self, kernel_size: int = 7) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(2, 1, kernel_size=kernel_size, padding=kernel_size // 2, bias=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mx = x.amax(dim=1, keepdim=True)
+        mean = x.mean(dim=1, keepdim=True)
+        return torch.sigmoid(self.conv(torch.cat([mx, mean], dim=1)))
+
+
+class CBAM(nn.Module):
+    """out = x · CA(x); out = out · SA(out) (no residual here)."""
+
+    def __init__(self, channels: int, reduction: int = 16, kernel_size: int = 7) -> None:
+        super().__init__()
+        self.channel = ChannelAttention(channels, reduction)
+        self.spatial = SpatialAttention(kernel_size)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = x * self.channel(x)
+        return out * self.spatial(out)
+
+
+class ResDSC(nn.Module):
+    """Res-DSC block. forward: B×dim×h×w → B×dim×h×w (input + branch; identity at init)."""
+
+    def __init__(self, dim: int, bottleneck: int, cbam_reduction: int = 16) -> None:
+        super().__init__()
+        self.dim = dim
+        self.bottleneck = bottleneck
+        self.conv_reduce = nn.Conv2d(dim, bottleneck, kernel_size=1, bias=False)
+        self.norm1 = LayerNorm2d(bottleneck)
+        self.conv_dw = nn.Conv2d(bottleneck, bottleneck, kernel_size=3, padding=1, groups=bottleneck, bias=False)
+        self.norm2 = LayerNorm2d(bottleneck)
+        self.conv_pw = nn.Conv2d(bottleneck, bottleneck, kernel_size=1, bias=False)
+        self.norm3 = LayerNorm2d(bottleneck)
+        self.conv_expand = nn.Conv2d(bottleneck, dim, kernel_size=1, bias=False)
+        self.norm4 = LayerNorm2d(dim)
+        self.act = nn.GELU()
+        self.cbam = CBAM(dim, reduction=cbam_reduction)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+            elif isinstance(m, LayerNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        nn.init.zeros_(self.norm4.weight)
+        nn.init.zeros_(self.norm4.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 4 or x.shape[1] != self.dim:
+            raise ValueError(f"ResDSC({self.dim}) expects B×{self.dim}×h×w, got {tuple(x.shape)}")
+        y = self.act(self.norm1(self.conv_reduce(x)))
+        y = self.act(self.norm2(self.conv_dw(y)))
+        y = self.act(self.norm3(self.conv_pw(y)))
+        y = self.norm4(self.conv_expand(y))
+        return self.cbam(y) + x

@@ -1,0 +1,482 @@
+"""SAM / MedSAM ViT image encoder with segment-anything's parameter names (``image_encoder.*`` minus prefix).
+
+Same math as ``segment_anything.modeling.ImageEncoderViT`` (ViTDet backbone): patch embedding 16×16,
+absolute position embedding stored at the pretraining grid (1×64×64×C for 1024² inputs), windowed attention
+(window 14) except in the global blocks, decomposed relative positions (MViTv2) and a neck to 256 channels.
+
+Differences in execution only (same outputs):
+
+- inputs other than the pretraining size: the absolute position embedding is resized to the token grid
+  H/16×W/16 with **bicubic, align_corners=False** interpolation — ViTDet's ``get_abs_pos``, the code SAM's
+  encoder was adapted from (and DINOv2's choice for its own pos-embed); the relative-position tables of
+  the global blocks are interpolated on the fly exactly as SAM's ``get_rel_pos`` does; windowed blocks pad
+  their input as SAM does;
+- ``forward`` returns the raw outputs of the requested blocks (``B×h×w×C``) and computes the neck only
+  when asked; it stops after the last block needed;
+- leading blocks without any parameter that requires grad, fed an input that does not require grad, run
+  under ``torch.no_grad`` (no autograd graph is built for them);
+- attention implementation selectable at runtime (``set_attention``):
+  ``"plain"`` SAM's own (materialises the N×N logits, their rel-pos sum and the softmax),
+  ``"fused"`` the decomposed rel-pos term folded into augmented q/k so that
+  ``F.scaled_dot_product_attention`` runs its fused (flash) kernel — exact in forward and backward, no
+  N×N tensor kept, at (C + k_h + k_w) / C times the attention FLOPs,
+  ``"flex"`` (CUDA) FlexAttention with a score modifier adding the rel-pos terms (no extra FLOPs).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+__all__ = [
+    "SAMEncoderConfig",
+    "SAM_PRESETS",
+    "ATTENTION_IMPLS",
+    "SAMImageEncoder",
+    "SAMEncoderOutput",
+    "get_rel_pos",
+    "decomposed_rel_pos_terms",
+    "attention_plain",
+    "attention_fused",
+    "attention_flex",
+    "window_partition",
+    "window_unpartition",
+]
+
+ATTENTION_IMPLS = ("plain", "fused", "flex")
+
+
+@dataclass(frozen=True)
+class SAMEncoderConfig:
+    """Shape of a SAM image encoder. ``pretrain_img_size``: the square input its pos-embed was trained for."""
+
+    embed_dim: int
+    depth: int
+    num_heads: int
+    window_size: int
+    global_attn_indexes: Tuple[int, ...]
+    patch_size: int = 16
+    pretrain_img_size: int = 1024
+    mlp_ratio: float = 4.0
+    out_chans: int = 256
+
+    @property
+    def pretrain_grid(self) -> int:
+        return self.pretrain_img_size // self.patch_size
+
+
+SAM_PRESETS: Dict[str, SAMEncoderConfig] = {
+    # segment_anything.build_sam_vit_b (MedSAM uses the same encoder)
+    "sam_vit_b": SAMEncoderConfig(embed_dim=768, depth=12, num_heads=12, window_size=14,
+                                  global_attn_indexes=(2, 5, 8, 11)),
+    # test-size model on the same code paths (windowed + global blocks, rel-pos, neck)
+    "tiny": SAMEncoderConfig(embed_dim=64, depth=4, num_heads=2, window_size=4, global_attn_indexes=(1, 3),
+                             pretrain_img_size=128, out_chans=32),
+}
+
+
+class SAMEncoderOutput(NamedTuple):
+    """``blocks``: raw outputs ``B×h×w×C`` of the requested blocks (in request order); ``neck``: ``B×256×h×w``
+    or None when not asked for."""
+
+    blocks: List[torch.Tensor]
+    neck: Optional[torch.Tensor]
+
+
+# --------------------------------------------------------------------------------------------------
+# relative positions and attention kernels
+# --------------------------------------------------------------------------------------------------
+
+
+def get_rel_pos(q_size: int, k_size: int, rel_pos: torch.Tensor) -> torch.Tensor:
+    """SAM's ``get_rel_pos``: ``(q_size, k_size, C)`` embeddings of the relative positions q − k.
+
+    ``rel_pos`` (L×C) is linearly interpolated (align_corners=False, as SAM) to ``2·max(q,k) − 1`` rows
+    when its length differs.
+    """
+    max_rel_dist = int(2 * max(q_size, k_size) - 1)
+    if rel_pos.shape[0] != max_rel_dist:
+        resized = F.interpolate(rel_pos.reshape(1, rel_pos.shape[0], -1).permute(0, 2, 1), size=max_rel_dist,
+                                mode="linear", align_corners=False)
+        resized = resized.reshape(-1, max_rel_dist).permute(1, 0)
+    else:
+        resized = rel_pos
+    q_coords = torch.arange(q_size, device=rel_pos.device)[:, None] * max(k_size / q_size, 1.0)
+    k_coords = torch.arange(k_size, device=rel_pos.device)[None, :] * max(q_size / k_size, 1.0)
+    relative_coords = (q_coords - k_coords) + (k_size - 1) * max(q_size / k_size, 1.0)
+    return resized[relative_coords.long()]
+
+
+def decomposed_rel_pos_terms(q: torch.Tensor, rel_pos_h: torch.Tensor, rel_pos_w: torch.Tensor,
+                             q_size: Tuple[int, int], k_size: Tuple[int, int]
+                             ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The two factors of SAM's decomposed relative-position bias (MViTv2).
+
+    ``q``: ``B×(q_h·q_w)×C`` (unscaled queries). Returns ``rel_h`` ``B×q_h×q_w×k_h`` and ``rel_w``
+    ``B×q_h×q_w×k_w``; the bias of query (i, j) and key (a, b) is ``rel_h[i, j, a] + rel_w[i, j, b]``.
+    """
+    q_h, q_w = q_size
+    k_h, k_w = k_size
+    Rh = get_rel_pos(q_h, k_h, rel_pos_h)
+    Rw = get_rel_pos(q_w, k_w, rel_pos_w)
+    B, _, dim = q.shape
+    r_q = q.reshape(B, q_h, q_w, dim)
+    rel_h = torch.einsum("bhwc,hkc->bhwk", r_q, Rh)
+    rel_w = torch.einsum("bhwc,wkc->bhwk", r_q, Rw)
+    return rel_h, rel_w
+
+
+def attention_plain(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
+                    rel_h: Optional[torch.Tensor], rel_w: Optional[torch.Tensor]) -> torch.Tensor:
+    """SAM's attention: ``softmax(q·kᵀ·scale + rel_h + rel_w) @ v`` with every N×N tensor materialised.
+
+    ``q, k, v``: ``B×N×C`` (B = batch·windows·heads); ``rel_h``/``rel_w`` from ``decomposed_rel_pos_terms``
+    (the key grid must be ``k_h×k_w = N``). Returns ``B×N×C``.
+    """
+    attn = (q * scale) @ k.transpose(-2, -1)
+    if rel_h is not None:
+        B, q_h, q_w, k_h = rel_h.shape
+        k_w = rel_w.shape[-1]
+        attn = (attn.view(B, q_h, q_w, k_h, k_w) + rel_h[:, :, :, :, None] + rel_w[:, :, :, None, :]
+                ).view(B, q_h * q_w, k_h * k_w)
+    attn = attn.softmax(dim=-1)
+    return attn @ v
+
+
+def _round_up(n: int, multiple: int) -> int:
+    return (n + multiple - 1) // multiple * multiple
+
+
+def attention_fused(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
+                    rel_h: Optional[torch.Tensor], rel_w: Optional[torch.Tensor],
+                    head_multiple: int = 8) -> torch.Tensor:
+    """The same attention through ``F.scaled_dot_product_attention`` without an N×N bias tensor.
+
+    With ``q' = [q·scale, rel_h, rel_w, 0]`` and ``k' = [k, onehot(key row), onehot(key column), 0]``,
+    ``q'·k'ᵀ = q·kᵀ·scale + rel_h[a] + rel_w[b]`` for the key at (a, b): exactly SAM's logits. ``v`` is
+    zero-padded to the same head width (the fused kernels need equal widths) and the padding dropped from
+    the output. Autograd flows through the concatenations, so gradients w.r.t. q, k, v and the rel-pos
+    tables are exact. Widths are padded to a multiple of ``head_multiple`` (CUDA kernels want 8).
+    Shapes as ``attention_plain``.
+    """
+    dim = q.shape[-1]
+    if rel_h is None:
+        return F.scaled_dot_product_attention(q, k, v, scale=scale)
+    B, q_h, q_w, k_h = rel_h.shape
+    k_w = rel_w.shape[-1]
+    n_q, n_k = q_h * q_w, k.shape[-2]
+    if n_k != k_h * k_w:
+        raise ValueError(f"key count {n_k} does not match the rel-pos key grid {k_h}x{k_w}")
+    width = _round_up(dim + k_h + k_w, head_multiple)
+    extra = width - dim - k_h - k_w
+    eye_h = torch.eye(k_h, dtype=k.dtype, device=k.device)
+    eye_w = torch.eye(k_w, dtype=k.dtype, device=k.device)
+    # key n = a·k_w + b carries onehot(a) in the row block and onehot(b) in the column block
+    key_pos = torch.cat([eye_h.repeat_interleave(k_w, dim=0), eye_w.repeat(k_h, 1),
+                         k.new_zeros(n_k, extra)], dim=1)                                  # N_k×(k_h+k_w+extra)
+    q_aug = torch.cat([q * scale, rel_h.reshape(B, n_q, k_h), rel_w.reshape(B, n_q, k_w),
+                       q.new_zeros(B, n_q, extra)], dim=-1)
+    k_aug = torch.cat([k, key_pos.expand(B, n_k, key_pos.shape[-1])], dim=-1)
+    v_aug = F.pad(v, (0, width - dim))
+    out = F.scaled_dot_product_attention(q_aug.unsqueeze(1), k_aug.unsqueeze(1), v_aug.unsqueeze(1), scale=1.0)
+    return out.squeeze(1)[..., :dim]
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_flex_attention() -> Callable:
+    from torch.nn.attention.flex_attention import flex_attention
+
+    return torch.compile(flex_attention, dynamic=False)
+
+
+def attention_flex(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
+                   rel_h: Optional[torch.Tensor], rel_w: Optional[torch.Tensor]) -> torch.Tensor:
+    """FlexAttention with a score modifier adding ``rel_h[key row] + rel_w[key column]`` (no extra FLOPs).
+
+    Compiled on CUDA. On the CPU FlexAttention has no backward; there it runs eagerly and only without
+    gradients (a clear error otherwise). Shapes as ``attention_plain``.
+    """
+    try:
+        from torch.nn.attention.flex_attention import flex_attention
+    except ImportError as exc:  # pragma: no cover - old torch
+        raise RuntimeError("attention 'flex' needs torch.nn.attention.flex_attention (torch >= 2.5)") from exc
+    needs_grad = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (q, k, v, rel_h, rel_w))
+    if q.device.type == "cpu" and needs_grad:
+        raise RuntimeError("attention 'flex' has no backward on the CPU: use 'fused' (or 'plain') there")
+    fn = _compiled_flex_attention() if q.device.type == "cuda" else flex_attention
+    q4, k4, v4 = q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1)
+    if rel_h is None:
+        return fn(q4, k4, v4, scale=scale).squeeze(1)
+    B, q_h, q_w, k_h = rel_h.shape
+    k_w = rel_w.shape[-1]
+    rel_h_flat = rel_h.reshape(B, q_h * q_w, k_h)
+    rel_w_flat = rel_w.reshape(B, q_h * q_w, k_w)
+
+    def score_mod(score, b, h, q_idx, kv_idx):
+        return score + rel_h_flat[b, q_idx, kv_idx // k_w] + rel_w_flat[b, q_idx, kv_idx % k_w]
+
+    return fn(q4, k4, v4, score_mod=score_mod, scale=scale).squeeze(1)
+
+
+_KERNELS: Dict[str, Callable] = {"plain": attention_plain, "fused": attention_fused, "flex": attention_flex}
+
+
+# --------------------------------------------------------------------------------------------------
+# modules (segment-anything's names)
+# --------------------------------------------------------------------------------------------------
+
+
+def window_partition(x: torch.Tensor, window_size: int) -> Tuple[torch.Tensor, Tuple[int, int]]:
+    """``B×H×W×C`` → ``(B·n_windows)×ws×ws×C`` windows (zero-padded as SAM) and the padded (Hp, Wp)."""
+    B, H, W, C = x.shape
+    pad_h = (window_size - H % window_size) % window_size
+    pad_w = (window_size - W % window_size) % window_size
+    if pad_h > 0 or pad_w > 0:
+        x = F.pad(x, (0, 0, 0, pad_w, 0, pad_h))
+    Hp, Wp = H + pad_h, W + pad_w
+    x = x.view(B, Hp // window_size, window_size, Wp // window_size, window_size, C)
+    windows = x.permute(0, 1, 3, 2, 4, 5).contiguous().view(-1, window_size, window_size, C)
+    return windows, (Hp, Wp)
+
+
+def window_unpartition(windows: torch.Tensor, window_size: int, pad_hw: Tuple[int, int],
+                       hw: Tuple[int, int]) -> torch.Tensor:
+    """Inverse of ``window_partition``: back to ``B×H×W×C`` without the padding."""
+    Hp, Wp = pad_hw
+    H, W = hw
+    B = windows.shape[0] // (Hp * Wp // window_size // window_size)
+    x = windows.view(B, Hp // window_size, Wp // window_size, window_size, window_size, -1)
+    x = x.permute(0, 1, 3, 2, 4, 5).contiguous().view(B, Hp, Wp, -1)
+    if Hp > H or Wp > W:
+        x = x[:, :H, :W, :].contiguous()
+    return x
+
+
+class PatchEmbed(nn.Module):
+    """``B×3×H×W`` → ``B×H/16×W/16×C`` (conv ``proj``)."""
+
+    def __init__(self, patch_size: int, in_chans: int, embed_dim: int) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(in_chans, embed_dim, kernel_size=patch_size, stride=patch_size)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(x).permute(0, 2, 3, 1)
+
+
+class MLPBlock(nn.Module):
+    """``lin2(GELU(lin1(x)))`` (segment-anything's names)."""
+
+    def __init__(self, embedding_dim: int, mlp_dim: int) -> None:
+        super().__init__()
+        self.lin1 = nn.Linear(embedding_dim, mlp_dim)
+        self.lin2 = nn.Linear(mlp_dim, embedding_dim)
+        self.act = nn.GELU()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.lin2(self.act(self.lin1(x)))
+
+
+class LayerNorm2d(nn.Module):
+    """Channels-first LayerNorm of SAM's neck (eps 1e-6)."""
+
+    def __init__(self, num_channels: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num_channels))
+        self.bias = nn.Parameter(torch.zeros(num_channels))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        u = x.mean(1, keepdim=True)
+        s = (x - u).pow(2).mean(1, keepdim=True)
+        x = (x - u) / torch.sqrt(s + self.eps)
+        return self.weight[:, None, None] * x + self.bias[:, None, None]
+
+
+class Attention(nn.Module):
+    """Multi-head attention with decomposed relative positions on a ``B×H×W×C`` token grid.
+
+    ``rel_pos_h``/``rel_pos_w``: ``(2·input_size − 1)×head_dim`` (zero-initialised, as SAM).
+    ``impl``: one of ``ATTENTION_IMPLS``.
+    """
+
+    def __init__(self, dim: int, num_heads: int, input_size: Tuple[int, int], impl: str = "fused") -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        head_dim = dim // num_heads
+        self.scale = head_dim ** -0.5
+        self.qkv = nn.Linear(dim, dim * 3, bias=True)
+        self.proj = nn.Linear(dim, dim)
+        self.rel_pos_h = nn.Parameter(torch.zeros(2 * input_size[0] - 1, head_dim))
+        self.rel_pos_w = nn.Parameter(torch.zeros(2 * input_size[1] - 1, head_dim))
+        self.impl = impl
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, H, W, _ = x.shape
+        qkv = self.qkv(x).reshape(B, H * W, 3, self.num_heads, -1).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.reshape(3, B * self.num_heads, H * W, -1).unbind(0)
+        rel_h, rel_w = decomposed_rel_pos_terms(q, self.rel_pos_h, self.rel_pos_w, (H, W), (H, W))
+        try:
+            kernel = _KERNELS[self.impl]
+        except KeyError:
+            raise ValueError(f"unknown SAM attention implementation {self.impl!r}; "
+                             f"expected one of {ATTENTION_IMPLS}") from None
+        x = kernel(q, k, v, self.scale, rel_h, rel_w)
+        x = x.view(B, self.num_heads, H, W, -1).permute(0, 2, 3, 1, 4).reshape(B, H, W, -1)
+        return self.proj(x)
+
+
+class Block(nn.Module):
+    """SAM transformer block: (windowed or global) attention and MLP, pre-norm, residual. ``B×H×W×C``."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, window_size: int,
+                 input_size: Tuple[int, int], impl: str = "fused") -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = Attention(dim, num_heads,
+                              input_size=input_size if window_size == 0 else (window_size, window_size),
+                              impl=impl)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = MLPBlock(dim, int(dim * mlp_ratio))
+        self.window_size = window_size
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shortcut = x
+        x = self.norm1(x)
+        if self.window_size > 0:
+            H, W = x.shape[1], x.shape[2]
+            x, pad_hw = window_partition(x, self.window_size)
+        x = self.attn(x)
+        if self.window_size > 0:
+            x = window_unpartition(x, self.window_size, pad_hw, (H, W))
+        x = shortcut + x
+        return x + self.mlp(self.norm2(x))
+
+
+def _needs_graph(module: nn.Module, x: torch.Tensor) -> bool:
+    """Whether running ``module`` on ``x`` must record autograd (grad mode on and something needs grad)."""
+    return torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in module.parameters()))
+
+
+class SAMImageEncoder(nn.Module):
+    """SAM ViT image encoder (``config`` a ``SAMEncoderConfig`` or a ``SAM_PRESETS`` name).
+
+    Parameters ``patch_embed.proj``, ``pos_embed`` (1×G×G×C, G = pretraining grid), ``blocks.N.*``,
+    ``neck.0..3``: the key names of segment-anything's ``image_encoder``.
+    ``attention``: implementation of every block (``set_attention`` changes it at runtime).
+    ``checkpoint_blocks``: activation checkpointing of the blocks that build an autograd graph.
+    """
+
+    def __init__(self, config: Union[SAMEncoderConfig, str] = "sam_vit_b", attention: str = "fused",
+                 checkpoint_blocks: bool = False) -> None:
+        super().__init__()
+        if isinstance(config, str):
+            if config not in SAM_PRESETS:
+                raise ValueError(f"unknown SAM encoder preset {config!r}; expected one of {sorted(SAM_PRESETS)}")
+            config = SAM_PRESETS[config]
+        self.config = config
+        grid = config.pretrain_grid
+        self.patch_embed = PatchEmbed(config.patch_size, 3, config.embed_dim)
+        self.pos_embed = nn.Parameter(torch.zeros(1, grid, grid, config.embed_dim))
+        self.blocks = nn.ModuleList(
+            Block(config.embed_dim, config.num_heads, config.mlp_ratio,
+                  window_size=0 if i in config.global_attn_indexes else config.window_size,
+                  input_size=(grid, grid), impl=attention)
+            for i in range(config.depth))
+        self.neck = nn.Sequential(
+            nn.Conv2d(config.embed_dim, config.out_chans, kernel_size=1, bias=False),
+            LayerNorm2d(config.out_chans),
+            nn.Conv2d(config.out_chans, config.out_chans, kernel_size=3, padding=1, bias=False),
+            LayerNorm2d(config.out_chans),
+        )
+        self.checkpoint_blocks = checkpoint_blocks
+        self.set_attention(attention)
+
+    @property
+    def embed_dim(self) -> int:
+        return self.config.embed_dim
+
+    @property
+    def depth(self) -> int:
+        return self.config.depth
+
+    def set_attention(self, impl: str) -> None:
+        """Select the attention implementation of every block: ``"plain"``, ``"fused"`` or ``"flex"``."""
+        if impl not in ATTENTION_IMPLS:
+            raise ValueError(f"unknown SAM attention implementation {impl!r}; expected one of {ATTENTION_IMPLS}")
+        for blk in self.blocks:
+            blk.attn.impl = impl
+        self.attention = impl
+
+    def resized_pos_embed(self, h: int, w: int) -> torch.Tensor:
+        """The absolute position embedding at an ``h×w`` token grid: ``1×h×w×C`` (bicubic,
+        align_corners=False, as ViTDet's get_abs_pos; unchanged at the pretraining grid)."""
+        pos = self.pos_embed
+        if pos.shape[1] == h and pos.shape[2] == w:
+            return pos
+        pos = F.interpolate(pos.permute(0, 3, 1, 2), size=(h, w), mode="bicubic", align_corners=False)
+        return pos.permute(0, 2, 3, 1)
+
+    def _embed(self, x: torch.Tensor) -> torch.Tensor:
+        tokens = self.patch_embed(x)
+        return tokens + self.resized_pos_embed(tokens.shape[1], tokens.shape[2])
+
+    def forward(self, x: torch.Tensor, block_indices: Sequence[int] = (), compute_neck: bool = False,
+                after_block: Optional[Mapping[int, Callable[[torch.Tensor], torch.Tensor]]] = None
+                ) -> SAMEncoderOutput:
+        """``x``: ``B×3×H×W`` (H, W multiples of 16; SAM/MedSAM expect 1024×1024 in [0, 1] for MedSAM).
+
+        ``block_indices``: blocks whose raw outputs ``B×H/16×W/16×C`` are returned (negative indices
+        count from the end). ``compute_neck``: also run all blocks and the neck (``B×out_chans×H/16×W/16``).
+        ``after_block``: optional modules applied to the ``B×h×w×C`` tokens after the named blocks
+        (e.g. Res-DSC); a returned block output is taken after it.
+        """
+        if x.dim() != 4 or x.shape[1] != 3:
+            raise ValueError(f"SAM image encoder expects B×3×H×W images, got shape {tuple(x.shape)}")
+        p = self.config.patch_size
+        if x.shape[-2] % p or x.shape[-1] % p:
+            raise ValueError(f"SAM image encoder input {x.shape[-2]}x{x.shape[-1]} is not a multiple of the "
+                             f"patch size {p} (set sam_input_size accordingly)")
+        depth = len(self.blocks)
+        wanted = []
+        for i in block_indices:
+            j = i + depth if i < 0 else i
+            if not 0 <= j < depth:
+                raise ValueError(f"block index {i} out of range for a {depth}-block SAM encoder")
+            wanted.append(j)
+        hooks = {(k + depth if k < 0 else k): m for k, m in (after_block or {}).items()}
+        last = depth - 1 if compute_neck else max(wanted, default=-1)
+
+        embed_params = [self.pos_embed, *self.patch_embed.parameters()]
+        track = torch.is_grad_enabled() and (x.requires_grad or any(q.requires_grad for q in embed_params))
+        with torch.set_grad_enabled(track):
+            h = self._embed(x)
+        outputs: Dict[int, torch.Tensor] = {}
+        for i in range(last + 1):
+            blk = self.blocks[i]
+            if _needs_graph(blk, h):
+                if self.checkpoint_blocks:
+                    h = checkpoint(blk, h, use_reentrant=False)
+                else:
+                    h = blk(h)
+            else:
+                with torch.no_grad():
+                    h = blk(h)
+            if i in hooks:
+                hook = hooks[i]
+                with torch.set_grad_enabled(_needs_graph(hook, h) if isinstance(hook, nn.Module)
+                                            else torch.is_grad_enabled()):
+                    h = hook(h)
+            if i in wanted:
+                outputs[i] = h
+        neck = None
+        if compute_neck:
+            with torch.set_grad_enabled(_needs_graph(self.neck, h)):
+                neck = self.neck(h.permute(0, 3, 1, 2))
+        return SAMEncoderOutput([outputs[j] for j in wanted], neck)

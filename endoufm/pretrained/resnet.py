@@ -1,0 +1,51 @@
+"""torchvision ImageNet ResNet-18 (``resnet18-*.pth``) → the 6-channel pose encoder, strictly.
+
+``conv1.weight`` (64×3×7×7) is duplicated along the input channels and halved (64×6×7×7), so that the
+encoder on ``[x, x]`` equals the ImageNet trunk on ``x``. ``fc.*`` is ignored by name; ``*.num_batches_tracked``
+may be absent (torchvision's older releases lack them; the module keeps its own). Everything else must fit
+exactly (``endoufm.pretrained.common.load_strict``).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List, Mapping, Union
+
+import torch
+from torch import nn
+
+from .common import load_checkpoint_file, load_strict
+
+__all__ = ["IGNORED_PREFIXES", "expand_conv1", "load_resnet_pose_encoder"]
+
+IGNORED_PREFIXES = ("fc.",)
+
+
+def expand_conv1(weight: torch.Tensor, num_frames: int) -> torch.Tensor:
+    """``O×3×k×k`` → ``O×3n×k×k``: the RGB filters repeated ``n`` times and divided by ``n``."""
+    return torch.cat([weight] * num_frames, dim=1) / num_frames
+
+
+def load_resnet_pose_encoder(pose: nn.Module, checkpoint: Union[str, Mapping[str, torch.Tensor]],
+                             source: str = "") -> List[str]:
+    """Load a torchvision ResNet state dict (file or dict) into a ``PoseNet`` (its ``.encoder``) or a
+    ``ResNetPairEncoder``. Returns the ignored keys (``fc.*``). Raises ``CheckpointKeyError`` otherwise."""
+    encoder = getattr(pose, "encoder", pose)
+    if isinstance(checkpoint, str):
+        source = source or checkpoint
+        checkpoint = load_checkpoint_file(checkpoint)
+    source = source or "ResNet state dict"
+    state: Dict[str, torch.Tensor] = {}
+    ignored: List[str] = []
+    for key, value in checkpoint.items():
+        if key.startswith(IGNORED_PREFIXES):
+            ignored.append(key)
+        else:
+            state[key] = value
+    want = encoder.conv1.weight
+    w = state.get("conv1.weight")
+    if w is not None and w.dim() == 4 and w.shape[1] == 3 and want.shape[1] % 3 == 0 and want.shape[1] != 3:
+        state["conv1.weight"] = expand_conv1(w, want.shape[1] // 3)
+    own = encoder.state_dict()
+    absent_counters = [k for k in own if k.endswith(".num_batches_tracked") and k not in state]
+    load_strict(encoder, state, source, ignore_missing=absent_counters)
+    return ignored

@@ -1,0 +1,82 @@
+"""Res-DSC + CBAM: parameter count, identity at init, MSRA init, and the math against a functional reference."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from endoufm.networks.res_dsc import ResDSC
+
+
+def _ln_cf(x, w, b, eps=1e-6):
+    """ConvNeXt's channels-first LayerNorm written out."""
+    mu = x.mean(1, keepdim=True)
+    var = (x - mu).pow(2).mean(1, keepdim=True)
+    return w[:, None, None] * (x - mu) / torch.sqrt(var + eps) + b[:, None, None]
+
+
+def _reference(m: ResDSC, x):
+    """REFERENCE §2, written with functional ops from the module's tensors."""
+    g = F.gelu
+    y = g(_ln_cf(F.conv2d(x, m.conv_reduce.weight), m.norm1.weight, m.norm1.bias))
+    y = g(_ln_cf(F.conv2d(y, m.conv_dw.weight, padding=1, groups=m.bottleneck), m.norm2.weight, m.norm2.bias))
+    y = g(_ln_cf(F.conv2d(y, m.conv_pw.weight), m.norm3.weight, m.norm3.bias))
+    y = _ln_cf(F.conv2d(y, m.conv_expand.weight), m.norm4.weight, m.norm4.bias)
+    mlp = m.cbam.channel.mlp
+
+    def shared(t):
+        return F.conv2d(F.relu(F.conv2d(t, mlp[0].weight)), mlp[2].weight)
+
+    ca = torch.sigmoid(shared(y.mean((2, 3), keepdim=True)) + shared(y.amax((2, 3), keepdim=True)))
+    out = y * ca
+    sp = m.cbam.spatial.conv
+    sa = torch.sigmoid(F.conv2d(torch.cat([out.amax(1, keepdim=True), out.mean(1, keepdim=True)], 1),
+                                sp.weight, sp.bias, padding=3))
+    return out * sa + x
+
+
+def test_parameter_count_vitb():
+    m = ResDSC(768, 96)
+    cbam = sum(p.numel() for p in m.cbam.parameters())
+    total = sum(p.numel() for p in m.parameters())
+    assert total - cbam == 159_648
+    assert cbam == 73_827
+    assert all(c.bias is None for c in (m.conv_reduce, m.conv_dw, m.conv_pw, m.conv_expand))
+
+
+def test_identity_at_init():
+    m = ResDSC(64, 8)
+    x = torch.randn(2, 64, 5, 7)
+    assert torch.equal(m(x), x)
+    assert torch.count_nonzero(m.norm4.weight) == 0 and torch.count_nonzero(m.norm4.bias) == 0
+
+
+def test_msra_init():
+    m = ResDSC(768, 96)
+    # kaiming-normal, fan_out: std = sqrt(2 / (out_channels · k · k))
+    assert m.conv_reduce.weight.std().item() == pytest.approx(math.sqrt(2 / 96), rel=0.03)
+    assert m.conv_expand.weight.std().item() == pytest.approx(math.sqrt(2 / 768), rel=0.03)
+    assert m.conv_dw.weight.std().item() == pytest.approx(math.sqrt(2 / (96 * 9)), rel=0.15)
+    assert m.norm1.eps == 1e-6 and m.norm4.eps == 1e-6
+
+
+def test_matches_functional_reference_with_trained_weights():
+    m = ResDSC(32, 4, cbam_reduction=8)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0, 0.5)
+    x = torch.randn(2, 32, 6, 9)
+    y = m(x)
+    assert (y - x).abs().max() > 1e-2
+    torch.testing.assert_close(y, _reference(m, x), atol=1e-5, rtol=1e-5)
+
+
+def test_gradients_reach_every_tensor_and_shape_error():
+    m = ResDSC(32, 4, cbam_reduction=8)
+    with torch.no_grad():
+        m.norm4.weight.fill_(1.0)
+    m(torch.randn(1, 32, 4, 4)).square().sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters())
+    with pytest.raises(ValueError, match="ResDSC\\(32\\)"):
+        m(torch.randn(1, 16, 4, 4))
