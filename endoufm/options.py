@@ -112,6 +112,9 @@ def add_depth_options(p: argparse.ArgumentParser) -> None:
                    help="DV-LoRA: steps training A,B before they freeze and u,v train (ref: 20000)")
     g.add_argument("--res_dsc_blocks", type=int, nargs="*", default=[2, 5, 8, 11],
                    help="0-based ViT blocks followed by a Res-DSC module (none: empty list)")
+    g.add_argument("--depth_imagenet_normalize", type=_bool, default=False,
+                   help="normalise the depth net's input with ImageNet mean/std as Depth Anything was trained "
+                        "(ref: false, [0,1] input)")
     g.add_argument("--train_dpt", type=_bool, default=False,
                    help="train the DPT reassemble/fusion layers (ref: false, frozen)")
     g.add_argument("--min_depth", type=float, default=0.1, help="disparity-to-depth minimum depth")
@@ -134,6 +137,9 @@ def add_decomposition_options(p: argparse.ArgumentParser) -> None:
                    help="SAM blocks followed by Res-DSC (paper ablation; ref: none)")
     g.add_argument("--decomp_decoder_train", type=str, default="heads", choices=["heads", "all"],
                    help="'heads' (ref: reassemble/fusion random and frozen) or 'all'")
+    g.add_argument("--decomp_input_resize", type=str, default="reference", choices=["reference", "direct"],
+                   help="'reference': H x W -> depth-net size (H/16*14 x W/16*14) -> sam_input_size as the "
+                        "authors' code; 'direct': one resize to sam_input_size as the paper describes")
     g.add_argument("--sam_input_size", type=int, nargs=2, default=[1024, 1024], metavar=("H", "W"),
                    help="SAM encoder input size (ref 1024 1024; e.g. 512 640 for the fast mode)")
 

@@ -22,7 +22,7 @@ def freeze_for_training(net: nn.Module) -> nn.Module:
     return net
 
 
-def build_depth_net(opts: argparse.Namespace) -> nn.Module:  # filled in by the depth-network work
+def build_depth_net(opts: argparse.Namespace) -> nn.Module:
     """DepthNet from the depth options: ViT + Res-DSC + DPT + heads, the Depth Anything checkpoint loaded
     (strictly, before the adapters attach), adapters attached, attention implementation set, trainable
     tensors marked. Bad option values raise ValueError naming the option."""
@@ -62,7 +62,7 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:  # filled in by the 
             raise ValueError(f"option dvlora_warmup_steps: must be >= 0, got {opts.dvlora_warmup_steps}")
 
     net = DepthNet(encoder=encoder, version=opts.depth_anything_version, res_dsc_blocks=res_dsc_blocks,
-                   train_dpt=bool(opts.train_dpt))
+                   train_dpt=bool(opts.train_dpt), imagenet_normalize=bool(opts.depth_imagenet_normalize))
     if opts.depth_anything_ckpt:
         from ..pretrained.depth_anything import load_depth_anything_checkpoint
 
@@ -70,7 +70,7 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:  # filled in by the 
     net.attach_adapters(opts.depth_adapter, rank=opts.adapter_rank, alpha=opts.adapter_alpha,
                         targets=opts.adapter_targets, init=opts.adapter_init,
                         dvlora_warmup_steps=opts.dvlora_warmup_steps)
-    set_attention_impl(net, "fused" if getattr(opts, "optimized", True) else "plain")
+    set_attention_impl(net, "fused" if opts.optimized else "plain")
     return freeze_for_training(net)
 
 
@@ -111,7 +111,7 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
         adapter_alpha=opts.decomp_adapter_alpha, adapter_init=opts.adapter_init,
         adapter_blocks=opts.decomp_adapter_blocks, dvlora_warmup_steps=opts.dvlora_warmup_steps,
         res_dsc_blocks=res_dsc_blocks, decoder_train=opts.decomp_decoder_train,
-        optimized=getattr(opts, "optimized", True), checkpoint_sam=getattr(opts, "checkpoint_sam", False))
+        optimized=opts.optimized, input_resize=opts.decomp_input_resize, checkpoint_sam=opts.checkpoint_sam)
     return freeze_for_training(net)
 
 

@@ -1,0 +1,19 @@
+"""Evaluate depth predictions with the SCARED / Hamlyn / SERV-CT / EndoNeRF protocol (docs/evaluation.md).
+
+    python evaluate_depth.py --load_weights_folder runs/endoufm/models/weights_29 --data_path DATA --output_json r.json
+    python evaluate_depth.py --ext_disp_to_eval pred_disps.npy --gt_depths splits/endovis/gt_depths.npz
+    python evaluate_depth.py --baseline depth_anything --depth_anything_ckpt depth_anything_vitb14.pth --data_path DATA
+"""
+
+from endoufm.evaluation.depth import add_evaluate_depth_options, run_depth_evaluation
+from endoufm.options import parse_options
+
+
+def main(argv=None):
+    opts = parse_options(argv, groups=("general", "data", "depth", "eval"), description=__doc__,
+                         extra=add_evaluate_depth_options)
+    return run_depth_evaluation(opts)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,17 @@
+"""Evaluate relative camera poses on SCARED's pose sequences (docs/evaluation.md).
+
+    python evaluate_pose.py --load_weights_folder runs/endoufm/models/weights_29 --data_path DATA --eval_split sequence1
+    python evaluate_pose.py --pred_poses_file pred_poses_sequence1.npz --eval_split sequence1 --output_json ate.json
+"""
+
+from endoufm.evaluation.pose import add_evaluate_pose_options, run_pose_evaluation
+from endoufm.options import parse_options
+
+
+def main(argv=None):
+    opts = parse_options(argv, groups=("general", "data"), description=__doc__, extra=add_evaluate_pose_options)
+    return run_pose_evaluation(opts)
+
+
+if __name__ == "__main__":
+    main()
