@@ -1,0 +1,400 @@
+"""Multi-frame samples (monodepth2 style): frame pyramid, shared colour jitter, flip, K per scale, masks,
+and the start-up check over a whole split.
+
+A subclass says where things are (``frame_path``, ``intrinsics``, ``depth_path``, ``read_depth``) and what
+a frame looks like (``image_size_problem``); everything else lives here.
+
+Sample keys (``docs/architecture.md``): ``("color", f, s)`` and ``("color_aug", f, s)`` float32 ``3×H/2^s×W/2^s``
+in [0, 1] for f in ``frame_ids`` and s = 0..3; ``("K", s)``, ``("inv_K", s)`` float32 4×4 (pixels of scale s);
+``("mask", f)`` int64 ``H×W`` label maps (only with masks); ``"index"``.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+import torch
+import torchvision.transforms.functional as TF
+from torch.utils.data import Dataset
+from torchvision.transforms import ColorJitter
+
+from endoufm.datasets.splits import DatasetError, SplitLine
+from endoufm.masks import MaskError, find_label_map, load_label_map, mask_stem
+
+__all__ = ["MonoDataset", "DatasetError", "NUM_SCALES", "JITTER", "read_rgb", "normalised_K_to_scale",
+           "MAX_LISTED_PROBLEMS"]
+
+NUM_SCALES = 4
+"""Every sample carries 4 scales, whatever ``opts.scales`` says (the loss works at full resolution)."""
+
+JITTER = {"brightness": (0.8, 1.2), "contrast": (0.8, 1.2), "saturation": (0.8, 1.2), "hue": (-0.1, 0.1)}
+JITTER_PROB = 0.5
+FLIP_PROB = 0.5
+MAX_LISTED_PROBLEMS = 10
+
+
+def read_rgb(path: str) -> Optional[np.ndarray]:
+    """Read an image as RGB float32 [0, 1] ``H×W×3`` (8- or 16-bit files); ``None`` if unreadable."""
+    image = cv2.imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    if image is None:
+        return None
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    return np.ascontiguousarray(image[:, :, ::-1], dtype=np.float32) / np.float32(scale)
+
+
+def normalised_K_to_scale(K: np.ndarray, width: int, height: int, scale: int) -> np.ndarray:
+    """Normalised 4×4 K → pixels of scale ``scale``: row 0 × W/2^s, row 1 × H/2^s (float32)."""
+    out = np.array(K, dtype=np.float32, copy=True)
+    out[0, :] *= width // (2 ** scale)
+    out[1, :] *= height // (2 ** scale)
+    return out
+
+
+def _to_4x4(K: np.ndarray) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float32)
+    out = np.eye(4, dtype=np.float32)
+    if K.shape == (3, 3):
+        out[:3, :3] = K
+    elif K.shape == (4, 4):
+        out[:] = K
+    else:
+        raise ValueError(f"intrinsics must be 3×3 or 4×4, got {K.shape}")
+    return out
+
+
+def _resize(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    if image.shape[1] == width and image.shape[0] == height:
+        return image
+    shrink = image.shape[1] > width or image.shape[0] > height
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+class MonoDataset(Dataset):
+    """Base of every dataset: samples of ``frame_ids`` around each split line.
+
+    ``lines``: the split's ``SplitLine`` s; ``split_file``: where they came from (for messages).
+    ``height``/``width``: network input size (scale 0). ``use_masks``: load ``("mask", f)`` for every frame
+    from ``mask_dir`` (default ``<data_path>/sam_masks``). ``check_depth``: the start-up check also requires
+    every line's depth GT file.
+    """
+
+    name = "dataset"
+    num_scales = NUM_SCALES
+
+    def __init__(self, data_path: str, lines: Sequence[SplitLine], split_file: Optional[str], height: int,
+                 width: int, frame_ids: Sequence[int], is_train: bool, img_ext: str = ".png",
+                 use_masks: bool = False, mask_dir: Optional[str] = None, check_depth: bool = False) -> None:
+        super().__init__()
+        if data_path is None:
+            raise DatasetError(f"{self.name}: --data_path is not set")
+        if not os.path.isdir(data_path):
+            raise DatasetError(f"{self.name}: --data_path {data_path} is not a folder")
+        if height % 32 or width % 32:
+            raise DatasetError(f"--height and --width must be multiples of 32, got {height}×{width}")
+        frame_ids = [int(f) for f in frame_ids]
+        if not frame_ids or frame_ids[0] != 0:
+            raise DatasetError(f"--frame_ids must start with the target frame 0, got {frame_ids}")
+        if len(set(frame_ids)) != len(frame_ids):
+            raise DatasetError(f"--frame_ids holds duplicates: {frame_ids}")
+        self.data_path = os.path.abspath(data_path)
+        self.lines = list(lines)
+        self.split_file = split_file or "<generated>"
+        self.height, self.width = int(height), int(width)
+        self.frame_ids = frame_ids
+        self.is_train = bool(is_train)
+        self.img_ext = img_ext if img_ext.startswith(".") else "." + img_ext
+        self.use_masks = bool(use_masks)
+        self.mask_dir = os.path.abspath(mask_dir) if mask_dir else os.path.join(self.data_path, "sam_masks")
+        self.check_depth = bool(check_depth)
+        self._K_cache: Dict[Tuple[Any, ...], np.ndarray] = {}
+
+    # ------------------------------------------------------------------ hooks for subclasses
+
+    def frame_path(self, line: SplitLine, offset: int) -> str:
+        """Image file of frame ``line.frame + offset``."""
+        raise NotImplementedError
+
+    def intrinsics(self, line: SplitLine) -> np.ndarray:
+        """Normalised intrinsics (3×3 or 4×4; row 0 divided by the image width, row 1 by its height)
+        of the image as the network sees it (after any crop)."""
+        raise NotImplementedError
+
+    def depth_path(self, line: SplitLine) -> Optional[str]:
+        """Depth GT file of the line (``None`` if the dataset has none)."""
+        return None
+
+    def read_depth(self, path: str, line: SplitLine) -> np.ndarray:
+        """Depth GT ``h×w`` float32 in mm (0 = invalid)."""
+        raise DatasetError(f"{self.name} has no depth ground truth")
+
+    def image_size_problem(self, width: int, height: int) -> Optional[str]:
+        """``None`` if a frame of ``width×height`` pixels fits the dataset, else what is expected."""
+        return None
+
+    def crop_columns(self, line: SplitLine, width: int) -> Optional[Tuple[int, int]]:
+        """Columns ``(x0, x1)`` kept of a ``width``-pixel-wide frame (or label map) of ``line`` before
+        resizing; ``None`` = no crop (the default)."""
+        return None
+
+    def crop(self, array: np.ndarray, line: SplitLine) -> np.ndarray:
+        cols = self.crop_columns(line, array.shape[1])
+        return array if cols is None else array[:, cols[0]:cols[1]]
+
+    def layout_description(self) -> str:
+        """How frame paths are built (for error messages)."""
+        return self.name
+
+    def layout_alternatives(self, line: SplitLine) -> List[Tuple[str, str]]:
+        """``(options, path)`` of the target frame of ``line`` under other known layouts, ``options`` being
+        what to pass to get that layout (error messages)."""
+        return []
+
+    def expected_depth_note(self) -> str:
+        return ""
+
+    def depth_companions(self, line: SplitLine) -> List[str]:
+        """Other files the depth GT of ``line`` needs (e.g. an occlusion mask), checked with it."""
+        return []
+
+    def intrinsics_key(self, line: SplitLine) -> Tuple[Any, ...]:
+        """Lines with the same key share intrinsics (default: one K per folder and side)."""
+        return (line.folder, line.side)
+
+    @classmethod
+    def list_all_lines(cls, data_path: str) -> List[SplitLine]:
+        """Every frame of a dataset folder as split lines (``--eval_split all``); test-only datasets."""
+        raise DatasetError(f"--eval_split all is not available for {cls.name}: give a split name, folder or file")
+
+    # ------------------------------------------------------------------ public helpers
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+    def frame_paths(self, index: int) -> Dict[int, str]:
+        line = self.lines[index]
+        return {f: self.frame_path(line, f) for f in self.frame_ids}
+
+    def mask_path(self, frame_file: str) -> Optional[str]:
+        return find_label_map(mask_stem(self.mask_dir, self.data_path, frame_file))
+
+    def get_depth(self, index: int) -> np.ndarray:
+        """Depth GT of line ``index``: ``h×w`` float32 mm, 0 = invalid (GT resolution)."""
+        line = self.lines[index]
+        path = self.depth_path(line)
+        if path is None or not os.path.isfile(path):
+            raise DatasetError(f"{line.where()} ('{line.text()}'): depth GT file missing: {path}"
+                               f"{self.expected_depth_note()}")
+        return self.read_depth(path, line)
+
+    def K_normalised(self, line: SplitLine) -> np.ndarray:
+        key = self.intrinsics_key(line)
+        if key not in self._K_cache:
+            self._K_cache[key] = _to_4x4(self.intrinsics(line))
+        return self._K_cache[key]
+
+    # ------------------------------------------------------------------ loading
+
+    def _load_frame(self, line: SplitLine, offset: int) -> np.ndarray:
+        path = self.frame_path(line, offset)
+        image = read_rgb(path)
+        if image is None:
+            state = "missing" if not os.path.exists(path) else "unreadable"
+            raise DatasetError(f"{line.where()} ('{line.text()}'), frame {offset:+d}: {state} image {path}")
+        image = self.crop(image, line)
+        return _resize(image, self.width, self.height)
+
+    def _load_mask(self, line: SplitLine, offset: int) -> np.ndarray:
+        frame = self.frame_path(line, offset)
+        path = self.mask_path(frame)
+        if path is None:
+            raise DatasetError(f"{line.where()} ('{line.text()}'), frame {offset:+d}: no label map "
+                               f"{mask_stem(self.mask_dir, self.data_path, frame)}.png|.npy "
+                               f"(scripts/generate_masks.py, or --lambda_mes 0)")
+        try:
+            labels = load_label_map(path)
+        except MaskError as exc:
+            raise DatasetError(f"{line.where()}: {exc}") from None
+        labels = self.crop(labels, line)
+        if labels.shape != (self.height, self.width):
+            labels = cv2.resize(labels.astype(np.int32), (self.width, self.height),
+                                interpolation=cv2.INTER_NEAREST_EXACT)
+        return labels.astype(np.int64)
+
+    @staticmethod
+    def _jitter_fn() -> Callable[[torch.Tensor], torch.Tensor]:
+        """One ColorJitter parameter draw, returned as a function applied to every frame and scale."""
+        order, b, c, s, h = ColorJitter.get_params(list(JITTER["brightness"]), list(JITTER["contrast"]),
+                                                   list(JITTER["saturation"]), list(JITTER["hue"]))
+
+        def apply(image: torch.Tensor) -> torch.Tensor:
+            for fn in order.tolist():
+                if fn == 0:
+                    image = TF.adjust_brightness(image, b)
+                elif fn == 1:
+                    image = TF.adjust_contrast(image, c)
+                elif fn == 2:
+                    image = TF.adjust_saturation(image, s)
+                else:
+                    image = TF.adjust_hue(image, h)
+            return image.clamp_(0.0, 1.0)
+
+        return apply
+
+    def __getitem__(self, index: int) -> Dict[Any, Any]:
+        line = self.lines[index]
+        do_jitter = self.is_train and torch.rand(()).item() < JITTER_PROB
+        do_flip = self.is_train and torch.rand(()).item() < FLIP_PROB
+        jitter = self._jitter_fn() if do_jitter else None
+        sample: Dict[Any, Any] = {"index": int(index)}
+        for f in self.frame_ids:
+            image = self._load_frame(line, f)
+            if do_flip:
+                image = image[:, ::-1]
+            for s in range(self.num_scales):
+                if s > 0:
+                    image = cv2.resize(image, (self.width // 2 ** s, self.height // 2 ** s),
+                                       interpolation=cv2.INTER_AREA)
+                tensor = torch.from_numpy(np.ascontiguousarray(image).transpose(2, 0, 1).copy())
+                sample[("color", f, s)] = tensor
+                sample[("color_aug", f, s)] = jitter(tensor.clone()) if jitter is not None else tensor
+            if self.use_masks:
+                labels = self._load_mask(line, f)
+                if do_flip:
+                    labels = labels[:, ::-1]
+                sample[("mask", f)] = torch.from_numpy(np.ascontiguousarray(labels))
+        K = self.K_normalised(line).copy()
+        if do_flip:
+            K[0, 2] = 1.0 - K[0, 2]
+        for s in range(self.num_scales):
+            K_s = normalised_K_to_scale(K, self.width, self.height, s)
+            sample[("K", s)] = torch.from_numpy(K_s)
+            sample[("inv_K", s)] = torch.from_numpy(np.linalg.pinv(K_s).astype(np.float32))
+        return sample
+
+    # ------------------------------------------------------------------ start-up check
+
+    def check(self, check_depth: Optional[bool] = None) -> None:
+        """Verify, before any training step, that every file the split needs exists.
+
+        Walks every line: all ``frame_ids`` frames, their label maps (if masks are enabled), the depth GT
+        (if ``check_depth``), the intrinsics; then decodes the first frame and checks its size. Raises one
+        ``DatasetError`` listing up to 10 problems (split file and line number, the missing path, the
+        layout expected) and their count. If no target frame exists at all, it says which layouts were
+        tried and what path each gives for the first line.
+        """
+        check_depth = self.check_depth if check_depth is None else check_depth
+        exists: Dict[str, bool] = {}
+
+        def isfile(path: str) -> bool:
+            if path not in exists:
+                exists[path] = os.path.isfile(path)
+            return exists[path]
+
+        problems: List[str] = []
+        n_problems = 0
+        targets_found = 0
+        intrinsics_seen: Dict[Tuple[Any, ...], None] = {}
+
+        reported: Dict[str, None] = {}
+
+        affected: Dict[int, str] = {}
+
+        def report(line: SplitLine, what: str, path: Optional[str] = None) -> None:
+            nonlocal n_problems
+            affected[line.line_no] = line.folder
+            if path is not None:  # a missing file shared by several lines counts once
+                if path in reported:
+                    return
+                reported[path] = None
+            n_problems += 1
+            if len(problems) < MAX_LISTED_PROBLEMS:
+                problems.append(f"  line {line.line_no} ('{line.text()}'): {what}")
+
+        for line in self.lines:
+            for f in self.frame_ids:
+                path = self.frame_path(line, f)
+                if isfile(path):
+                    if f == 0:
+                        targets_found += 1
+                else:
+                    report(line, f"{'frame' if f == 0 else f'neighbour frame {f:+d}'} missing: {path}", path)
+                    continue
+                if self.use_masks and self.mask_path(path) is None:
+                    stem = mask_stem(self.mask_dir, self.data_path, path)
+                    report(line, f"label map of frame {f:+d} missing: {stem}.png (or .npy)", stem)
+            if check_depth:
+                depth = self.depth_path(line)
+                if depth is None or not isfile(depth):
+                    report(line, f"depth GT missing: {depth}{self.expected_depth_note()}", depth)
+                for companion in self.depth_companions(line):
+                    if not isfile(companion):
+                        report(line, f"depth GT companion file missing: {companion}", companion)
+            key = self.intrinsics_key(line)
+            if key not in intrinsics_seen:
+                intrinsics_seen[key] = None
+                try:
+                    self.K_normalised(line)
+                except DatasetError as exc:
+                    report(line, f"intrinsics: {exc}")
+        if targets_found == 0:
+            raise DatasetError(self._layout_message())
+        if n_problems:
+            more = f"\n  ... and {n_problems - len(problems)} more" if n_problems > len(problems) else ""
+            hints = []
+            if self.use_masks and any("label map" in p for p in problems):
+                hints.append(f"label maps are read from --mask_dir {self.mask_dir} (make them with "
+                             f"scripts/generate_masks.py, or disable L_mes with --lambda_mes 0)")
+            per_folder: Dict[str, int] = {}
+            for folder in affected.values():
+                per_folder[folder] = per_folder.get(folder, 0) + 1
+            if len(per_folder) > 1:
+                top = sorted(per_folder.items(), key=lambda kv: -kv[1])[:8]
+                hints.append("lines affected per folder: " + ", ".join(f"{k} {v}" for k, v in top)
+                             + (f", ... ({len(per_folder) - len(top)} more folders)" if len(per_folder) > 8 else ""))
+            hint = ("\n" + "\n".join(hints)) if hints else ""
+            raise DatasetError(
+                f"split file {self.split_file}: {n_problems} missing or bad file(s), needed by {len(affected)} of "
+                f"its {len(self.lines)} lines "
+                f"(data_path {self.data_path}, layout {self.layout_description()}):\n"
+                + "\n".join(problems) + more + hint)
+        self._check_first_image()
+
+    def _check_first_image(self) -> None:
+        line = self.lines[0]
+        path = self.frame_path(line, 0)
+        image = cv2.imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+        if image is None:
+            raise DatasetError(f"{line.where()} ('{line.text()}'): cannot decode image {path} "
+                               f"(expected a {self.img_ext} frame of the {self.layout_description()} layout)")
+        problem = self.image_size_problem(image.shape[1], image.shape[0])
+        if problem:
+            raise DatasetError(f"{line.where()} ('{line.text()}'): {path} is {image.shape[1]}×{image.shape[0]} "
+                               f"pixels: {problem}")
+
+    def _layout_message(self) -> str:
+        line = self.lines[0]
+        rows = [f"  {self.layout_description()}: {self.frame_path(line, 0)} (missing)"]
+        matches = []
+        for name, path in self.layout_alternatives(line):
+            ok = os.path.isfile(path)
+            rows.append(f"  {name}: {path} ({'exists' if ok else 'missing'})")
+            if ok:
+                matches.append(name)
+        suggestion = ""
+        if matches:
+            suggestion = "\nthe frames are found with: " + " or ".join(matches)
+            if len(matches) > 1:
+                suggestion += " (they number frames differently: check which numbering your files use)"
+        return (f"split file {self.split_file}: no target frame of its {len(self.lines)} lines exists under "
+                f"--data_path {self.data_path} with layout {self.layout_description()}.\n"
+                f"First line {line.where()} ('{line.text()}') gives, per layout tried:\n"
+                + "\n".join(rows) + suggestion)
+
+    # ------------------------------------------------------------------ construction helper
+
+    @staticmethod
+    def unique(paths: Iterable[str]) -> List[str]:
+        return list(dict.fromkeys(paths))

@@ -1,0 +1,311 @@
+"""SAM automatic masks → one lossless integer label map per frame; degradation for the robustness study.
+
+Label-map rule (``flatten_masks``)
+----------------------------------
+SAM's automatic generator returns overlapping binary masks. They are painted in order of decreasing area
+(ties: the generator's order), so where masks overlap the **smaller mask wins** (it is painted last).
+Labels are then renumbered ``1..K`` in the same order (1 = the largest mask that still has visible pixels;
+masks left with no visible pixel get no label). **Label 0 = pixels no mask covers.** There is no limit
+of 255 labels.
+
+Files
+-----
+One map per frame under ``--mask_dir`` (default ``<data_path>/sam_masks``), at the frame's path relative
+to ``--data_path`` with the image extension replaced: ``.png`` (16-bit single channel, lossless) when the
+largest label is ≤ 65535, else ``.npy`` (int32). Written atomically (temporary file + rename), so an
+interrupted run leaves no half-written map and a re-run skips finished frames.
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "MaskError",
+    "flatten_masks",
+    "mask_stem",
+    "find_label_map",
+    "save_label_map",
+    "load_label_map",
+    "degrade_label_map",
+    "generate_label_maps",
+    "build_sam_generator",
+    "LABEL_MAP_EXTS",
+    "frames_of_lines",
+]
+
+LABEL_MAP_EXTS = (".png", ".npy")
+_PNG_MAX_LABEL = 65535
+
+
+class MaskError(ValueError):
+    """A label map or a SAM mask list is not what EndoUFM expects."""
+
+
+# --------------------------------------------------------------------------------------------------
+# flattening
+# --------------------------------------------------------------------------------------------------
+
+
+def _segmentation(mask: Mapping[str, Any], index: int) -> np.ndarray:
+    seg = mask.get("segmentation") if isinstance(mask, Mapping) else None
+    if seg is None:
+        raise MaskError(f"mask {index}: expected a SAM mask dict with a 'segmentation' entry")
+    if isinstance(seg, Mapping):  # SAM output_mode="uncompressed_rle"
+        counts = seg.get("counts")
+        if isinstance(counts, (str, bytes)):
+            raise MaskError(f"mask {index}: compressed COCO RLE is not supported; run the generator with "
+                            f"output_mode='binary_mask' or 'uncompressed_rle'")
+        from segment_anything.utils.amg import rle_to_mask
+
+        return rle_to_mask(dict(seg)).astype(bool)
+    seg = np.asarray(seg)
+    if seg.ndim != 2:
+        raise MaskError(f"mask {index}: segmentation must be a 2-D array, got shape {seg.shape}")
+    return seg.astype(bool)
+
+
+def flatten_masks(masks: Sequence[Mapping[str, Any]], shape: Optional[Tuple[int, int]] = None) -> np.ndarray:
+    """Overlapping SAM masks → ``H×W`` int32 label map (larger masks first, smaller ones win; 0 = none).
+
+    ``masks``: SAM automatic-generator output (dicts with ``segmentation`` bool ``H×W`` or uncompressed RLE,
+    optional ``area``). ``shape`` is needed only when ``masks`` is empty.
+    """
+    segs = [_segmentation(m, i) for i, m in enumerate(masks)]
+    if not segs:
+        if shape is None:
+            raise MaskError("flatten_masks: no masks and no shape given")
+        return np.zeros(shape, np.int32)
+    h, w = segs[0].shape
+    for i, s in enumerate(segs):
+        if s.shape != (h, w):
+            raise MaskError(f"mask {i}: shape {s.shape} differs from mask 0's {(h, w)}")
+    if shape is not None and tuple(shape) != (h, w):
+        raise MaskError(f"flatten_masks: masks are {(h, w)}, expected {tuple(shape)}")
+    areas = np.array([float(m.get("area", s.sum())) if isinstance(m, Mapping) else float(s.sum())
+                      for m, s in zip(masks, segs)])
+    order = np.argsort(-areas, kind="stable")
+    labels = np.zeros((h, w), np.int64)
+    for rank, idx in enumerate(order, start=1):
+        labels[segs[idx]] = rank
+    present = np.unique(labels)
+    present = present[present > 0]
+    lut = np.zeros(len(segs) + 1, np.int64)
+    lut[present] = np.arange(1, len(present) + 1)
+    return lut[labels].astype(np.int32)
+
+
+# --------------------------------------------------------------------------------------------------
+# files
+# --------------------------------------------------------------------------------------------------
+
+
+def mask_stem(mask_dir: str, data_path: str, frame_path: str) -> str:
+    """Label-map path without extension for ``frame_path``: its path relative to ``data_path`` under
+    ``mask_dir``."""
+    rel = os.path.relpath(os.path.abspath(frame_path), os.path.abspath(data_path))
+    if rel.startswith(".."):
+        raise MaskError(f"frame {frame_path} is not under --data_path {data_path}; cannot place its mask "
+                        f"under --mask_dir")
+    return os.path.join(mask_dir, os.path.splitext(rel)[0])
+
+
+def find_label_map(stem: str) -> Optional[str]:
+    """The existing label-map file for ``stem`` (``.png`` or ``.npy``), or ``None``."""
+    for ext in LABEL_MAP_EXTS:
+        if os.path.isfile(stem + ext):
+            return stem + ext
+    return None
+
+
+def save_label_map(stem: str, labels: np.ndarray) -> str:
+    """Write ``labels`` (``H×W`` non-negative integers) losslessly and atomically; returns the path.
+
+    16-bit PNG if the largest label ≤ 65535, else ``.npy`` int32. A stale file of the other format is removed.
+    """
+    labels = np.asarray(labels)
+    if labels.ndim != 2 or not np.issubdtype(labels.dtype, np.integer):
+        raise MaskError(f"label map must be a 2-D integer array, got {labels.dtype} {labels.shape}")
+    if labels.size and labels.min() < 0:
+        raise MaskError("label map holds negative labels")
+    os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
+    max_label = int(labels.max()) if labels.size else 0
+    if max_label <= _PNG_MAX_LABEL:
+        path, tmp = stem + ".png", stem + ".tmp.png"
+        if not cv2.imwrite(tmp, labels.astype(np.uint16)):
+            raise MaskError(f"could not write {tmp}")
+    else:
+        path, tmp = stem + ".npy", stem + ".tmp.npy"
+        np.save(tmp, labels.astype(np.int32))
+    os.replace(tmp, path)
+    for ext in LABEL_MAP_EXTS:
+        other = stem + ext
+        if other != path and os.path.exists(other):
+            os.remove(other)
+    return path
+
+
+def load_label_map(path: str) -> np.ndarray:
+    """Read a label map written by ``save_label_map`` (or an 8-bit PNG map) → ``H×W`` int64."""
+    if path.endswith(".npy"):
+        try:
+            labels = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise MaskError(f"{path}: unreadable label map ({exc})") from None
+    else:
+        labels = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        if labels is None:
+            raise MaskError(f"{path}: unreadable label map")
+    if labels.ndim != 2 or not np.issubdtype(labels.dtype, np.integer):
+        raise MaskError(f"{path}: a label map must be a single-channel integer image, got {labels.dtype} "
+                        f"with shape {labels.shape} (an RGB visualisation instead of a label map?)")
+    return labels.astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------------------
+# degradation (paper's robustness study)
+# --------------------------------------------------------------------------------------------------
+
+
+def degrade_label_map(labels: np.ndarray, rng: np.random.Generator, morph_prob: float = 1.0,
+                      max_radius: int = 5, block_fraction: float = 0.05, block_size: int = 16) -> np.ndarray:
+    """Degrade a label map: random dilation/erosion of every region, then block noise. ``H×W`` → int32.
+
+    - each region (label > 0) is, with probability ``morph_prob``, dilated or eroded (50/50) with an
+      elliptical kernel of random radius 1..``max_radius`` px; regions are repainted largest first so the
+      overlap rule of ``flatten_masks`` still holds; eroded-away pixels become 0;
+    - then ``round(block_fraction·H·W / block_size²)`` square blocks of side ``block_size`` at random
+      positions are filled with a random label drawn from those present (0 included).
+    Deterministic for a given ``rng`` state.
+    """
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise MaskError(f"label map must be 2-D, got shape {labels.shape}")
+    h, w = labels.shape
+    out = np.zeros((h, w), np.int32)
+    ids, counts = np.unique(labels, return_counts=True)
+    keep = ids > 0
+    ids, counts = ids[keep], counts[keep]
+    for label in ids[np.argsort(-counts, kind="stable")]:
+        region = labels == label
+        ys, xs = np.nonzero(region)
+        morph = rng.random() < morph_prob
+        radius = int(rng.integers(1, max(1, max_radius) + 1))
+        dilate = rng.random() < 0.5
+        if not morph:
+            out[region] = label
+            continue
+        y0, y1 = max(0, ys.min() - radius), min(h, ys.max() + radius + 1)
+        x0, x1 = max(0, xs.min() - radius), min(w, xs.max() + radius + 1)
+        crop = region[y0:y1, x0:x1].astype(np.uint8)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        if dilate:
+            changed = cv2.dilate(crop, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        else:
+            changed = cv2.erode(crop, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        view = out[y0:y1, x0:x1]
+        view[changed.astype(bool)] = label
+    present = np.unique(labels)
+    n_blocks = int(round(block_fraction * h * w / float(block_size * block_size)))
+    for _ in range(n_blocks):
+        by = int(rng.integers(0, max(1, h - block_size + 1)))
+        bx = int(rng.integers(0, max(1, w - block_size + 1)))
+        out[by:by + block_size, bx:bx + block_size] = int(present[rng.integers(0, len(present))])
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# generation loop
+# --------------------------------------------------------------------------------------------------
+
+
+def _read_rgb(path: str, size: Optional[Tuple[int, int]]) -> np.ndarray:
+    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    if image is None:
+        raise MaskError(f"unreadable frame: {path}")
+    if size is not None:
+        height, width = size
+        if image.shape[:2] != (height, width):
+            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(image[:, :, ::-1])
+
+
+def generate_label_maps(frames: Sequence[str], data_path: str, mask_dir: str, generator: Any = None, *,
+                        size: Optional[Tuple[int, int]] = None, degrade: Optional[Mapping[str, Any]] = None,
+                        seed: int = 0, source_mask_dir: Optional[str] = None, overwrite: bool = False,
+                        progress: bool = True,
+                        on_frame: Optional[Callable[[str, str], None]] = None) -> Dict[str, int]:
+    """Write one label map per frame of ``frames`` under ``mask_dir``; returns counts.
+
+    ``generator``: an object with ``generate(rgb uint8 H×W×3) -> list of SAM mask dicts``
+    (``SamAutomaticMaskGenerator``). ``size`` = (H, W) to run it on resized frames (maps are stored at the
+    size they were made at; the loader resizes them with nearest neighbour). ``degrade``: keyword arguments
+    of ``degrade_label_map`` (``{}`` for its defaults) or ``None``; each frame's random stream is seeded
+    from ``seed`` and the frame's relative path (so a resumed run gives the same maps).
+    ``source_mask_dir``: read existing maps from there instead of running the generator (degrade a finished
+    set). Frames whose map exists are skipped unless ``overwrite``.
+    """
+    from tqdm import tqdm
+
+    if generator is None and source_mask_dir is None:
+        raise MaskError("generate_label_maps needs a SAM generator or a source_mask_dir")
+    counts = {"written": 0, "skipped": 0, "max_label": 0}
+    unique = list(dict.fromkeys(os.path.abspath(f) for f in frames))
+    for frame in tqdm(unique, desc="label maps", unit="frame", disable=not progress):
+        stem = mask_stem(mask_dir, data_path, frame)
+        if not overwrite and find_label_map(stem) is not None:
+            counts["skipped"] += 1
+            continue
+        if source_mask_dir is not None:
+            source = find_label_map(mask_stem(source_mask_dir, data_path, frame))
+            if source is None:
+                raise MaskError(f"no label map for {frame} under --source_mask_dir {source_mask_dir}")
+            labels = load_label_map(source)
+        else:
+            rgb = _read_rgb(frame, size)
+            labels = flatten_masks(generator.generate(rgb), shape=rgb.shape[:2])
+        if degrade is not None:
+            key = os.path.relpath(stem, mask_dir).replace(os.sep, "/")
+            rng = np.random.default_rng([int(seed), zlib.crc32(key.encode("utf-8"))])
+            labels = degrade_label_map(labels, rng, **dict(degrade))
+        path = save_label_map(stem, labels)
+        counts["written"] += 1
+        counts["max_label"] = max(counts["max_label"], int(labels.max()) if labels.size else 0)
+        if on_frame is not None:
+            on_frame(frame, path)
+    return counts
+
+
+def build_sam_generator(checkpoint: Optional[str], model_type: str = "vit_b", device: str = "cpu",
+                        **generator_kwargs: Any):
+    """``SamAutomaticMaskGenerator`` on a SAM / MedSAM checkpoint, loaded strictly (all keys must fit).
+
+    ``checkpoint=None`` builds random weights (only useful for testing the pipeline).
+    """
+    import torch
+    from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
+
+    from endoufm.pretrained.common import load_checkpoint_file, load_strict
+
+    if model_type not in sam_model_registry:
+        raise MaskError(f"--model_type must be one of {sorted(sam_model_registry)}, got {model_type!r}")
+    sam = sam_model_registry[model_type](checkpoint=None)
+    if checkpoint is not None:
+        load_strict(sam, load_checkpoint_file(checkpoint), source=checkpoint)
+    sam.to(torch.device(device)).eval()
+    return SamAutomaticMaskGenerator(sam, **generator_kwargs)
+
+
+def frames_of_lines(frame_path: Callable[[Any, int], str], lines: Iterable[Any],
+                    frame_ids: Sequence[int]) -> List[str]:
+    """Every frame path the lines touch with ``frame_ids`` (order kept, duplicates removed)."""
+    seen: Dict[str, None] = {}
+    for line in lines:
+        for f in frame_ids:
+            seen.setdefault(frame_path(line, f), None)
+    return list(seen)

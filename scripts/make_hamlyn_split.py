@@ -1,0 +1,108 @@
+#!/usr/bin/env python
+"""Write a leave-sequences-out Hamlyn split from a rectified-release folder and print its counts.
+
+No published split matches the paper's 12,796 / 2,076 / 2,319 frames (the authors' splits/hamlyn is not
+released), so this one is ours: whole sequences go to test and val (no frame of a test sequence is seen in
+training). Defaults: test = sequences 1, 4, 11, 17, 26 (one per intrinsics group: 1,6,8,9 / 4,5 / 11,12 /
+14–24 / 25–27), val = 8, 20; every other sequence found trains. Train/val lines need frames i−1 and i+1
+(``--frame_ids``); test lines need a depth01 PNG. Lines: ``rectifiedXX<TAB>i<TAB>l``.
+
+    python scripts/make_hamlyn_split.py --data_path /data/hamlyn_rectified --out splits/hamlyn
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+from typing import Dict, List, Optional, Sequence, Tuple
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from endoufm.datasets.hamlyn import find_sequences, sequence_number, sequence_root  # noqa: E402
+from endoufm.datasets.splits import SPLITS_ROOT, DatasetError, write_split_file  # noqa: E402
+
+_FRAME = re.compile(r"^(\d+)\.(jpg|png)$")
+
+
+def sequence_frames(data_path: str, folder: str) -> Tuple[List[int], set]:
+    root = sequence_root(data_path, folder)
+    frames = sorted(int(m.group(1)) for m in map(_FRAME.match, os.listdir(os.path.join(root, "image01"))) if m)
+    depth_dir = os.path.join(root, "depth01")
+    depths = set()
+    if os.path.isdir(depth_dir):
+        depths = {int(m.group(1)) for m in map(_FRAME.match, os.listdir(depth_dir)) if m and m.group(2) == "png"}
+    return frames, depths
+
+
+def make_split(data_path: str, test: Sequence[int], val: Sequence[int], exclude: Sequence[int] = (),
+               frame_ids: Sequence[int] = (0, -1, 1), step: int = 1, test_step: int = 1
+               ) -> Dict[str, List[Tuple[str, int, str]]]:
+    sequences = find_sequences(data_path)
+    if not sequences:
+        raise DatasetError(f"no Hamlyn sequences (rectifiedXX/image01) under {data_path}")
+    out: Dict[str, List[Tuple[str, int, str]]] = {"train": [], "val": [], "test": []}
+    lo, hi = min(frame_ids), max(frame_ids)
+    for folder in sequences:
+        num = sequence_number(folder)
+        if num in exclude:
+            continue
+        role = "test" if num in test else "val" if num in val else "train"
+        frames, depths = sequence_frames(data_path, folder)
+        present = set(frames)
+        if role == "test":
+            chosen = [f for f in frames if f in depths][::max(1, test_step)]
+        else:
+            chosen = [f for f in frames if all(f + o in present for o in range(lo, hi + 1))][::max(1, step)]
+        out[role] += [(folder, f, "l") for f in chosen]
+    return out
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data_path", required=True, help="Hamlyn rectified folder (rectifiedXX/...)")
+    p.add_argument("--out", default=os.path.join(SPLITS_ROOT, "hamlyn"),
+                   help="output folder of train_files.txt, val_files.txt, test_files.txt")
+    p.add_argument("--test_sequences", type=int, nargs="+", default=[1, 4, 11, 17, 26])
+    p.add_argument("--val_sequences", type=int, nargs="*", default=[8, 20])
+    p.add_argument("--exclude", type=int, nargs="*", default=[], help="sequences to leave out entirely")
+    p.add_argument("--frame_ids", type=int, nargs="+", default=[0, -1, 1],
+                   help="neighbours every train/val line needs")
+    p.add_argument("--step", type=int, default=1, help="keep every N-th train/val frame")
+    p.add_argument("--test_step", type=int, default=1, help="keep every N-th test frame")
+    p.add_argument("--overwrite", action="store_true", help="replace existing split files")
+    args = p.parse_args(argv)
+    overlap = set(args.test_sequences) & set(args.val_sequences)
+    if overlap:
+        p.error(f"sequences {sorted(overlap)} are both test and val")
+    try:
+        split = make_split(args.data_path, args.test_sequences, args.val_sequences, args.exclude,
+                           args.frame_ids, args.step, args.test_step)
+    except DatasetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    targets = {k: os.path.join(args.out, f"{k}_files.txt") for k in split}
+    existing = [t for t in targets.values() if os.path.exists(t)]
+    if existing and not args.overwrite:
+        print(f"error: {', '.join(existing)} exist: give --overwrite", file=sys.stderr)
+        return 1
+    for name, lines in split.items():
+        if not lines:
+            print(f"error: the {name} split is empty (sequences found: "
+                  f"{', '.join(find_sequences(args.data_path))})", file=sys.stderr)
+            return 1
+    for name, lines in split.items():
+        write_split_file(targets[name], lines)
+        per_seq: Dict[str, int] = {}
+        for folder, _, _ in lines:
+            per_seq[folder] = per_seq.get(folder, 0) + 1
+        detail = ", ".join(f"{k} {v}" for k, v in per_seq.items())
+        print(f"{name}: {len(lines)} frames from {len(per_seq)} sequences ({detail}) -> {targets[name]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
