@@ -235,6 +235,27 @@ def _read_rgb(path: str, size: Optional[Tuple[int, int]]) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])
 
 
+class SLICMaskGenerator:
+    """A stand-in for SAM's automatic generator when no SAM/MedSAM checkpoint is at hand: scikit-image SLIC
+    superpixels, returned as SAM-style mask dicts (``segmentation``, ``area``) so the same flattening and
+    storage apply. Used by the demo and the tests on synthetic data; not what the paper used.
+    """
+
+    def __init__(self, n_segments: int = 64, compactness: float = 10.0, seed: int = 0):
+        self.n_segments, self.compactness, self.seed = int(n_segments), float(compactness), int(seed)
+
+    def generate(self, rgb: np.ndarray) -> List[Dict[str, Any]]:
+        from skimage.segmentation import slic
+
+        segments = slic(rgb, n_segments=self.n_segments, compactness=self.compactness, start_label=1,
+                        channel_axis=-1)
+        out = []
+        for label in np.unique(segments):
+            seg = segments == label
+            out.append({"segmentation": seg, "area": int(seg.sum())})
+        return out
+
+
 def generate_label_maps(frames: Sequence[str], data_path: str, mask_dir: str, generator: Any = None, *,
                         size: Optional[Tuple[int, int]] = None, degrade: Optional[Mapping[str, Any]] = None,
                         seed: int = 0, source_mask_dir: Optional[str] = None, overwrite: bool = False,

@@ -80,14 +80,22 @@ def add_data_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--eval_split", type=str, default="endovis",
                    help="evaluation split: a name under splits/, a folder holding test_files.txt, or a split file")
     g.add_argument("--img_ext", type=str, default=".png", help="image file extension of the frames")
-    g.add_argument("--height", type=int, default=256, help="input height (multiple of 32)")
-    g.add_argument("--width", type=int, default=320, help="input width (multiple of 32)")
+    g.add_argument("--height", type=int, default=256, help="input height (multiple of 16)")
+    g.add_argument("--width", type=int, default=320, help="input width (multiple of 16)")
     g.add_argument("--frame_ids", type=int, nargs="+", default=[0, -1, 1],
                    help="frames of a sample, target first (ref: 0 -1 1)")
     g.add_argument("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="output scales used in the loss")
     g.add_argument("--mask_dir", type=str, default=None,
                    help="folder of SAM label maps (scripts/generate_masks.py); default <data_path>/sam_masks")
     g.add_argument("--num_workers", type=int, default=4, help="data-loading worker processes")
+    g.add_argument("--hamlyn_crop", type=str, default="auto",
+                   help="Hamlyn column crop: 'auto' (180:590 for sequences > 13, as EndoDAC), 'none' or 'x0:x1'")
+    g.add_argument("--hamlyn_intrinsics", type=str, default="file", choices=["file", "ref"],
+                   help="Hamlyn K: each sequence's intrinsics.txt, or the authors' single K for 288x256")
+    g.add_argument("--endonerf_depth_scaling", type=str, default="max150", choices=["max150", "raw"],
+                   help="EndoNeRF GT depth: rescaled to max 150 per frame (the authors) or as stored")
+    g.add_argument("--endonerf_mask_tools", type=_bool, default=False,
+                   help="EndoNeRF: exclude tool pixels (masks/) from the evaluation (the authors keep them)")
 
 
 def add_depth_options(p: argparse.ArgumentParser) -> None:
@@ -188,6 +196,10 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--skip_nonfinite", action="store_true",
                    help="skip a step with a non-finite loss instead of stopping the run")
     g.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA")
+    g.add_argument("--sync_bn", type=_bool, default=True,
+                   help="DDP: the pose net's BatchNorm normalises with the global batch's statistics, so N "
+                        "processes compute what one process would (SyncBatchNorm on CUDA, GlobalBatchNorm2d on "
+                        "CPU/gloo); false: per-process statistics")
     g.add_argument("--checkpoint_sam", action="store_true",
                    help="activation checkpointing of the trainable SAM blocks")
     g.add_argument("--optimized", type=_bool, default=True,
@@ -261,6 +273,8 @@ def _convert(action: argparse.Action, value: Any, where: str) -> Any:
         if not isinstance(value, bool):
             raise OptionsError(f"{where}: expected true or false, got {value!r}")
         return value
+    if isinstance(action, argparse._AppendAction):
+        return [one(v) for v in (value if isinstance(value, (list, tuple)) else [value])]
     if action.nargs in ("+", "*") or isinstance(action.nargs, int) and action.nargs > 1:
         if not isinstance(value, (list, tuple)):
             value = [value]

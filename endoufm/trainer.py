@@ -21,7 +21,7 @@ import math
 import os
 import random
 import time
-from typing import Any, Dict, Iterator, List, Optional
+from typing import Any, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -30,8 +30,15 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from . import geometry, losses
-from .checkpoints import (NETWORK_NAMES, build_seeded, load_network_state, rng_state, save_networks,
-                          set_rng_state)
+from .checkpoints import (
+    NETWORK_NAMES,
+    build_seeded,
+    load_network_state,
+    rng_state,
+    save_networks,
+    set_rng_state,
+)
+from .distributed import convert_to_global_batchnorm
 from .options import resolve_device, save_options
 
 
@@ -134,50 +141,62 @@ def predict_poses(pose_net: nn.Module, inputs: Dict, frame_ids: List[int]) -> Di
     return poses
 
 
-def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace
-                  ) -> (Dict[str, Any], torch.Tensor, Dict[str, torch.Tensor]):
-    """Forward all networks on one batch; returns (outputs, total loss, named loss terms)."""
+def forward_networks(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace) -> Dict[Any, Any]:
+    """Depth of the target, poses to the sources, decomposition of every frame (one batched call)."""
     frame_ids = list(opts.frame_ids)
-    sources = frame_ids[1:]
     target = inputs[("color_aug", 0, 0)]
-    B, _, H, W = target.shape
+    B = target.shape[0]
     outputs: Dict[Any, Any] = dict(nets["depth"](target))
-    poses = predict_poses(nets["pose"], inputs, frame_ids)
-
-    # decomposition of every frame in one batched call
+    outputs["poses"] = predict_poses(nets["pose"], inputs, frame_ids)
     frames = torch.cat([inputs[("color_aug", f, 0)] for f in frame_ids], 0)
     reflectance, shading = nets["decomposition"](frames)
     for i, f in enumerate(frame_ids):
         outputs[("reflectance", f)] = reflectance[i * B:(i + 1) * B]
         outputs[("shading", f)] = shading[i * B:(i + 1) * B]
-    l_ds = torch.stack([losses.decomposition_loss(inputs[("color_aug", f, 0)], outputs[("reflectance", f)],
-                                                  outputs[("shading", f)], opts.ssim_weight)
-                        for f in frame_ids]).mean()
+    return outputs
 
-    K, inv_K = inputs[("K", 0)], inputs[("inv_K", 0)]
-    per_scale = []
-    for s in opts.scales:
-        ms_terms, a_terms = [], []
-        for f in sources:
-            grid, _ = geometry.source_grid(outputs[("disp", s)], K, inv_K, poses[f], opts.min_depth,
-                                           opts.max_depth, H, W)
-            valid = geometry.valid_mask(grid)
-            r_w = geometry.warp(outputs[("reflectance", f)], grid)
-            s_w = geometry.warp(outputs[("shading", f)], grid)
-            i_w = geometry.warp(inputs[("color_aug", f, 0)], grid)
-            synth = losses.synthesize_target(r_w, s_w, target, i_w, valid, nets["adjust"])
-            ms_terms.append(losses.synthesis_loss(target, synth["image"], valid, opts.ssim_weight))
-            a_terms.append(losses.reflectance_alignment_loss(outputs[("reflectance", 0)], r_w, valid))
-            if s == 0:
-                outputs[("synth", f)] = synth["image"]
-                outputs[("valid", f)] = valid
-        per_scale.append({"ms": torch.stack(ms_terms).mean(), "a": torch.stack(a_terms).mean()})
 
-    l_mes = None
-    if opts.lambda_mes > 0:
-        l_mes = losses.mask_guided_smoothness(outputs[("disp", 0)], target, inputs[("mask", 0)],
-                                              variant=opts.mes_variant, min_pixels=opts.mes_min_pixels)
-    total, terms = losses.total_loss(per_scale, l_ds, l_mes, opts)
+def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts: argparse.Namespace
+                   ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+    """Every loss term in fp32 (autocast off: projection needs fp32), then ``losses.total_loss``.
+
+    The targets are the colour-augmented frames, as in the authors' code.
+    """
+    frame_ids = list(opts.frame_ids)
+    with torch.autocast(inputs[("color_aug", 0, 0)].device.type, enabled=False):
+        out = {k: (v.float() if torch.is_tensor(v) else v) for k, v in outputs.items()}
+        poses = {f: T.float() for f, T in outputs["poses"].items()}
+        target = inputs[("color_aug", 0, 0)]
+        l_ds = losses.decomposition_loss_frames([inputs[("color_aug", f, 0)] for f in frame_ids],
+                                                [out[("reflectance", f)] for f in frame_ids],
+                                                [out[("shading", f)] for f in frame_ids], opts.ssim_weight)
+        K, inv_K = inputs[("K", 0)], inputs[("inv_K", 0)]
+        per_scale = []
+        for s in opts.scales:
+            ms_terms, a_terms = [], []
+            for f in frame_ids[1:]:
+                terms = losses.source_terms(out[("disp", s)], K, inv_K, poses[f], target, out[("reflectance", 0)],
+                                            inputs[("color_aug", f, 0)], out[("reflectance", f)],
+                                            out[("shading", f)], nets["adjust"], opts.min_depth, opts.max_depth,
+                                            opts.ssim_weight)
+                ms_terms.append(terms["ms"])
+                a_terms.append(terms["a"])
+                if s == 0:
+                    outputs[("synth", f)] = terms["image"]
+                    outputs[("valid", f)] = terms["valid"]
+            per_scale.append({"ms": losses.mean_over_sources(ms_terms), "a": losses.mean_over_sources(a_terms)})
+        l_mes = None
+        if opts.lambda_mes > 0:
+            l_mes = losses.mask_guided_smoothness(out[("disp", 0)], target, inputs[("mask", 0)],
+                                                  variant=opts.mes_variant, min_pixels=opts.mes_min_pixels)
+        return losses.total_loss(per_scale, l_ds, l_mes, opts)
+
+
+def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace
+                  ) -> Tuple[Dict[Any, Any], torch.Tensor, Dict[str, torch.Tensor]]:
+    """Forward all networks on one batch; returns (outputs, total loss, named loss terms)."""
+    outputs = forward_networks(nets, inputs, opts)
+    total, terms = compute_losses(nets, inputs, outputs, opts)
     return outputs, total, terms
 
 
@@ -243,6 +262,11 @@ class Trainer:
         self.step_model: nn.Module = self.model
         if self.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None
+            if opts.sync_bn and self.device.type == "cuda":
+                self.model = nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
+            elif opts.sync_bn:
+                convert_to_global_batchnorm(self.model)
+            self.nets = dict(self.model.nets)
             # DV-LoRA switches which tensors train mid-run: DDP must then tolerate unused parameters
             phased = "dvlora" in (opts.depth_adapter, opts.decomp_adapter)
             self.step_model = nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
@@ -261,12 +285,16 @@ class Trainer:
                              f"--batch_size {opts.batch_size}")
         self.epoch, self.step, self.start_batch = 0, 0, 0
         self.best = None
+        self.train_loader: Optional[DataLoader] = None
+        self.val_loader: Optional[DataLoader] = None
         if opts.resume:
             self._resume(opts.resume)
         self.writer = None
         if self.is_main:
             os.makedirs(self.models_dir, exist_ok=True)
             save_options(opts, self.run_dir)
+            if not opts.resume and os.path.exists(os.path.join(self.run_dir, "losses.jsonl")):
+                os.remove(os.path.join(self.run_dir, "losses.jsonl"))  # a fresh run starts a fresh log
             from torch.utils.tensorboard import SummaryWriter
 
             self.writer = SummaryWriter(self.run_dir)
@@ -277,7 +305,7 @@ class Trainer:
     def _loader(self, dataset: Dataset, sampler, batch_size: int) -> DataLoader:
         workers = self.opts.num_workers
         return DataLoader(SeededSamples(dataset), batch_size=batch_size, sampler=sampler, num_workers=workers,
-                          pin_memory=self.device.type == "cuda", persistent_workers=False,
+                          pin_memory=self.device.type == "cuda", persistent_workers=workers > 0,
                           drop_last=False)
 
     def set_train(self, train: bool = True) -> None:
@@ -317,8 +345,10 @@ class Trainer:
         opts = self.opts
         self.set_train(True)
         self.sampler.set_epoch(self.epoch, self.start_batch)
-        loader = self._loader(self.datasets["train"], self.sampler, opts.batch_size // self.world_size)
-        bar = tqdm(loader, total=self.sampler.num_batches() - self.start_batch, disable=not self.is_main,
+        if self.train_loader is None:  # built once: persistent workers stay alive across epochs
+            self.train_loader = self._loader(self.datasets["train"], self.sampler,
+                                             opts.batch_size // self.world_size)
+        bar = tqdm(self.train_loader, total=self.sampler.num_batches() - self.start_batch, disable=not self.is_main,
                    desc=f"epoch {self.epoch}", dynamic_ncols=True)
         for inputs in bar:
             if opts.max_steps and self.step >= opts.max_steps:
@@ -348,13 +378,24 @@ class Trainer:
             self.optimizer.step()
             self.step += 1
             self.start_batch += 1
-            record = {k: float(v.detach()) for k, v in terms.items()}
-            record["total"] = float(total.detach())
+            record = self._reduce_terms(dict(terms, total=total.detach()))
             self.history.append(record)
+            if self.is_main:
+                with open(os.path.join(self.run_dir, "losses.jsonl"), "a") as f:
+                    f.write(json.dumps(dict(record, step=self.step, epoch=self.epoch)) + "\n")
             bar.set_postfix(loss=f"{record['total']:.4f}", step=self.step)
             if self.is_main and (self.step % opts.log_frequency == 0 or self.step == 1):
                 self.log("train", record, inputs, outputs)
         return False
+
+    def _reduce_terms(self, terms: Dict[str, torch.Tensor]) -> Dict[str, float]:
+        """Loss terms as floats, averaged over the DDP processes (the global batch's values)."""
+        keys = sorted(terms)
+        values = torch.stack([terms[k].detach().float().reshape(()) for k in keys])
+        if self.distributed:
+            dist.all_reduce(values)
+            values = values / self.world_size
+        return dict(zip(keys, values.tolist()))
 
     @torch.no_grad()
     def validate(self) -> Optional[Dict[str, float]]:
@@ -364,23 +405,27 @@ class Trainer:
         if dataset is None or len(dataset) == 0:
             return None
         self.set_train(False)
-        sampler = GlobalBatchSampler(len(dataset), self.world_size, opts.seed, shuffle=False, rank=self.rank,
-                                     world_size=self.world_size, drop_last=False)
+        if self.val_loader is None:
+            sampler = GlobalBatchSampler(len(dataset), self.world_size, opts.seed, shuffle=False, rank=self.rank,
+                                         world_size=self.world_size, drop_last=False)
+            self.val_loader = self._loader(dataset, sampler, 1)
         sums: Dict[str, float] = {}
         count = 0
-        for inputs in self._loader(dataset, sampler, 1):
+        for inputs in self.val_loader:
             inputs = move_to(inputs, self.device)
             _, total, terms = process_batch(self.nets, inputs, opts)
             terms = dict(terms, total=total)
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v)
             count += 1
-        if self.distributed:
-            keys = sorted(sums)
-            t = torch.tensor([sums[k] for k in keys] + [count], dtype=torch.float64, device=self.device)
-            dist.all_reduce(t)
-            sums = dict(zip(keys, t[:-1].tolist()))
-            count = int(t[-1])
+        if self.distributed:  # ranks may hold different numbers of val samples (even none)
+            gathered: List[Any] = [None] * self.world_size
+            dist.all_gather_object(gathered, (sums, count))
+            sums, count = {}, 0
+            for part, n in gathered:
+                for k, v in part.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                count += n
         result = {k: v / max(count, 1) for k, v in sums.items()}
         if self.is_main:
             self.log("val", result)

@@ -24,7 +24,13 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from endoufm.datasets import DatasetError, dataset_from_lines, split_lines  # noqa: E402
-from endoufm.masks import MaskError, build_sam_generator, frames_of_lines, generate_label_maps  # noqa: E402
+from endoufm.masks import (  # noqa: E402
+    MaskError,
+    SLICMaskGenerator,
+    build_sam_generator,
+    frames_of_lines,
+    generate_label_maps,
+)
 from endoufm.options import OptionsError, parse_options, resolve_device  # noqa: E402
 
 
@@ -32,6 +38,10 @@ def _extra(p) -> None:
     g = p.add_argument_group("masks")
     g.add_argument("--splits", nargs="+", default=["train", "val"], choices=["train", "val", "test"],
                    help="splits whose frames (with --frame_ids neighbours) get label maps")
+    g.add_argument("--method", type=str, default="sam", choices=["sam", "slic"],
+                   help="'sam': SAM's automatic generator on --checkpoint (the paper); 'slic': scikit-image SLIC "
+                        "superpixels, a stand-in when no SAM checkpoint is at hand (demo, tests)")
+    g.add_argument("--slic_segments", type=int, default=64, help="--method slic: approximate number of regions")
     g.add_argument("--checkpoint", type=str, default=None, help="MedSAM / SAM checkpoint (.pth)")
     g.add_argument("--model_type", type=str, default="vit_b", help="segment-anything model type of the checkpoint")
     g.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
@@ -78,6 +88,8 @@ def main(argv: Optional[Sequence[str]] = None, generator: Any = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     frames = list(dict.fromkeys(frames))
+    if generator is None and opts.source_mask_dir is None and opts.method == "slic":
+        generator = SLICMaskGenerator(n_segments=opts.slic_segments, seed=opts.seed)
     if generator is None and opts.source_mask_dir is None:
         if opts.checkpoint is None:
             print("error: give --checkpoint (MedSAM / SAM .pth) or --source_mask_dir", file=sys.stderr)

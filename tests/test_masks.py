@@ -173,3 +173,20 @@ def test_build_sam_generator_loads_strictly(tmp_path):
     with pytest.raises(CheckpointKeyError, match="missing keys"):
         build_sam_generator(bad)
     assert isinstance(build_sam_generator(None, points_per_side=4), SamAutomaticMaskGenerator)
+
+
+def test_slic_stand_in_generator_gives_sam_style_masks_that_flatten():
+    import numpy as np
+
+    from endoufm.masks import SLICMaskGenerator, flatten_masks
+
+    rng = np.random.default_rng(0)
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[:, 32:] = 200
+    rgb = np.clip(rgb.astype(int) + rng.integers(0, 10, rgb.shape), 0, 255).astype(np.uint8)
+    masks = SLICMaskGenerator(n_segments=8).generate(rgb)
+    assert len(masks) >= 2 and all(m["segmentation"].shape == (48, 64) for m in masks)
+    labels = flatten_masks(masks)
+    assert labels.min() >= 1  # superpixels cover every pixel: no label 0
+    # no region crosses the strong vertical edge
+    assert not set(np.unique(labels[:, :30])) & set(np.unique(labels[:, 34:]))

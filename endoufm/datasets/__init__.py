@@ -77,11 +77,11 @@ def dataset_from_lines(opts: argparse.Namespace, lines: Sequence[SplitLine], spl
     if dataset == "scared":
         kwargs["layout"] = getattr(opts, "layout", "af")
     elif dataset == "hamlyn":
-        kwargs["crop"] = getattr(opts, "hamlyn_crop", "auto")
-        kwargs["intrinsics"] = getattr(opts, "hamlyn_intrinsics", "file")
+        kwargs["crop"] = opts.hamlyn_crop
+        kwargs["intrinsics"] = opts.hamlyn_intrinsics
     elif dataset == "endonerf":
-        kwargs["depth_scaling"] = getattr(opts, "endonerf_depth_scaling", "max150")
-        kwargs["mask_tools"] = getattr(opts, "endonerf_mask_tools", False)
+        kwargs["depth_scaling"] = opts.endonerf_depth_scaling
+        kwargs["mask_tools"] = opts.endonerf_mask_tools
     return cls(opts.data_path, lines, split_file, opts.height, opts.width,
                list(frame_ids) if frame_ids is not None else list(opts.frame_ids), is_train,
                img_ext=getattr(opts, "img_ext", ".png"), use_masks=use_masks,

@@ -92,8 +92,9 @@ class MonoDataset(Dataset):
             raise DatasetError(f"{self.name}: --data_path is not set")
         if not os.path.isdir(data_path):
             raise DatasetError(f"{self.name}: --data_path {data_path} is not a folder")
-        if height % 32 or width % 32:
-            raise DatasetError(f"--height and --width must be multiples of 32, got {height}×{width}")
+        if height % 16 or width % 16:
+            raise DatasetError(f"--height and --width must be multiples of 16 (the depth net's token grid is "
+                               f"H/16 x W/16), got {height}x{width}")
         frame_ids = [int(f) for f in frame_ids]
         if not frame_ids or frame_ids[0] != 0:
             raise DatasetError(f"--frame_ids must start with the target frame 0, got {frame_ids}")

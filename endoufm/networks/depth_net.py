@@ -1,7 +1,8 @@
 """DepthNet: Depth Anything (DINOv2 ViT + DPT reassemble/fusion) + adapters + Res-DSC + four disparity heads.
 
 Paper §III-A / REFERENCE §2. forward(x: B×3×H×W in [0, 1], H and W multiples of 16) →
-{("disp", s): B×1×H/2^s×W/2^s sigmoid disparity} for s = 0..3.
+{("disp", s): B×1×H/2^s×W/2^s sigmoid disparity} for s = 0..3 (``forward(x, scales=(0,))`` computes only
+the finest, for inference).
 
 - x is resized (bilinear, align_corners=True) to (H/16·14, W/16·14): an H/16 × W/16 token grid
   (256×320 → 224×280, 16×20). No ImageNet normalisation by default (the authors feed [0, 1]).
@@ -175,7 +176,14 @@ class DepthNet(nn.Module):
         patches = self.res_dsc[key](patches).flatten(2).transpose(1, 2)
         return torch.cat((cls, patches), dim=1)
 
-    def forward(self, x: torch.Tensor) -> Dict[Tuple[str, int], torch.Tensor]:
+    def forward(self, x: torch.Tensor, scales: Optional[Sequence[int]] = None
+                ) -> Dict[Tuple[str, int], torch.Tensor]:
+        """``scales``: the disparity scales to compute (default all four; inference needs only ``(0,)``,
+        which skips the three coarser heads — the encoder and fusion run in full either way)."""
+        wanted = tuple(range(4)) if scales is None else tuple(int(s) for s in scales)
+        bad = [s for s in wanted if not 0 <= s < 4]
+        if bad or not wanted:
+            raise ValueError(f"DepthNet: scales must be a non-empty subset of 0..3, got {list(wanted)}")
         if x.dim() != 4 or x.shape[1] != 3:
             raise ValueError(f"DepthNet expects B×3×H×W images, got {tuple(x.shape)}")
         B, _, H, W = x.shape
@@ -189,4 +197,4 @@ class DepthNet(nn.Module):
         feats, grid = self.encoder.get_intermediate_layers(x, self.taps, after_block=self._after_block)
         maps = [f.transpose(1, 2).reshape(B, f.shape[-1], grid[0], grid[1]) for f in feats]
         paths = self.depth_head(maps)
-        return {("disp", s): self.disp_heads[s](paths[s]) for s in range(4)}
+        return {("disp", s): self.disp_heads[s](paths[s]) for s in wanted}

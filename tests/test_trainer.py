@@ -1,0 +1,183 @@
+"""The Trainer: a few steps learn, resume is exact, a non-finite loss stops cleanly, DDP equals one process."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from endoufm.checkpoints import build_seeded, load_networks
+from endoufm.trainer import GlobalBatchSampler, NonFiniteLossError, Trainer, process_batch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    from endoufm.datasets.synthetic import make_synthetic_dataset
+
+    out = tmp_path_factory.mktemp("synthetic")
+    return make_synthetic_dataset(str(out), num_sequences=2, frames_per_sequence=10, height=64, width=80, seed=3)
+
+
+def small_opts(tiny_opts, synthetic, tmp_path, **overrides):
+    opts = tiny_opts
+    opts.data_path = synthetic["data_path"]
+    opts.split = synthetic["split_dir"]
+    opts.eval_split = synthetic["split_dir"]
+    opts.height, opts.width = 64, 80
+    opts.sam_input_size = [64, 80]
+    opts.batch_size = 2
+    opts.num_epochs = 2
+    opts.log_dir = str(tmp_path / "runs")
+    opts.model_name = "t"
+    opts.log_frequency = 1000
+    opts.num_threads = 1
+    for k, v in overrides.items():
+        setattr(opts, k, v)
+    return opts
+
+
+def test_global_batches_are_shared_across_ranks():
+    one = list(GlobalBatchSampler(10, 4, seed=1))
+    two = [list(GlobalBatchSampler(10, 4, seed=1, rank=r, world_size=2)) for r in range(2)]
+    # global batch k of one process = union of rank shares of batch k, with the same sample seeds
+    for k in range(2):
+        batch = one[4 * k:4 * k + 4]
+        shares = two[0][2 * k:2 * k + 2] + two[1][2 * k:2 * k + 2]
+        assert sorted(batch) == sorted(shares)
+    resumed = GlobalBatchSampler(10, 4, seed=1)
+    resumed.set_epoch(0, start_batch=1)
+    assert list(resumed) == one[4:]
+
+
+def test_steps_lower_the_loss_on_a_fixed_batch(tiny_opts, synthetic, tmp_path):
+    from endoufm.datasets import build_dataset
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0)
+    ds = build_dataset(opts, "train", is_train=False)
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    nets = build_seeded(opts, ("depth", "decomposition", "pose", "adjust"))
+    params = [p for n in nets.values() for p in n.trainable_parameters()]
+    optim = torch.optim.Adam(params, lr=1e-3)
+    first = None
+    for _ in range(12):
+        _, total, terms = process_batch(nets, batch, opts)
+        optim.zero_grad()
+        total.backward()
+        optim.step()
+        first = first if first is not None else float(total.detach())
+    _, total, _ = process_batch(nets, batch, opts)
+    assert float(total) < 0.9 * first
+    assert set(terms) >= {"L_ms", "L_a", "L_ds", "total"} and "L_mes" not in terms
+
+
+def test_run_folder_checkpoints_and_exact_resume(tiny_opts, synthetic, tmp_path):
+    import copy
+
+    base = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0)
+    full = copy.copy(base)
+    full.model_name = "full"
+    history_full = Trainer(full).train()
+    n = len(history_full)
+    assert n >= 4
+    run = os.path.join(full.log_dir, "full")
+    assert os.path.isfile(os.path.join(run, "opts.json"))
+    assert os.path.isdir(os.path.join(run, "models", "weights_0"))
+    assert os.path.isfile(os.path.join(run, "models", "weights_last", "training_state.pth"))
+    assert json.load(open(os.path.join(run, "models", "best.json")))["weights"].startswith("weights_")
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
+
+    killed = copy.copy(base)
+    killed.model_name = "killed"
+    killed.max_steps = n // 2 + 1  # stop inside an epoch
+    Trainer(killed).train()
+    resumed = copy.copy(base)
+    resumed.model_name = "killed"
+    resumed.resume = "last"
+    history_resumed = Trainer(resumed).train()
+    assert len(history_resumed) == n - killed.max_steps
+    for a, b in zip(history_full[killed.max_steps:], history_resumed):
+        assert a["total"] == pytest.approx(b["total"], rel=1e-5, abs=1e-7)
+
+    # the final weights agree too, and a weights folder rebuilds the model alone
+    _, nets_full = load_networks(os.path.join(run, "models", "weights_last"), ("depth",))
+    _, nets_res = load_networks(os.path.join(base.log_dir, "killed", "models", "weights_last"), ("depth",))
+    for (k, a), b in zip(nets_full["depth"].state_dict().items(), nets_res["depth"].state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=k)
+
+
+def test_trainable_only_checkpoint_is_small_and_loads(tiny_opts, synthetic, tmp_path):
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, max_steps=1, save_trainable_only=True)
+    Trainer(opts).train()
+    folder = os.path.join(opts.log_dir, opts.model_name, "models", "weights_last")
+    obj = torch.load(os.path.join(folder, "depth.pth"), weights_only=True)
+    assert set(obj) == {"trainable", "base_weights", "base_source"} and obj["base_weights"]
+    _, nets = load_networks(folder, ("depth", "decomposition"))
+    assert set(nets) == {"depth", "decomposition"}
+
+
+def test_nonfinite_loss_stops_with_step_and_term(tiny_opts, synthetic, tmp_path, monkeypatch):
+    from endoufm import losses
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, max_steps=3)
+    real = losses.reflectance_alignment_loss
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        calls["n"] += 1
+        value = real(*args, **kwargs)
+        return value * float("nan") if calls["n"] > 8 else value  # 8 calls = one step (4 scales x 2 sources)
+
+    monkeypatch.setattr(losses, "reflectance_alignment_loss", poisoned)
+    with pytest.raises(NonFiniteLossError, match=r"step 1 .*L_a"):
+        Trainer(opts).train()
+    assert os.path.isfile(os.path.join(opts.log_dir, opts.model_name, "models", "weights_last", "depth.pth"))
+
+    calls["n"] = 0
+    opts.skip_nonfinite = True
+    opts.model_name = "skip"
+    history = Trainer(opts).train()
+    assert len(history) == 1  # steps 1 and 2 were skipped
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, max_steps=2, batch_size=4,
+                      num_epochs=1, save_frequency=100)
+    args = ["--config", os.path.join(ROOT, "configs", "tiny.yaml"), "--data_path", opts.data_path,
+            "--split", opts.split, "--eval_split", opts.eval_split, "--height", "64", "--width", "80",
+            "--sam_input_size", "64", "80", "--batch_size", "4", "--max_steps", "2", "--lambda_mes", "0",
+            "--num_epochs", "2", "--save_frequency", "1",
+            "--log_dir", opts.log_dir, "--num_threads", "1", "--num_workers", "0", "--device", "cpu"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    train = os.path.join(ROOT, "train.py")
+    subprocess.run([sys.executable, train, *args, "--model_name", "one"], check=True, env=env, cwd=ROOT,
+                   capture_output=True)
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                    "29533", train, *args, "--model_name", "two"], check=True, env=env, cwd=ROOT,
+                   capture_output=True)
+    def losses(name):
+        with open(os.path.join(opts.log_dir, name, "losses.jsonl")) as f:
+            return [json.loads(line)["total"] for line in f]
+
+    assert losses("one") == pytest.approx(losses("two"), rel=1e-3)
+    names = ("depth", "decomposition", "adjust", "pose")
+    _, init = load_networks(os.path.join(opts.log_dir, "one", "models", "weights_0"), names)  # after step 1
+    _, one = load_networks(os.path.join(opts.log_dir, "one", "models", "weights_last"), names)
+    _, two = load_networks(os.path.join(opts.log_dir, "two", "models", "weights_last"), names)
+    for name in names:
+        sd0, sd1, sd2 = init[name].state_dict(), one[name].state_dict(), two[name].state_dict()
+        ids = {id(p) for p in one[name].trainable_parameters()}
+        trained = [k for k, p in one[name].named_parameters() if id(p) in ids]
+        update = sum(float((sd1[k] - sd0[k]).norm()) ** 2 for k in trained) ** 0.5
+        differ = sum(float((sd1[k] - sd2[k]).norm()) ** 2 for k in trained) ** 0.5
+        assert update > 0, f"{name} did not train"
+        # Adam normalises every gradient element, which amplifies float noise in tiny gradients: compare the
+        # step-2 updates as a whole (pose included: its BatchNorm uses the global batch, GlobalBatchNorm2d)
+        assert differ < 1e-3 * update, f"{name}: DDP update differs by {differ / update:.2%}"
+        for k in sd1:
+            if "running" in k:
+                torch.testing.assert_close(sd1[k], sd2[k], rtol=1e-3, atol=1e-5, msg=f"{name}.{k}")
