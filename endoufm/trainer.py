@@ -326,10 +326,10 @@ class Trainer:
             self.start_batch = 0
             val = self.validate()
             if self.is_main:
-                if (epoch + 1) % opts.save_frequency == 0:
+                is_best = self._select(epoch, val)
+                if (epoch + 1) % opts.save_frequency == 0 or is_best:  # the selected epoch is always kept
                     self.save_checkpoint(os.path.join(self.models_dir, f"weights_{epoch}"))
                 self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
-                self._select(epoch, val)
         if done and self.is_main:
             self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
         if self.is_main:
@@ -411,12 +411,15 @@ class Trainer:
             self.val_loader = self._loader(dataset, sampler, 1)
         sums: Dict[str, float] = {}
         count = 0
+        protocol = self._val_depth_protocol(dataset)
         for inputs in self.val_loader:
             inputs = move_to(inputs, self.device)
-            _, total, terms = process_batch(self.nets, inputs, opts)
-            terms = dict(terms, total=total)
+            outputs, total, terms = process_batch(self.nets, inputs, opts)
+            terms = {k: float(v) for k, v in dict(terms, total=total).items()}
+            if protocol is not None:
+                terms.update(self._val_depth_metrics(dataset, inputs, outputs, protocol))
             for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v)
+                sums[k] = sums.get(k, 0.0) + v
             count += 1
         if self.distributed:  # ranks may hold different numbers of val samples (even none)
             gathered: List[Any] = [None] * self.world_size
@@ -433,16 +436,47 @@ class Trainer:
         self.set_train(True)
         return result
 
-    def _select(self, epoch: int, val: Optional[Dict[str, float]]) -> None:
-        """Model selection on the val split (lowest total val loss), never on test."""
+    def _val_depth_protocol(self, dataset: Dataset):
+        """The depth-evaluation protocol when the val split has depth GT (else None: losses only)."""
+        from .evaluation.depth import eval_protocol
+
+        get_depth = getattr(dataset, "get_depth", None)
+        if get_depth is None:
+            return None
+        try:
+            get_depth(0)
+        except Exception:  # noqa: BLE001 - no GT for this split: validate on the losses alone
+            return None
+        return eval_protocol(self.opts.dataset)
+
+    def _val_depth_metrics(self, dataset: Dataset, inputs: Dict, outputs: Dict, protocol) -> Dict[str, float]:
+        """Median-scaled depth metrics (``endoufm.evaluation.depth``) of the batch's frames, ``depth/<name>``."""
+        from .evaluation.depth import evaluate_frame
+
+        scaled, _ = geometry.disp_to_depth(outputs[("disp", 0)], self.opts.min_depth, self.opts.max_depth)
+        result: Dict[str, float] = {}
+        for j, index in enumerate(inputs["index"].tolist()):
+            frame = evaluate_frame(scaled[j, 0].float().cpu().numpy(), dataset.get_depth(index), protocol)
+            if frame.metrics is not None:
+                for k, v in frame.metrics.__dict__.items():
+                    result[f"depth/{k}"] = result.get(f"depth/{k}", 0.0) + v / len(inputs["index"])
+        return result
+
+    def _select(self, epoch: int, val: Optional[Dict[str, float]]) -> bool:
+        """Model selection on the val split, never on test: the lowest val ``depth/abs_rel`` when the val split
+        has depth GT, else the lowest val loss. Written to ``models/best.json``."""
         if val is None:
-            return
-        if self.best is None or val["total"] < self.best["val_total"]:
-            self.best = {"epoch": epoch, "weights": f"weights_{epoch}", "val_total": val["total"]}
+            return False
+        key = "depth/abs_rel" if "depth/abs_rel" in val else "total"
+        if self.best is None or val[key] < self.best["value"]:
+            self.best = {"epoch": epoch, "weights": f"weights_{epoch}", "criterion": f"val {key}",
+                         "value": val[key]}
             tmp = os.path.join(self.models_dir, "best.json.tmp")
             with open(tmp, "w") as f:
                 json.dump(self.best, f, indent=2)
             os.replace(tmp, os.path.join(self.models_dir, "best.json"))
+            return True
+        return False
 
     # ---------------------------------------------------------------------------------------------
 

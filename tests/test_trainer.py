@@ -181,3 +181,18 @@ def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
         for k in sd1:
             if "running" in k:
                 torch.testing.assert_close(sd1[k], sd2[k], rtol=1e-3, atol=1e-5, msg=f"{name}.{k}")
+
+
+def test_validation_reports_depth_metrics_when_val_has_gt_and_selects_on_them(tiny_opts, synthetic, tmp_path):
+    from endoufm.datasets import build_dataset
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, num_epochs=1)
+    datasets = {"train": build_dataset(opts, "train", is_train=True),
+                "val": build_dataset(opts, "test", is_train=False)}  # the synthetic test split has depth GT
+    trainer = Trainer(opts, datasets=datasets)
+    trainer.train()
+    val = trainer.validate()
+    assert 0 < val["depth/abs_rel"] < 1 and 0 <= val["depth/a1"] <= 1
+    best = json.load(open(os.path.join(opts.log_dir, opts.model_name, "models", "best.json")))
+    assert best["criterion"] == "val depth/abs_rel"
+    assert os.path.isdir(os.path.join(opts.log_dir, opts.model_name, "models", best["weights"]))
