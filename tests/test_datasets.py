@@ -260,7 +260,7 @@ def test_bad_layout_templates_and_options(tmp_path):
     data = str(tmp_path / "data")
     make_scared(data, "af", (FOLDER,), range(1, 4))
     split = _split_dir(tmp_path, [(FOLDER, 2, "l")])
-    assert "multiples of 32" in _check_error(opts_for(data_path=data, split=split, height=60))
+    assert "multiples of 16" in _check_error(opts_for(data_path=data, split=split, height=60))
     assert "is not a folder" in _check_error(opts_for(data_path=str(tmp_path / "nope"), split=split))
     assert "test set only" in _check_error(opts_for(data_path=data, split=split, dataset="servct"))
 

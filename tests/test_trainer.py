@@ -70,7 +70,7 @@ def test_steps_lower_the_loss_on_a_fixed_batch(tiny_opts, synthetic, tmp_path):
         optim.step()
         first = first if first is not None else float(total.detach())
     _, total, _ = process_batch(nets, batch, opts)
-    assert float(total) < 0.9 * first
+    assert float(total.detach()) < 0.9 * first
     assert set(terms) >= {"L_ms", "L_a", "L_ds", "total"} and "L_mes" not in terms
 
 
