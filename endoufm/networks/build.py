@@ -22,6 +22,18 @@ def freeze_for_training(net: nn.Module) -> nn.Module:
     return net
 
 
+def _check_blocks(option: str, blocks, depth: int, encoder: str) -> list:
+    """A list of 0-based block indices of a ``depth``-block encoder, or ValueError naming ``option``."""
+    blocks = list(blocks or [])
+    bad = [b for b in blocks if not 0 <= b < depth]
+    if bad:
+        raise ValueError(f"option {option}: block(s) {bad} do not exist in {encoder} "
+                         f"({depth} blocks, 0-based indices 0..{depth - 1})")
+    if len(set(blocks)) != len(blocks):
+        raise ValueError(f"option {option}: a block is listed twice: {blocks}")
+    return blocks
+
+
 def build_depth_net(opts: argparse.Namespace) -> nn.Module:
     """DepthNet from the depth options: ViT + Res-DSC + DPT + heads, the Depth Anything checkpoint loaded
     (strictly, before the adapters attach), adapters attached, attention implementation set, trainable
@@ -38,13 +50,7 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
         taps = depth_taps(encoder, opts.depth_anything_version, depth)
     except ValueError as exc:
         raise ValueError(f"option depth_anything_version: {exc}") from None
-    res_dsc_blocks = list(opts.res_dsc_blocks or [])
-    bad = [b for b in res_dsc_blocks if not 0 <= b < depth]
-    if bad:
-        raise ValueError(f"option res_dsc_blocks: block(s) {bad} do not exist in {encoder} "
-                         f"({depth} blocks, 0-based indices 0..{depth - 1})")
-    if len(set(res_dsc_blocks)) != len(res_dsc_blocks):
-        raise ValueError(f"option res_dsc_blocks: a block is listed twice: {res_dsc_blocks}")
+    res_dsc_blocks = _check_blocks("res_dsc_blocks", opts.res_dsc_blocks, depth, encoder)
     late = [b for b in res_dsc_blocks if b > max(taps)]
     if late:
         raise ValueError(f"option res_dsc_blocks: block(s) {late} follow the last block the DPT reads "
@@ -90,13 +96,7 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
                              f"net works on the depth net's H/16 x W/16 token grid)")
     encoder = SAMImageEncoder(opts.decomp_encoder)
     depth = encoder.depth
-    res_dsc_blocks = list(opts.decomp_res_dsc_blocks or [])
-    bad = [b for b in res_dsc_blocks if not 0 <= b < depth]
-    if bad:
-        raise ValueError(f"option decomp_res_dsc_blocks: block(s) {bad} do not exist in {opts.decomp_encoder} "
-                         f"({depth} blocks, 0-based indices 0..{depth - 1})")
-    if len(set(res_dsc_blocks)) != len(res_dsc_blocks):
-        raise ValueError(f"option decomp_res_dsc_blocks: a block is listed twice: {res_dsc_blocks}")
+    res_dsc_blocks = _check_blocks("decomp_res_dsc_blocks", opts.decomp_res_dsc_blocks, depth, opts.decomp_encoder)
     if not 0 <= opts.decomp_adapter_blocks <= depth:
         raise ValueError(f"option decomp_adapter_blocks: {opts.decomp_adapter_blocks} is not in 0..{depth}")
     size = list(opts.sam_input_size)
