@@ -43,6 +43,8 @@ __all__ = [
     "count_flops",
     "run_in_child",
     "train_steps_child",
+    "interleaved_timing_child",
+    "set_execution",
     "compare_step_results",
     "machine_info",
     "load_status",
@@ -269,8 +271,11 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     peak = peak_memory_mb(device)
     result = {
         "optimized": bool(opts.optimized),
+        "amp": amp,
+        "checkpoint_sam": bool(opts.checkpoint_sam),
+        "sam_attention": getattr(getattr(nets["decomposition"], "encoder", None), "attention", None),
         "step_times_s": times,
-        "step_time_s": sorted(times)[len(times) // 2] if times else float("nan"),
+        "step_time_s": median(times),
         "step_time_min_s": min(times) if times else float("nan"),
         "peak_mem_mb": peak,
         "base_mem_mb": base_mb,
@@ -280,11 +285,68 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
         "num_trainable": int(sum(p.numel() for p in params)),
         "perturbed_zero_init": len(perturbed),
         "torch_threads": torch.get_num_threads(),
-        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor(),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else _cpu_model(),
     }
     if device.type == "cuda":
         result["peak_reserved_mb"] = torch.cuda.max_memory_reserved(device) / MB
     return result
+
+
+def set_execution(nets: Dict[str, nn.Module], optimized: bool, checkpoint_sam: bool = False) -> None:
+    """Switch built networks between the authors' execution and the fast paths (what ``build_networks``
+    sets from ``opts.optimized`` / ``opts.checkpoint_sam``), keeping their weights."""
+    from .networks.vit import set_attention_impl
+
+    if "depth" in nets:
+        set_attention_impl(nets["depth"], "fused" if optimized else "plain")
+    if "decomposition" in nets:
+        nets["decomposition"].optimized = optimized
+        nets["decomposition"].encoder.checkpoint_blocks = bool(checkpoint_sam and optimized)
+
+
+def interleaved_timing_child(spec: Dict[str, Any]) -> Dict[str, Any]:
+    """Step times of both paths measured alternately in one process (unoptimised, optimised, ...), on one set
+    of networks switched with ``set_execution``: a shared CPU's changing load then hits both paths alike.
+
+    ``spec``: ``opts``, ``steps`` (timed steps per path), ``warmup`` (untimed steps per path first),
+    ``perturb_std``. Peak memory is not meaningful here (``train_steps_child`` measures it).
+    """
+    from .checkpoints import NETWORK_NAMES, build_seeded
+    from .options import resolve_device
+    from .trainer import process_batch
+
+    opts: argparse.Namespace = spec["opts"]
+    if opts.num_threads > 0:
+        torch.set_num_threads(opts.num_threads)
+    torch.set_flush_denormal(True)
+    device = resolve_device(opts)
+    amp = bool(opts.amp) and device.type == "cuda"
+    nets = build_seeded(opts, NETWORK_NAMES)
+    perturb_zero_init_(nets, seed=opts.seed + 1, std=float(spec.get("perturb_std", 0.05)))
+    for net in nets.values():
+        net.to(device).train(True)
+        net.set_step(0)
+    params = [p for net in nets.values() for p in net.trainable_parameters()]
+    optimizer = torch.optim.Adam(params, lr=opts.learning_rate, betas=(0.9, 0.999))
+    inputs = random_batch(opts, opts.batch_size, device, seed=opts.seed + 2)
+    times: Dict[bool, List[float]] = {False: [], True: []}
+    for i in range(int(spec["warmup"]) + int(spec["steps"])):
+        for flag in (False, True):
+            set_execution(nets, flag, bool(opts.checkpoint_sam))
+            step_amp = amp and (flag or bool(spec.get("reference_amp", False)))
+            with Timer(device) as t:
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=step_amp):
+                    _, total, _ = process_batch(nets, inputs, opts)
+                optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                optimizer.step()
+            del total
+            if i >= int(spec["warmup"]):
+                times[flag].append(t.seconds)
+    return {"step_times_s": times[True], "step_times_unoptimized_s": times[False],
+            "step_time_s": median(times[True]), "step_time_unoptimized_s": median(times[False]),
+            "speedup": ratio(median(times[False]), median(times[True])),
+            "pair_speedups": [ratio(u, o) for u, o in zip(times[False], times[True])]}
 
 
 def compare_step_results(path_a: str, path_b: str, loss_rtol: float, grad_rtol: float) -> Dict[str, Any]:

@@ -28,7 +28,7 @@ from torch import nn
 from .adapters import Adapter, attach_adapters, find_adapters
 from .dpt import DPT_PRESETS, DPTReassembleFusion
 from .res_dsc import ResDSC
-from .sam_encoder import SAM_PRESETS, SAMImageEncoder
+from .sam_encoder import SAM_PRESETS, SAMImageEncoder, call_recomputing_input
 
 __all__ = ["DECOMP_DPT_PRESETS", "DECODER_TRAIN_MODES", "INPUT_RESIZE_MODES", "DecompositionHead",
            "TokenResDSC", "DecompositionNet"]
@@ -38,6 +38,10 @@ DECOMP_DPT_PRESETS: Dict[str, str] = {"sam_vit_b": "vitb", "tiny": "tiny"}
 DECODER_TRAIN_MODES = ("heads", "all")
 INPUT_RESIZE_MODES = ("reference", "direct")
 DEPTH_PATCH, DEPTH_TOKEN_STRIDE = 14, 16  # depth net: 14-px patches on a grid of one token per 16 input px
+
+
+def _upsample(path_1: torch.Tensor, size) -> torch.Tensor:
+    return F.interpolate(path_1, size=tuple(size), mode="bilinear", align_corners=True)
 
 
 class DecompositionHead(nn.Module):
@@ -53,9 +57,21 @@ class DecompositionHead(nn.Module):
         self.image_conv = nn.Conv2d(3, hidden, kernel_size=3, padding=1)
         self.out_conv = nn.Conv2d(2 * hidden, out_channels, kernel_size=1)
 
-    def forward(self, path_1: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-        up = F.interpolate(path_1, size=image.shape[-2:], mode="bilinear", align_corners=True)
-        feat = F.relu(self.feature_conv(up))
+    def forward(self, path_1: torch.Tensor, image: torch.Tensor, upsampled: Optional[torch.Tensor] = None,
+                recompute_upsampled: bool = False) -> torch.Tensor:
+        """``upsampled``: ``path_1`` already resized to H×W (both heads share it); computed when None.
+        ``recompute_upsampled``: ``feature_conv`` keeps ``path_1`` (4× smaller) instead of the resized map
+        for its backward and resizes again there (same values)."""
+        up = upsampled
+        if up is None:
+            up = _upsample(path_1, image.shape[-2:])
+        if (recompute_upsampled and torch.is_grad_enabled() and up.is_contiguous() and up.storage_offset() == 0
+                and (up.requires_grad or self.feature_conv.weight.requires_grad)):
+            size = tuple(image.shape[-2:])
+            conv = call_recomputing_input(self.feature_conv, up, path_1, lambda p: _upsample(p, size))
+        else:
+            conv = self.feature_conv(up)
+        feat = F.relu(conv)
         img = F.relu(self.image_conv(image))
         return torch.sigmoid(self.out_conv(torch.cat([feat, img], dim=1)))
 
@@ -79,8 +95,9 @@ class DecompositionNet(nn.Module):
 
     H, W: multiples of 16. ``encoder``: a ``SAM_PRESETS`` name or a built (possibly pretrained-loaded)
     ``SAMImageEncoder``; adapters are attached here. ``dpt_preset``: DPT configuration (default: the one
-    matching the encoder preset, ``DECOMP_DPT_PRESETS``). ``optimized``: fused SAM attention and no neck;
-    false = the authors' execution (plain attention, neck computed and discarded); same outputs.
+    matching the encoder preset, ``DECOMP_DPT_PRESETS``). ``optimized``: true =
+    ``"auto"`` SAM attention (the blocked exact kernel on the CPU, the augmented-q/k fused kernel on CUDA) and
+    no neck; false = the authors' execution (plain attention, neck computed and discarded); same outputs.
     """
 
     def __init__(self, encoder: Union[str, SAMImageEncoder] = "sam_vit_b",
@@ -140,9 +157,13 @@ class DecompositionNet(nn.Module):
 
     @optimized.setter
     def optimized(self, flag: bool) -> None:
-        """True: fused attention, neck skipped; False: the authors' execution (plain attention, neck run)."""
+        """True: memory-lean exact attention (``"auto"``: blocked on the CPU, fused on CUDA), neck skipped,
+        the MLPs' GELU outputs / LayerNorm'd inputs and the heads' upsampled path_1 recomputed in backward
+        instead of kept, that upsampling done once for both heads;
+        False: the authors' execution (plain attention, neck run, everything kept)."""
         self._optimized = bool(flag)
-        self.encoder.set_attention("fused" if self._optimized else "plain")
+        self.encoder.set_attention("auto" if self._optimized else "plain")
+        self.encoder.recompute_mlp_activation = self._optimized
 
     def adapters(self) -> Dict[str, Adapter]:
         return find_adapters(self.encoder)
@@ -195,4 +216,8 @@ class DecompositionNet(nn.Module):
                 fmap = F.interpolate(fmap, size=grid, mode="bilinear", align_corners=True)
             maps.append(fmap)
         path_1 = self.decoder(maps)[0]
-        return self.reflectance_head(path_1, x), self.shading_head(path_1, x)
+        if not self.optimized:
+            return self.reflectance_head(path_1, x), self.shading_head(path_1, x)
+        up = _upsample(path_1, x.shape[-2:])  # one resize for both heads (the authors resize in each head)
+        return (self.reflectance_head(path_1, x, up, recompute_upsampled=True),
+                self.shading_head(path_1, x, up, recompute_upsampled=True))

@@ -50,6 +50,7 @@ __all__ = [
     "attention_fused",
     "attention_flex",
     "attention_blocked",
+    "call_recomputing_input",
     "window_partition",
     "window_unpartition",
 ]
@@ -401,17 +402,58 @@ class PatchEmbed(nn.Module):
         return self.proj(x).permute(0, 2, 3, 1)
 
 
+_RECOMPUTE = object()  # marks a saved tensor stored as "recompute from its source"
+
+
+def call_recomputing_input(module: nn.Module, x: torch.Tensor, source: torch.Tensor,
+                           fn: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """``module(x)``, where ``x = fn(source)``, with every tensor autograd saves that aliases ``x``
+    stored as a recipe and recomputed (``fn(source)``, bitwise the same) when backward needs it.
+
+    Used for SAM's MLP: GELU's backward keeps its input ``h`` anyway, so the adapted ``lin2`` need not keep
+    the GELU output ``x`` as well (``4·N·C`` floats per block). ``x`` must be contiguous with storage offset 0.
+    """
+    # the hooks live as long as the graph: they must not reference x itself (that would keep it alive)
+    ptr, dtype, device = x.untyped_storage().data_ptr(), x.dtype, x.device
+
+    def pack(t: torch.Tensor):
+        if t.device == device and t.dtype == dtype and t.untyped_storage().data_ptr() == ptr:
+            return (_RECOMPUTE, tuple(t.shape), t.stride(), t.storage_offset())
+        return t
+
+    def unpack(packed):
+        if isinstance(packed, tuple) and packed and packed[0] is _RECOMPUTE:
+            _, shape, stride, offset = packed
+            with torch.no_grad():
+                return fn(source).as_strided(shape, stride, offset)
+        return packed
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, unpack):
+        return module(x)
+
+
 class MLPBlock(nn.Module):
-    """``lin2(GELU(lin1(x)))`` (segment-anything's names)."""
+    """``lin2(GELU(lin1(x)))`` (segment-anything's names).
+
+    ``recompute_activation`` (set by the encoder): when ``lin2`` builds an autograd graph, the GELU output
+    it saves is recomputed from ``lin1``'s output in backward instead of being kept (same values, less
+    memory; ``call_recomputing_input``).
+    """
 
     def __init__(self, embedding_dim: int, mlp_dim: int) -> None:
         super().__init__()
         self.lin1 = nn.Linear(embedding_dim, mlp_dim)
         self.lin2 = nn.Linear(mlp_dim, embedding_dim)
         self.act = nn.GELU()
+        self.recompute_activation = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.lin2(self.act(self.lin1(x)))
+        h = self.lin1(x)
+        g = self.act(h)
+        if (self.recompute_activation and torch.is_grad_enabled() and g.requires_grad and g.is_contiguous()
+                and g.storage_offset() == 0):
+            return call_recomputing_input(self.lin2, g, h, self.act)
+        return self.lin2(g)
 
 
 class LayerNorm2d(nn.Module):
@@ -487,7 +529,12 @@ class Block(nn.Module):
         if self.window_size > 0:
             x = window_unpartition(x, self.window_size, pad_hw, (H, W))
         x = shortcut + x
-        return x + self.mlp(self.norm2(x))
+        y = self.norm2(x)
+        if (self.mlp.recompute_activation and x.requires_grad and torch.is_grad_enabled() and y.is_contiguous()
+                and y.storage_offset() == 0):
+            # norm2 keeps x for its backward anyway: the adapted lin1 need not keep norm2(x) as well
+            return x + call_recomputing_input(self.mlp, y, x, self.norm2)
+        return x + self.mlp(y)
 
 
 def _needs_graph(module: nn.Module, x: torch.Tensor) -> bool:
@@ -502,6 +549,9 @@ class SAMImageEncoder(nn.Module):
     ``neck.0..3``: the key names of segment-anything's ``image_encoder``.
     ``attention``: implementation of every block (``set_attention`` changes it at runtime).
     ``checkpoint_blocks``: activation checkpointing of the blocks that build an autograd graph.
+    ``recompute_mlp_activation``: the MLPs recompute their GELU output and their LayerNorm'd input in
+    backward instead of keeping them (``MLPBlock``, ``Block``; not combined with ``checkpoint_blocks``, which
+    keeps nothing inside a block anyway).
     """
 
     def __init__(self, config: Union[SAMEncoderConfig, str] = "sam_vit_b", attention: str = "fused",
@@ -527,6 +577,7 @@ class SAMImageEncoder(nn.Module):
             LayerNorm2d(config.out_chans),
         )
         self.checkpoint_blocks = checkpoint_blocks
+        self.recompute_mlp_activation = False
         self.set_attention(attention)
 
     @property
@@ -589,8 +640,10 @@ class SAMImageEncoder(nn.Module):
         with torch.set_grad_enabled(track):
             h = self._embed(x)
         outputs: Dict[int, torch.Tensor] = {}
+        recompute = bool(self.recompute_mlp_activation) and not self.checkpoint_blocks
         for i in range(last + 1):
             blk = self.blocks[i]
+            blk.mlp.recompute_activation = recompute
             if _needs_graph(blk, h):
                 if self.checkpoint_blocks:
                     h = checkpoint(blk, h, use_reentrant=False)

@@ -1,0 +1,211 @@
+"""Depth-network inference latency/throughput (plain Depth Anything vs EndoUFM unmerged vs merged) and FLOPs.
+
+    python benchmarks/bench_inference.py --config configs/endoufm_scared.yaml --device cpu --batch_size 1 \
+        --iters 40 --output_json bench_inference_cpu.json
+
+Variants, all at the config's resolution (``--height``/``--width``, e.g. 256×320 → a 16×20 token grid),
+random weights, eval mode, ``torch.inference_mode``, the same attention implementation (``--optimized``):
+
+- ``plain_depth_anything``: Depth Anything as released at the same size (ViT + DPT + its single head; no
+  adapters, no Res-DSC): ``endoufm.benchmarking.PlainDepthAnything``;
+- ``endoufm_unmerged``: EndoUFM's depth net with its adapters as trained (low-rank branches evaluated);
+- ``endoufm_merged``: the same with ``merge_adapters`` (ΔW folded into W0; Res-DSC stays);
+- ``endoufm_merged_all_scales``: merged, all four disparity heads (what a training forward computes);
+  the other EndoUFM variants compute only the finest disparity (``DepthNet(x, scales=(0,))``), which is
+  all inference uses.
+
+The variants are timed in interleaved rounds (A, B, C, D, A, B, ...) so that a shared machine's load hits
+them alike; the median per variant is reported. ``merged_vs_plain`` = latency(merged) / latency(plain).
+
+FLOPs (FlopCounterMode: matmuls, convolutions, attention; 2 per multiply-add) per frame for each variant,
+and per training step of ``--step_batch_size`` samples (default: the config's training ``batch_size``,
+8 for the paper) for all networks, forward and backward counted on the meta device; with them the lower
+bound of a step's time at ``--peak_tflops`` (800, an H100's bf16 dense rate).
+
+``--batch_size`` here is the inference batch (default 1); the config's ``batch_size`` (the training batch)
+only sets ``--step_batch_size``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+import torch  # noqa: E402
+
+from endoufm.benchmarking import (  # noqa: E402
+    PlainDepthAnything,
+    Timer,
+    count_flops,
+    load_status,
+    machine_info,
+    median,
+    perturb_zero_init_,
+    ratio,
+    step_flops,
+)
+from endoufm.options import TRAIN_GROUPS, build_parser, load_config_file, resolve_device  # noqa: E402
+
+
+def add_inference_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("inference benchmark")
+    g.add_argument("--output_json", type=str, required=True, help="where to write the results (JSON)")
+    g.add_argument("--iters", type=int, default=20, help="timed forward passes per variant")
+    g.add_argument("--warmup_iters", type=int, default=3, help="untimed forward passes per variant first")
+    g.add_argument("--step_batch_size", type=int, default=None,
+                   help="samples per training step for the step FLOPs (default: the config's batch_size, else 8)")
+    g.add_argument("--peak_tflops", type=float, default=800.0,
+                   help="accelerator peak (dense bf16 TFLOP/s) for the lower bound of a step (H100: ~800)")
+    g.add_argument("--skip_step_flops", action="store_true", help="do not count the training-step FLOPs")
+
+
+def parse(argv=None) -> argparse.Namespace:
+    """The training options (all networks) plus this script's; ``--batch_size`` defaults to 1 here."""
+    parser = build_parser(TRAIN_GROUPS, description=__doc__.split("\n\n")[0], extra=add_inference_options)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config", type=str, action="append", default=None)
+    known, _ = pre.parse_known_args(argv)
+    train_batch = None
+    for path in known.config or []:
+        values = load_config_file(path, parser)
+        values.pop("__other__")
+        train_batch = values.pop("batch_size", train_batch)
+        parser.set_defaults(**values)
+    parser.set_defaults(batch_size=1)
+    opts = parser.parse_args(argv)
+    if opts.step_batch_size is None:
+        opts.step_batch_size = train_batch or 8
+    if opts.iters < 1 or opts.warmup_iters < 0 or opts.batch_size < 1:
+        raise SystemExit("bench_inference: --iters and --batch_size must be >= 1, --warmup_iters >= 0")
+    return opts
+
+
+def build_variants(opts: argparse.Namespace, device: torch.device):
+    """{name: (module, call)}: the four depth-network variants on ``device`` in eval mode."""
+    from endoufm.checkpoints import build_seeded
+    from endoufm.networks.adapters import merge_adapters
+
+    torch.manual_seed(opts.seed)
+    plain = PlainDepthAnything(opts.depth_encoder, opts.depth_anything_version,
+                               attention_impl="fused" if opts.optimized else "plain")
+    endoufm = build_seeded(opts, ["depth"])["depth"]
+    perturb_zero_init_(endoufm, seed=opts.seed + 1)  # non-zero LoRA B / Res-DSC: merging must change W
+    merged = merge_adapters(copy.deepcopy(endoufm))
+    for net in (plain, endoufm, merged):
+        net.to(device).eval().requires_grad_(False)
+    return {
+        "plain_depth_anything": (plain, lambda x: plain(x)),
+        "endoufm_unmerged": (endoufm, lambda x: endoufm(x, scales=(0,))[("disp", 0)]),
+        "endoufm_merged": (merged, lambda x: merged(x, scales=(0,))[("disp", 0)]),
+        "endoufm_merged_all_scales": (merged, lambda x: merged(x)),
+    }
+
+
+def main(argv=None) -> dict:
+    opts = parse(argv)
+    if opts.num_threads > 0:
+        torch.set_num_threads(opts.num_threads)
+    torch.set_flush_denormal(True)
+    device = resolve_device(opts)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("bench_inference: --device cuda but CUDA is not available")
+    amp = bool(opts.amp) and device.type == "cuda"
+    load_before = load_status()
+    started = time.time()
+
+    variants = build_variants(opts, device)
+    g = torch.Generator().manual_seed(opts.seed + 2)
+    x = torch.rand(opts.batch_size, 3, opts.height, opts.width, generator=g).to(device)
+    times = {name: [] for name in variants}
+    with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+        unmerged = variants["endoufm_unmerged"][1](x).float()
+        merged = variants["endoufm_merged"][1](x).float()
+        merge_diff = float((unmerged - merged).abs().max())
+        for _ in range(opts.warmup_iters):
+            for name, (_, call) in variants.items():
+                call(x)
+        for _ in range(opts.iters):
+            for name, (_, call) in variants.items():
+                with Timer(device) as t:
+                    call(x)
+                times[name].append(t.seconds)
+
+    per_variant = {}
+    for name, (module, call) in variants.items():
+        lat = median(times[name])
+        x1 = torch.empty(1, 3, opts.height, opts.width, device="meta")
+        meta = copy.deepcopy(module).to("meta")
+        meta_call = {"plain_depth_anything": lambda: meta(x1),
+                     "endoufm_unmerged": lambda: meta(x1, scales=(0,)),
+                     "endoufm_merged": lambda: meta(x1, scales=(0,)),
+                     "endoufm_merged_all_scales": lambda: meta(x1)}[name]
+        with torch.no_grad():
+            flops = count_flops(meta_call)
+        per_variant[name] = {
+            "latency_ms": lat * 1e3,
+            "latency_min_ms": min(times[name]) * 1e3,
+            "throughput_fps": opts.batch_size / lat,
+            "flops_per_frame": flops,
+            "params": sum(p.numel() for p in module.parameters()),
+        }
+    lat = {k: v["latency_ms"] for k, v in per_variant.items()}
+    result = {
+        "device": device.type,
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else machine_info()["cpu_model"],
+        "variants": per_variant,
+        "merged_vs_plain": ratio(lat["endoufm_merged"], lat["plain_depth_anything"]),
+        "unmerged_vs_plain": ratio(lat["endoufm_unmerged"], lat["plain_depth_anything"]),
+        "merged_all_scales_vs_plain": ratio(lat["endoufm_merged_all_scales"], lat["plain_depth_anything"]),
+        "merged_vs_unmerged_max_abs_diff": merge_diff,
+        "depth_flops_per_frame": per_variant["endoufm_unmerged"]["flops_per_frame"],
+        "height": opts.height,
+        "width": opts.width,
+        "batch_size": opts.batch_size,
+        "iters": opts.iters,
+        "warmup_iters": opts.warmup_iters,
+        "amp": amp,
+        "optimized": bool(opts.optimized),
+        "config": opts.config or [],
+        "torch_version": torch.__version__,
+        "cpu_threads": torch.get_num_threads(),
+        "machine": machine_info(device),
+        "load_before": load_before,
+    }
+    if not opts.skip_step_flops:
+        step_opts = copy.copy(opts)
+        step_opts.optimized = False  # count the math as written (the fused SAM kernel adds FLOPs)
+        flops = step_flops(step_opts, opts.step_batch_size)
+        step_opts.optimized = True  # on the meta device "auto" attention takes the CUDA choice ("fused")
+        executed = step_flops(step_opts, opts.step_batch_size)
+        peak = opts.peak_tflops * 1e12
+        result["train_step_flops"] = flops
+        # what the CUDA fast path executes: SAM's augmented-q/k fused attention is wider than the math
+        result["train_step_flops_cuda_fused_executed"] = executed["step_flops"]
+        result["train_step_lower_bound_ms"] = {
+            "peak_tflops": opts.peak_tflops,
+            "measured_forward_plus_backward": flops["step_flops"] / peak * 1e3,
+            "rule_of_thumb_3x_forward_on_gradient_path": flops["step_flops_rule_of_thumb"] / peak * 1e3,
+            "forward_only": flops["forward_flops"] / peak * 1e3,
+            "cuda_fused_executed": executed["step_flops"] / peak * 1e3,
+        }
+    result["load_after"] = load_status()
+    result["wall_time_s"] = time.time() - started
+    os.makedirs(os.path.dirname(os.path.abspath(opts.output_json)), exist_ok=True)
+    with open(opts.output_json, "w") as f:
+        json.dump(result, f, indent=2)
+    summary = ", ".join(f"{k} {v['latency_ms']:.1f} ms" for k, v in per_variant.items())
+    print(f"[bench_inference] {summary}; merged_vs_plain {result['merged_vs_plain']:.3f} -> {opts.output_json}",
+          flush=True)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,180 @@
+"""Time and peak memory of full EndoUFM training steps, this project's optimisations off vs on.
+
+    python benchmarks/bench_train_step.py --config configs/endoufm_scared.yaml --batch_size 1 --steps 2 \
+        --warmup 1 --device cpu --output_json bench_train_cpu.json
+
+Both paths run in one invocation, each in its own freshly spawned process (clean peak memory), on the same
+seeded random weights (every all-zero parameter — SAM rel-pos tables, LoRA B, ... — set to random values so
+that a wrong fast path cannot hide) and the same seeded random batch:
+
+- unoptimised (``--optimized false`` in the child): the authors' execution — plain attention in the DINOv2 ViT
+  and SAM (every N×N matrix materialised), SAM's neck computed and discarded, adapters unmerged, no
+  activation checkpointing, fp32 (``--reference_amp`` runs it under ``--amp`` too);
+- optimised (``--optimized true``): the exact-math fast paths (endoufm.networks; see docs/benchmarks.md).
+
+A step = forward of all networks + every loss (``endoufm.trainer.process_batch``), backward, Adam step, as the
+trainer does (bf16 autocast with ``--amp`` on CUDA). The first step's losses and gradients of both paths are
+compared (``losses_match``). Every training option can be overridden on the command line (e.g.
+``--sam_input_size 512 640``, ``--checkpoint_sam``, ``--num_threads 2``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from endoufm.benchmarking import (  # noqa: E402
+    compare_step_results,
+    interleaved_timing_child,
+    load_status,
+    machine_info,
+    median,
+    ratio,
+    run_in_child,
+    train_steps_child,
+)
+from endoufm.options import TRAIN_GROUPS, parse_options, resolve_device  # noqa: E402
+
+
+def add_bench_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("benchmark")
+    g.add_argument("--steps", type=int, default=3, help="timed steps per path (the median is reported)")
+    g.add_argument("--warmup", type=int, default=1, help="untimed steps before the timed ones")
+    g.add_argument("--repeats", type=int, default=1,
+                   help="pairs of child processes, run alternately (unoptimised, optimised, ...); each path's "
+                        "step time and peak memory is its best repeat (its median step), all repeats are kept")
+    g.add_argument("--output_json", type=str, required=True, help="where to write the results (JSON)")
+    g.add_argument("--loss_rtol", type=float, default=None,
+                   help="relative tolerance of the loss terms (default 1e-4 fp32, 2e-2 with --amp)")
+    g.add_argument("--grad_rtol", type=float, default=None,
+                   help="relative tolerance ‖Δg‖/‖g‖ per trainable tensor (default 1e-3 fp32, 1e-1 with --amp)")
+    g.add_argument("--interleaved_steps", type=int, default=0,
+                   help="also time both paths alternately in ONE extra process (this many steps each, after "
+                        "--warmup): the fairest speedup on a shared CPU (reported as speedup_interleaved)")
+    g.add_argument("--reference_amp", action="store_true",
+                   help="run the unoptimised path under --amp too (default: fp32 and no --checkpoint_sam, as the "
+                        "authors trained)")
+    g.add_argument("--perturb_std", type=float, default=0.05,
+                   help="std of the random values given to all-zero parameters (rel-pos tables, LoRA B, ...)")
+
+
+def main(argv=None) -> dict:
+    opts = parse_options(argv, TRAIN_GROUPS, description=__doc__.split("\n\n")[0], extra=add_bench_options)
+    if opts.steps < 1 or opts.warmup < 0 or opts.repeats < 1:
+        raise SystemExit("bench_train_step: --steps and --repeats must be >= 1, --warmup >= 0")
+    device = resolve_device(opts)
+    if device.type == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise SystemExit("bench_train_step: --device cuda but CUDA is not available")
+    amp = bool(opts.amp) and device.type == "cuda"
+    loss_rtol = opts.loss_rtol if opts.loss_rtol is not None else (2e-2 if amp else 1e-4)
+    grad_rtol = opts.grad_rtol if opts.grad_rtol is not None else (1e-1 if amp else 1e-3)
+    load_before = load_status()
+    started = time.time()
+
+    runs = {True: [], False: []}
+    with tempfile.TemporaryDirectory(prefix="bench_train_step_") as tmp:
+        grads = {True: os.path.join(tmp, "grads_optimized.pt"), False: os.path.join(tmp, "grads_unoptimized.pt")}
+        for r in range(opts.repeats):
+            for flag in (False, True):
+                child_opts = copy.copy(opts)
+                child_opts.optimized = flag
+                if not flag:  # the authors' execution: no activation checkpointing, fp32 unless asked
+                    child_opts.checkpoint_sam = False
+                    child_opts.amp = bool(opts.amp and opts.reference_amp)
+                spec = {"opts": child_opts, "steps": opts.steps, "warmup": opts.warmup,
+                        "grads_path": grads[flag] if r == 0 else os.path.join(tmp, f"grads_{flag}_{r}.pt"),
+                        "perturb_std": opts.perturb_std}
+                label = "optimised" if flag else "unoptimised"
+                print(f"[bench_train_step] repeat {r + 1}/{opts.repeats}: {label} path ...", flush=True)
+                res = run_in_child(train_steps_child, spec)
+                print(f"[bench_train_step]   {label}: step {res['step_time_s']:.3f} s, peak "
+                      f"{res['peak_mem_mb']:.0f} MiB, loss {res['loss_first_step']:.6f}", flush=True)
+                runs[flag].append(res)
+        check = compare_step_results(grads[True], grads[False], loss_rtol, grad_rtol)
+        interleaved = None
+        if opts.interleaved_steps > 0:
+            print(f"[bench_train_step] both paths alternately in one process ({opts.interleaved_steps} steps each) ...",
+                  flush=True)
+            interleaved = run_in_child(interleaved_timing_child,
+                                       {"opts": copy.copy(opts), "steps": opts.interleaved_steps,
+                                        "warmup": opts.warmup, "perturb_std": opts.perturb_std,
+                                        "reference_amp": opts.reference_amp})
+            print(f"[bench_train_step]   interleaved: {interleaved['step_time_unoptimized_s']:.3f} s vs "
+                  f"{interleaved['step_time_s']:.3f} s", flush=True)
+
+    def best(flag: bool, key: str) -> float:
+        # the least-disturbed repeat: on a shared CPU other jobs only ever add time (and never free memory)
+        return min(r[key] for r in runs[flag])
+
+    t_opt, t_ref = best(True, "step_time_s"), best(False, "step_time_s")
+    m_opt, m_ref = best(True, "peak_mem_mb"), best(False, "peak_mem_mb")
+    s_opt, s_ref = best(True, "peak_step_mem_mb"), best(False, "peak_step_mem_mb")
+    pair_speedups = [ratio(u["step_time_s"], o["step_time_s"]) for u, o in zip(runs[False], runs[True])]
+    config = opts.config or []
+    result = {
+        "step_time_s": t_opt,
+        "step_time_unoptimized_s": t_ref,
+        "speedup": ratio(t_ref, t_opt),
+        "peak_mem_mb": m_opt,
+        "peak_mem_unoptimized_mb": m_ref,
+        "mem_ratio": ratio(m_opt, m_ref),
+        "device": device.type,
+        "losses_match": check["match"],
+        # peak memory above what the process held before the first step (weights, inputs, libraries)
+        "peak_step_mem_mb": s_opt,
+        "peak_step_mem_unoptimized_mb": s_ref,
+        "step_mem_ratio": ratio(s_opt, s_ref),
+        "speedup_interleaved": interleaved["speedup"] if interleaved else None,
+        "step_time_interleaved_s": interleaved["step_time_s"] if interleaved else None,
+        "step_time_unoptimized_interleaved_s": interleaved["step_time_unoptimized_s"] if interleaved else None,
+        "interleaved": interleaved,
+        "speedup_per_repeat": pair_speedups,
+        "speedup_median_of_repeats": median(pair_speedups),
+        "device_name": runs[True][0]["device_name"],
+        "check": check,
+        "config": config,
+        "batch_size": opts.batch_size,
+        "height": opts.height,
+        "width": opts.width,
+        "sam_input_size": list(opts.sam_input_size),
+        "checkpoint_sam": bool(opts.checkpoint_sam),
+        "amp": amp,
+        "reference_amp": bool(amp and opts.reference_amp),
+        "steps": opts.steps,
+        "warmup": opts.warmup,
+        "repeats": opts.repeats,
+        "torch_version": machine_info(device)["torch_version"],
+        "cpu_threads": runs[True][0]["torch_threads"],
+        "machine": machine_info(device),
+        "load_before": load_before,
+        "load_after": load_status(),
+        "wall_time_s": time.time() - started,
+        "argv": list(sys.argv[1:] if argv is None else argv),
+        "runs_optimized": runs[True],
+        "runs_unoptimized": runs[False],
+    }
+    out_dir = os.path.dirname(os.path.abspath(opts.output_json))
+    os.makedirs(out_dir, exist_ok=True)
+    with open(opts.output_json, "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"[bench_train_step] speedup {result['speedup']:.2f}x, memory ratio {result['mem_ratio']:.3f} "
+          f"(step-only {result['step_mem_ratio']:.3f}), losses_match {result['losses_match']} "
+          f"(loss rel {check['loss_rel_diff']:.2e}, grad rel max {check['grad_max_rel_diff']:.2e}) "
+          f"-> {opts.output_json}", flush=True)
+    return result
+
+
+if __name__ == "__main__":
+    main()
