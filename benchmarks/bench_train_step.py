@@ -60,6 +60,8 @@ def add_bench_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--interleaved_steps", type=int, default=0,
                    help="also time both paths alternately in ONE extra process (this many steps each, after "
                         "--warmup): the fairest speedup on a shared CPU (reported as speedup_interleaved)")
+    g.add_argument("--sam_attention", type=str, default=None, choices=["auto", "fused", "flex", "blocked"],
+                   help="SAM attention kernel of the optimised path (default auto: blocked on CPU, fused on CUDA)")
     g.add_argument("--reference_amp", action="store_true",
                    help="run the unoptimised path under --amp too (default: fp32 and no --checkpoint_sam, as the "
                         "authors trained)")
@@ -95,7 +97,7 @@ def main(argv=None) -> dict:
                     child_opts.amp = bool(opts.amp and opts.reference_amp)
                 spec = {"opts": child_opts, "steps": opts.steps, "warmup": opts.warmup,
                         "grads_path": grads[flag] if r == 0 else os.path.join(tmp, f"grads_{flag}_{r}.pt"),
-                        "perturb_std": opts.perturb_std}
+                        "perturb_std": opts.perturb_std, "sam_attention": opts.sam_attention}
                 label = "optimised" if flag else "unoptimised"
                 print(f"[bench_train_step] repeat {r + 1}/{opts.repeats}: {label} path ...", flush=True)
                 res = run_in_child(train_steps_child, spec)
@@ -110,7 +112,8 @@ def main(argv=None) -> dict:
             interleaved = run_in_child(interleaved_timing_child,
                                        {"opts": copy.copy(opts), "steps": opts.interleaved_steps,
                                         "warmup": opts.warmup, "perturb_std": opts.perturb_std,
-                                        "reference_amp": opts.reference_amp})
+                                        "reference_amp": opts.reference_amp,
+                                        "sam_attention": opts.sam_attention})
             print(f"[bench_train_step]   interleaved: {interleaved['step_time_unoptimized_s']:.3f} s vs "
                   f"{interleaved['step_time_s']:.3f} s", flush=True)
 
@@ -150,6 +153,7 @@ def main(argv=None) -> dict:
         "width": opts.width,
         "sam_input_size": list(opts.sam_input_size),
         "checkpoint_sam": bool(opts.checkpoint_sam),
+        "sam_attention": runs[True][0]["sam_attention"],
         "amp": amp,
         "reference_amp": bool(amp and opts.reference_amp),
         "steps": opts.steps,

@@ -215,7 +215,8 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
 
     ``spec``: ``opts`` (Namespace: the networks, ``batch_size``, ``device``, ``amp``, ``optimized``,
     ``num_threads``, ``seed``, ``learning_rate``), ``steps``, ``warmup``, ``grads_path`` (where the first step's
-    loss terms and gradients are saved for ``compare_step_results``), ``perturb_std``.
+    loss terms and gradients are saved for ``compare_step_results``), ``perturb_std``, optionally
+    ``sam_attention`` (the fast path's SAM attention kernel; default: the network's ``"auto"``).
 
     Builds the four networks with seeded random weights (``checkpoints.build_seeded``), sets every all-zero
     parameter to seeded random values, makes one seeded random batch, and runs ``warmup + steps`` steps as the
@@ -235,6 +236,8 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     amp = bool(opts.amp) and device.type == "cuda"
 
     nets = build_seeded(opts, NETWORK_NAMES)
+    if opts.optimized and spec.get("sam_attention"):
+        set_execution(nets, True, bool(opts.checkpoint_sam), spec["sam_attention"])
     perturbed = perturb_zero_init_(nets, seed=opts.seed + 1, std=float(spec.get("perturb_std", 0.05)))
     for net in nets.values():
         net.to(device)
@@ -292,9 +295,11 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     return result
 
 
-def set_execution(nets: Dict[str, nn.Module], optimized: bool, checkpoint_sam: bool = False) -> None:
+def set_execution(nets: Dict[str, nn.Module], optimized: bool, checkpoint_sam: bool = False,
+                  sam_attention: Optional[str] = None) -> None:
     """Switch built networks between the authors' execution and the fast paths (what ``build_networks``
-    sets from ``opts.optimized`` / ``opts.checkpoint_sam``), keeping their weights."""
+    sets from ``opts.optimized`` / ``opts.checkpoint_sam``), keeping their weights. ``sam_attention``
+    overrides the fast path's SAM attention kernel (``sam_encoder.ATTENTION_IMPLS``; default ``"auto"``)."""
     from .networks.vit import set_attention_impl
 
     if "depth" in nets:
@@ -302,6 +307,8 @@ def set_execution(nets: Dict[str, nn.Module], optimized: bool, checkpoint_sam: b
     if "decomposition" in nets:
         nets["decomposition"].optimized = optimized
         nets["decomposition"].encoder.checkpoint_blocks = bool(checkpoint_sam and optimized)
+        if optimized and sam_attention:
+            nets["decomposition"].encoder.set_attention(sam_attention)
 
 
 def interleaved_timing_child(spec: Dict[str, Any]) -> Dict[str, Any]:
@@ -332,7 +339,7 @@ def interleaved_timing_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     times: Dict[bool, List[float]] = {False: [], True: []}
     for i in range(int(spec["warmup"]) + int(spec["steps"])):
         for flag in (False, True):
-            set_execution(nets, flag, bool(opts.checkpoint_sam))
+            set_execution(nets, flag, bool(opts.checkpoint_sam), spec.get("sam_attention"))
             step_amp = amp and (flag or bool(spec.get("reference_amp", False)))
             with Timer(device) as t:
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=step_amp):
