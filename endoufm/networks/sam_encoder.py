@@ -24,7 +24,9 @@ Differences in execution only (same outputs):
   ``"blocked"`` SAM's math (no extra FLOPs) in cache-sized blocks of (heads × query rows): forward by
   the CPU flash kernel with each block's bias, backward by a hand-written exact gradient that recomputes
   each block's probabilities from the saved log-sum-exp — no N×N tensor, fastest on the CPU,
-  ``"auto"`` ``"blocked"`` on the CPU, ``"fused"`` on other devices (chosen per call).
+  ``"auto"`` ``"blocked"`` on the CPU, ``"fused"`` on other devices (chosen per call);
+- with ``recompute_mlp_activation`` the MLPs keep neither their GELU output nor their LayerNorm'd input for
+  backward: both are recomputed there from tensors kept anyway (``call_recomputing_input``).
 """
 
 from __future__ import annotations
