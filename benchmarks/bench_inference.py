@@ -9,13 +9,18 @@ random weights, eval mode, ``torch.inference_mode``, the same attention implemen
 - ``plain_depth_anything``: Depth Anything as released at the same size (ViT + DPT + its single head; no
   adapters, no Res-DSC): ``endoufm.benchmarking.PlainDepthAnything``;
 - ``endoufm_unmerged``: EndoUFM's depth net with its adapters as trained (low-rank branches evaluated);
-- ``endoufm_merged``: the same with ``merge_adapters`` (ΔW folded into W0; Res-DSC stays);
+- ``plain_depth_anything_channels_last``: the same in the channels-last memory format;
+- ``endoufm_merged``: the same after ``DepthNet.for_inference()`` — what ``evaluate_depth.py`` and
+  ``scripts/predict.py`` run: ``merge_adapters`` (ΔW folded into W0; Res-DSC stays) and the DPT and heads
+  in the channels-last memory format;
+- ``endoufm_merged_nchw``: merged, channels-first DPT and heads;
 - ``endoufm_merged_all_scales``: merged, all four disparity heads (what a training forward computes);
   the other EndoUFM variants compute only the finest disparity (``DepthNet(x, scales=(0,))``), which is
   all inference uses.
 
 The variants are timed in interleaved rounds (A, B, C, D, A, B, ...) so that a shared machine's load hits
-them alike; the median per variant is reported. ``merged_vs_plain`` = latency(merged) / latency(plain).
+them alike; the median per variant is reported. ``merged_vs_plain`` = latency(merged) / latency(plain as released); ``merged_vs_plain_channels_last``
+compares with plain Depth Anything in the same memory format, ``merged_nchw_vs_plain`` both channels-first.
 
 FLOPs (FlopCounterMode: matmuls, convolutions, attention; 2 per multiply-add) per frame for each variant,
 and per training step of ``--step_batch_size`` samples (default: the config's training ``batch_size``,
@@ -98,11 +103,19 @@ def build_variants(opts: argparse.Namespace, device: torch.device):
                                attention_impl="fused" if opts.optimized else "plain")
     endoufm = build_seeded(opts, ["depth"])["depth"]
     perturb_zero_init_(endoufm, seed=opts.seed + 1)  # non-zero LoRA B / Res-DSC: merging must change W
-    merged = merge_adapters(copy.deepcopy(endoufm))
-    for net in (plain, endoufm, merged):
+    merged_nchw = merge_adapters(copy.deepcopy(endoufm))
+    merged = copy.deepcopy(endoufm).for_inference(channels_last=True)  # what evaluate_depth / predict run
+    plain_cl = copy.deepcopy(plain).to(memory_format=torch.channels_last)
+    for net in (plain, plain_cl, endoufm, merged_nchw, merged):
         net.to(device).eval().requires_grad_(False)
+
+    def plain_channels_last(x):
+        return plain_cl(x.contiguous(memory_format=torch.channels_last))
+
     return {
         "plain_depth_anything": (plain, lambda x: plain(x)),
+        "plain_depth_anything_channels_last": (plain_cl, plain_channels_last),
+        "endoufm_merged_nchw": (merged_nchw, lambda x: merged_nchw(x, scales=(0,))[("disp", 0)]),
         "endoufm_unmerged": (endoufm, lambda x: endoufm(x, scales=(0,))[("disp", 0)]),
         "endoufm_merged": (merged, lambda x: merged(x, scales=(0,))[("disp", 0)]),
         "endoufm_merged_all_scales": (merged, lambda x: merged(x)),
@@ -144,6 +157,8 @@ def main(argv=None) -> dict:
         x1 = torch.empty(1, 3, opts.height, opts.width, device="meta")
         meta = copy.deepcopy(module).to("meta")
         meta_call = {"plain_depth_anything": lambda: meta(x1),
+                     "plain_depth_anything_channels_last": lambda: meta(x1),
+                     "endoufm_merged_nchw": lambda: meta(x1, scales=(0,)),
                      "endoufm_unmerged": lambda: meta(x1, scales=(0,)),
                      "endoufm_merged": lambda: meta(x1, scales=(0,)),
                      "endoufm_merged_all_scales": lambda: meta(x1)}[name]
@@ -162,6 +177,9 @@ def main(argv=None) -> dict:
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else machine_info()["cpu_model"],
         "variants": per_variant,
         "merged_vs_plain": ratio(lat["endoufm_merged"], lat["plain_depth_anything"]),
+        # the same memory format on both sides: what is left is EndoUFM's own architecture
+        "merged_vs_plain_channels_last": ratio(lat["endoufm_merged"], lat["plain_depth_anything_channels_last"]),
+        "merged_nchw_vs_plain": ratio(lat["endoufm_merged_nchw"], lat["plain_depth_anything"]),
         "unmerged_vs_plain": ratio(lat["endoufm_unmerged"], lat["plain_depth_anything"]),
         "merged_all_scales_vs_plain": ratio(lat["endoufm_merged_all_scales"], lat["plain_depth_anything"]),
         "merged_vs_unmerged_max_abs_diff": merge_diff,

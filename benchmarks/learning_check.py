@@ -5,7 +5,7 @@ Runs ``scripts/demo.py`` (synthetic data → ``configs/tiny.yaml`` training → 
 untrained and the trained weights → ``evaluate_pose.py``) and checks that the median-scaled AbsRel on the
 synthetic test split falls well below the untrained model's:
 
-    python benchmarks/learning_check.py [--steps 300] [--max_ratio 0.8] [--output_json FILE]
+    python benchmarks/learning_check.py [--steps 450] [--max_ratio 0.8] [--output_json FILE]
 
 Exit status 1 when ``abs_rel_trained > max_ratio · abs_rel_untrained``. Heavy (minutes on 2 CPU cores): a
 benchmark, not a unit test.
@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--steps", type=int, default=300, help="training steps")
+    p.add_argument("--steps", type=int, default=450, help="training steps")
     p.add_argument("--max_ratio", type=float, default=0.8,
                    help="pass when trained AbsRel <= max_ratio x untrained AbsRel")
     p.add_argument("--out", default="demo", help="demo folder (data and run)")

@@ -304,6 +304,7 @@ def set_execution(nets: Dict[str, nn.Module], optimized: bool, checkpoint_sam: b
 
     if "depth" in nets:
         set_attention_impl(nets["depth"], "fused" if optimized else "plain")
+        nets["depth"].res_dsc_channels_last = bool(optimized)
     if "decomposition" in nets:
         nets["decomposition"].optimized = optimized
         nets["decomposition"].encoder.checkpoint_blocks = bool(checkpoint_sam and optimized)

@@ -125,6 +125,9 @@ def add_depth_options(p: argparse.ArgumentParser) -> None:
                         "(ref: false, [0,1] input)")
     g.add_argument("--train_dpt", type=_bool, default=False,
                    help="train the DPT reassemble/fusion layers (ref: false, frozen)")
+    g.add_argument("--train_depth_encoder", type=_bool, default=False,
+                   help="train every weight of the depth ViT as well (full fine-tuning; ref: false, frozen "
+                        "except the adapters' own tensors)")
     g.add_argument("--min_depth", type=float, default=0.1, help="disparity-to-depth minimum depth")
     g.add_argument("--max_depth", type=float, default=150.0, help="disparity-to-depth maximum depth")
 
@@ -203,7 +206,9 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--checkpoint_sam", action="store_true",
                    help="activation checkpointing of the trainable SAM blocks")
     g.add_argument("--optimized", type=_bool, default=True,
-                   help="exact-math speed-ups (fused attention, no SAM neck); false = the authors' execution")
+                   help="exact-math speed-ups: fused DINOv2 attention, SAM attention without N×N bias tensors "
+                        "(blocked kernel on CPU, augmented q/k on CUDA), no SAM neck, MLP activation recompute "
+                        "in the SAM blocks, channels-last Res-DSC; false = the authors' execution (same outputs)")
 
 
 def add_eval_options(p: argparse.ArgumentParser) -> None:

@@ -214,6 +214,9 @@ class Predictor:
         names = ("depth", "decomposition") if decompose else ("depth",)
         device = torch.device("cpu") if device is None else torch.device(device)
         self.opts, self.nets = load_networks(weights_folder, names, device=device)
+        self.nets["depth"].for_inference()  # adapters merged into the ViT: no adapter latency
+        for net in self.nets.values():
+            net.eval()
         self.device = device
         self.height, self.width = int(self.opts.height), int(self.opts.width)
 
@@ -228,7 +231,7 @@ class Predictor:
         x = torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))).unsqueeze(0).to(self.device)
         out: Dict[str, np.ndarray] = {"image": small}
         with torch.no_grad():
-            disp = self.nets["depth"](x)[("disp", 0)]
+            disp = self.nets["depth"](x, scales=(0,))[("disp", 0)]
             scaled, _ = disp_to_depth(disp, self.opts.min_depth, self.opts.max_depth)
             out["disp"] = scaled[0, 0].float().cpu().numpy()
             if "decomposition" in self.nets:

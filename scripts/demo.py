@@ -5,11 +5,14 @@
    split files, depth GT (``gt_depths.npz``) and pose GT (``gt_poses_sequence1.npz``);
 2. make label maps for the mask-guided smoothness (SLIC superpixels stand in for SAM automatic masks here,
    as no SAM checkpoint ships with the code; ``scripts/generate_masks.py --method slic``);
-3. train the tiny configuration (``configs/tiny.yaml``: the paper's code paths at test size) with ``train.py``;
+3. train the tiny configuration (``configs/tiny.yaml``: the paper's code paths at test size) with ``train.py``,
+   with the whole depth network trainable (``--train_depth_encoder true --train_dpt true``) at lr 3e-4: the
+   tiny ViT has random weights, so there are no pretrained features for the adapters alone to adapt (with
+   the frozen random ViT the depth stays at the constant-depth level after 300 steps, docs/training.md);
 4. evaluate depth (``evaluate_depth.py``) of the untrained and the trained model, and pose
    (``evaluate_pose.py``) of the trained one, and print the numbers.
 
-    python scripts/demo.py [--steps 300] [--out demo] [--keep]
+    python scripts/demo.py [--steps 450] [--out demo] [--fresh]
 
 Every step is the same command a user runs; they are printed as they run.
 """
@@ -42,7 +45,7 @@ def run(cmd, quiet: bool = False) -> None:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="demo", help="folder for the data and the run (under the repository)")
-    p.add_argument("--steps", type=int, default=300, help="training steps")
+    p.add_argument("--steps", type=int, default=450, help="training steps")
     p.add_argument("--sequences", type=int, default=4, help="synthetic sequences (the last one is the test one)")
     p.add_argument("--frames", type=int, default=60, help="frames per synthetic sequence")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic data")
@@ -66,7 +69,9 @@ def main(argv=None) -> dict:
     run([py, "scripts/generate_masks.py", "--data_path", data, "--split", split, "--method", "slic",
          "--quiet"])
 
-    common = ["--config", "configs/tiny.yaml", "--data_path", data, "--split", split, "--eval_split", split]
+    common = ["--config", "configs/tiny.yaml", "--data_path", data, "--split", split, "--eval_split", split,
+              # random-weight tiny ViT: train it whole (the paper configs keep the pretrained ViT frozen)
+              "--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4"]
     model = "tiny"
     models = os.path.join(runs, model, "models")
     # the untrained weights: the same seeded initialisation the Trainer starts from

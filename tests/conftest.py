@@ -20,7 +20,7 @@ def _seed():
 @pytest.fixture
 def tiny_opts():
     """Options of configs/tiny.yaml (the test-size models of the paper's code paths)."""
-    from endoufm.options import GROUPS, load_config_file, build_parser, options_from_dict
+    from endoufm.options import GROUPS, build_parser, load_config_file, options_from_dict
 
     parser = build_parser(GROUPS.keys())
     values = load_config_file(os.path.join(ROOT, "configs", "tiny.yaml"), parser)

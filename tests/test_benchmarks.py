@@ -72,9 +72,11 @@ def test_optimized_step_equals_the_authors_execution(tiny_opts, variant, monkeyp
     assert enc_fast.attention == "auto" and fast["necks"] == 0
     assert all(m.impl == "plain" for m in ref["nets"]["depth"].modules() if isinstance(m, ViTAttention))
     assert all(m.impl == "fused" for m in fast["nets"]["depth"].modules() if isinstance(m, ViTAttention))
+    assert not ref["nets"]["depth"].res_dsc_channels_last and fast["nets"]["depth"].res_dsc_channels_last
     # the tensors that are zero at init were made non-zero
     for name in ("decomposition.encoder.blocks.3.attn.rel_pos_h", "decomposition.encoder.blocks.2.attn.rel_pos_w",
-                 "decomposition.encoder.blocks.3.mlp.lin1.lora_B", "depth.encoder.blocks.0.mlp.fc1.lora_B"):
+                 "decomposition.encoder.blocks.3.mlp.lin1.lora_B", "depth.encoder.blocks.0.mlp.fc1.lora_B",
+                 "depth.res_dsc.1.norm4.weight"):
         assert name in ref["changed"], name
 
     torch.testing.assert_close(fast["total"], ref["total"], rtol=1e-6, atol=0)
@@ -214,15 +216,19 @@ def test_bench_inference_end_to_end(tmp_path):
     _load_script("bench_inference").main(SMALL + ["--iters", "1", "--warmup_iters", "0",
                                                   "--output_json", str(out)])
     data = json.loads(out.read_text())
-    assert set(data["variants"]) == {"plain_depth_anything", "endoufm_unmerged", "endoufm_merged",
+    assert set(data["variants"]) == {"plain_depth_anything", "plain_depth_anything_channels_last",
+                                     "endoufm_unmerged", "endoufm_merged", "endoufm_merged_nchw",
                                      "endoufm_merged_all_scales"}
     for v in data["variants"].values():
         assert v["latency_ms"] > 0 and v["throughput_fps"] > 0 and v["flops_per_frame"] > 0
     assert data["merged_vs_plain"] > 0 and data["batch_size"] == 1
+    assert data["merged_vs_plain_channels_last"] > 0 and data["merged_nchw_vs_plain"] > 0
     assert data["merged_vs_unmerged_max_abs_diff"] < 1e-4
     # merging removes the low-rank branch: fewer FLOPs; a plain model has no adapters / Res-DSC / extra heads
     flops = {k: v["flops_per_frame"] for k, v in data["variants"].items()}
     assert flops["plain_depth_anything"] < flops["endoufm_merged"] < flops["endoufm_unmerged"]
+    assert flops["endoufm_merged_nchw"] == flops["endoufm_merged"]  # a memory format changes no FLOPs
+    assert flops["plain_depth_anything_channels_last"] == flops["plain_depth_anything"]
     step = data["train_step_flops"]
     assert step["batch_size"] == 4  # tiny.yaml's training batch
     assert step["step_flops"] == step["forward_flops"] + step["backward_flops"] > 0

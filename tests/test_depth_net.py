@@ -207,6 +207,8 @@ def test_res_dsc_acts_on_patch_tokens_only():
     assert torch.equal(out[:, 0], tokens[:, 0])
     ref = net.res_dsc["1"](tokens[:, 1:].transpose(1, 2).reshape(2, 64, 8, 10)).flatten(2).transpose(1, 2)
     torch.testing.assert_close(out[:, 1:], ref)
+    net.res_dsc_channels_last = False  # the authors' channels-first execution: the same tokens
+    torch.testing.assert_close(net._after_block(1, tokens, (8, 10)), out)
     assert torch.equal(net._after_block(0, tokens, (8, 10)), tokens)
 
 
@@ -223,6 +225,26 @@ def test_merge_adapters_keeps_the_depth():
     after = net(x)
     for k in before:
         torch.testing.assert_close(after[k], before[k], atol=1e-5, rtol=1e-5)
+
+
+def test_for_inference_merges_adapters_and_the_finest_scale_matches_training():
+    net = pretrained_like(DepthNet("tiny", res_dsc_blocks=[1, 3]))
+    net.attach_adapters("rvlora", targets="mlp")
+    with torch.no_grad():
+        for ad in net.adapters().values():
+            ad.lora_B.normal_(0, 0.1)
+        for block in net.res_dsc.values():
+            block.norm4.weight.normal_(0, 0.5)
+    x = torch.rand(2, 3, 128, 160)
+    net.eval()
+    with torch.no_grad():
+        full = net(x)
+    assert net.for_inference() is net
+    assert not net.adapters() and not net.training and not any(p.requires_grad for p in net.parameters())
+    with torch.no_grad():
+        fine = net(x, scales=(0,))
+    assert list(fine) == [("disp", 0)]
+    torch.testing.assert_close(fine[("disp", 0)], full[("disp", 0)], atol=1e-5, rtol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------ builder, training
@@ -249,6 +271,20 @@ def test_train_dpt_adds_reassemble_fusion(tiny_opts):
     ids = {id(p) for p in net.trainable_parameters()}
     assert all(id(p) in ids for p in net.depth_head.parameters())
     assert not any(id(p) in ids for n, p in net.encoder.named_parameters() if ".base." in n or "lora" not in n)
+
+
+def test_train_depth_encoder_trains_every_vit_weight(tiny_opts):
+    tiny_opts.train_depth_encoder = True
+    net = build_depth_net(tiny_opts)
+    ids = {id(p) for p in net.trainable_parameters()}
+    assert all(id(p) in ids and p.requires_grad for p in net.encoder.parameters())
+    assert not any(id(p) in ids for p in net.depth_head.parameters())  # train_dpt still false
+    out = net(torch.rand(1, 3, tiny_opts.height, tiny_opts.width))
+    out[("disp", 0)].mean().backward()
+    assert net.encoder.patch_embed.proj.weight.grad is not None
+    tiny_opts.train_depth_encoder = False
+    frozen = build_depth_net(tiny_opts)
+    assert not frozen.encoder.patch_embed.proj.weight.requires_grad
 
 
 def test_dvlora_through_the_builder_switches_phase(tiny_opts):

@@ -3,8 +3,17 @@ import os
 
 import pytest
 
-from endoufm.options import (GROUPS, OptionsError, build_parser, list_options, load_config_file, load_options,
-                             options_from_dict, parse_options, save_options)
+from endoufm.options import (
+    GROUPS,
+    OptionsError,
+    build_parser,
+    list_options,
+    load_config_file,
+    load_options,
+    options_from_dict,
+    parse_options,
+    save_options,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

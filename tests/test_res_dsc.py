@@ -80,3 +80,23 @@ def test_gradients_reach_every_tensor_and_shape_error():
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters())
     with pytest.raises(ValueError, match="ResDSC\\(32\\)"):
         m(torch.randn(1, 16, 4, 4))
+
+
+def test_channels_last_path_equals_the_reference_in_values_and_gradients():
+    m = ResDSC(32, 4, cbam_reduction=8).double()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0, 0.5)
+    x = torch.randn(2, 32, 6, 9, dtype=torch.float64, requires_grad=True)
+    y_ref = _reference(m, x)
+    grads_ref = torch.autograd.grad(y_ref.square().sum(), [x, *m.parameters()])
+    x_last = x.detach().permute(0, 2, 3, 1).requires_grad_(True)  # B×h×w×C, as ViT tokens are
+    y = m.forward_channels_last(x_last)
+    assert y.shape == (2, 6, 9, 32)
+    torch.testing.assert_close(y.permute(0, 3, 1, 2), y_ref, atol=1e-10, rtol=1e-10)
+    grads = torch.autograd.grad(y.square().sum(), [x_last, *m.parameters()])
+    torch.testing.assert_close(grads[0].permute(0, 3, 1, 2), grads_ref[0], atol=1e-9, rtol=1e-9)
+    for (name, _), g, g_ref in zip(m.named_parameters(), grads[1:], grads_ref[1:]):
+        torch.testing.assert_close(g, g_ref, atol=1e-9, rtol=1e-9, msg=name)
+    with pytest.raises(ValueError, match=r"forward_channels_last expects B×h×w×32"):
+        m.forward_channels_last(torch.randn(1, 32, 4, 4, dtype=torch.float64))

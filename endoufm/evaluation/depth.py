@@ -551,10 +551,10 @@ def _predictions(cli, opts, dataset, device):
         from ..checkpoints import load_networks
 
         _, nets = load_networks(cli.load_weights_folder, ("depth",), device=device)
-        depth_net = nets["depth"].eval()
+        depth_net = nets["depth"].for_inference()  # adapters merged: a plain ViT's latency
 
-        def forward(x):
-            return disp_to_depth(depth_net(x)[("disp", 0)], opts.min_depth, opts.max_depth)[0]
+        def forward(x):  # the finest disparity only: the three coarser heads are not run
+            return disp_to_depth(depth_net(x, scales=(0,))[("disp", 0)], opts.min_depth, opts.max_depth)[0]
 
     from tqdm import tqdm
 

@@ -68,7 +68,8 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
             raise ValueError(f"option dvlora_warmup_steps: must be >= 0, got {opts.dvlora_warmup_steps}")
 
     net = DepthNet(encoder=encoder, version=opts.depth_anything_version, res_dsc_blocks=res_dsc_blocks,
-                   train_dpt=bool(opts.train_dpt), imagenet_normalize=bool(opts.depth_imagenet_normalize))
+                   train_dpt=bool(opts.train_dpt), imagenet_normalize=bool(opts.depth_imagenet_normalize),
+                   train_encoder=bool(opts.train_depth_encoder))
     if opts.depth_anything_ckpt:
         from ..pretrained.depth_anything import load_depth_anything_checkpoint
 
@@ -77,6 +78,7 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
                         targets=opts.adapter_targets, init=opts.adapter_init,
                         dvlora_warmup_steps=opts.dvlora_warmup_steps)
     set_attention_impl(net, "fused" if opts.optimized else "plain")
+    net.res_dsc_channels_last = bool(opts.optimized)
     return freeze_for_training(net)
 
 

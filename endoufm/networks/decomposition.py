@@ -80,7 +80,7 @@ class TokenResDSC(ResDSC):
     """``ResDSC`` applied to channels-last SAM tokens: ``B×h×w×C -> B×h×w×C`` (same parameter names)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return super().forward(x.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        return self.forward_channels_last(x)
 
 
 def _preset_name(encoder: SAMImageEncoder) -> Optional[str]:

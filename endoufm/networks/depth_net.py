@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .adapters import Adapter, attach_adapters, find_adapters
+from .adapters import Adapter, attach_adapters, find_adapters, merge_adapters
 from .dpt import DPT_PRESETS, DepthHead, DPTReassembleFusion
 from .res_dsc import ResDSC
 from .vit import VIT_PRESETS, DinoVisionTransformer
@@ -72,13 +72,15 @@ class DepthNet(nn.Module):
         version: "v1" or "v2" (which blocks feed the DPT).
         res_dsc_blocks: 0-based blocks followed by a Res-DSC module (bottleneck ``dim // 8``).
         train_dpt: whether ``trainable_parameters()`` includes the reassemble/fusion layers.
+        train_encoder: whether ``trainable_parameters()`` includes every ViT weight (full fine-tuning, the
+            baseline adapters are compared with; default False: only the adapters' own tensors train).
         imagenet_normalize: normalise the input with ImageNet mean/std before the ViT (Depth Anything's own
             training did; the authors do not: default False).
         taps: explicit tapped blocks (overrides ``version``).
     """
 
     def __init__(self, encoder: str = "vitb", version: str = "v1", res_dsc_blocks: Sequence[int] = (2, 5, 8, 11),
-                 train_dpt: bool = False, imagenet_normalize: bool = False,
+                 train_dpt: bool = False, imagenet_normalize: bool = False, train_encoder: bool = False,
                  taps: Optional[Sequence[int]] = None, res_dsc_bottleneck: Optional[int] = None) -> None:
         super().__init__()
         if encoder not in VIT_PRESETS or encoder not in DPT_PRESETS:
@@ -102,6 +104,9 @@ class DepthNet(nn.Module):
                              f"{max(self.taps)} and would have no effect")
         self.res_dsc_blocks = tuple(sorted(blocks))
         self.train_dpt = bool(train_dpt)
+        self.train_encoder = bool(train_encoder)
+        self.res_dsc_channels_last = True  # False: the authors' channels-first execution (same outputs)
+        self.decoder_channels_last = False  # set by for_inference(): DPT and heads in channels-last format
         self.imagenet_normalize = bool(imagenet_normalize)
         features, out_channels = DPT_PRESETS[encoder]
         bottleneck = res_dsc_bottleneck if res_dsc_bottleneck is not None else cfg.dim // 8
@@ -129,10 +134,28 @@ class DepthNet(nn.Module):
     def adapters(self) -> Dict[str, Adapter]:
         return find_adapters(self.encoder)
 
+    def for_inference(self, channels_last: bool = True) -> "DepthNet":
+        """Fold every adapter into its base linear (``merge_adapters``: the ViT becomes a plain ViT, no
+        adapter latency), switch to eval mode and stop gradients; with ``channels_last`` run the DPT
+        reassemble/fusion layers and the heads in the channels-last memory format (faster convolutions on
+        CPUs and tensor cores). In place, returns ``self``. Outputs are unchanged (to float rounding); call it
+        on a loaded model, not on one that trains on."""
+        merge_adapters(self.encoder)
+        self.eval()
+        self.requires_grad_(False)
+        if channels_last:
+            self.depth_head.to(memory_format=torch.channels_last)
+            self.disp_heads.to(memory_format=torch.channels_last)
+        self.decoder_channels_last = bool(channels_last)
+        return self
+
     # ------------------------------------------------------------------------------------ training API
     def trainable_parameters(self) -> List[nn.Parameter]:
-        """Adapter tensors (their own lists), Res-DSC, the four heads, and reassemble/fusion if train_dpt."""
+        """Adapter tensors (their own lists), Res-DSC, the four heads, reassemble/fusion if train_dpt, and
+        every ViT weight if train_encoder."""
         params: List[nn.Parameter] = []
+        if self.train_encoder:
+            params.extend(self.encoder.parameters())
         for adapter in self.adapters().values():
             params.extend(adapter.trainable_parameters())
         params.extend(self.res_dsc.parameters())
@@ -172,8 +195,11 @@ class DepthNet(nn.Module):
         B, _, C = tokens.shape
         h, w = grid
         cls, patches = tokens[:, :1], tokens[:, 1:]
-        patches = patches.transpose(1, 2).reshape(B, C, h, w)
-        patches = self.res_dsc[key](patches).flatten(2).transpose(1, 2)
+        if self.res_dsc_channels_last:  # same maths, no channels-first copies (ResDSC.forward_channels_last)
+            patches = self.res_dsc[key].forward_channels_last(patches.reshape(B, h, w, C)).reshape(B, h * w, C)
+        else:  # the authors' execution: tokens → B×C×h×w → Res-DSC → tokens
+            patches = patches.transpose(1, 2).reshape(B, C, h, w)
+            patches = self.res_dsc[key](patches).flatten(2).transpose(1, 2)
         return torch.cat((cls, patches), dim=1)
 
     def forward(self, x: torch.Tensor, scales: Optional[Sequence[int]] = None
@@ -196,5 +222,7 @@ class DepthNet(nn.Module):
             x = (x - self._mean) / self._std
         feats, grid = self.encoder.get_intermediate_layers(x, self.taps, after_block=self._after_block)
         maps = [f.transpose(1, 2).reshape(B, f.shape[-1], grid[0], grid[1]) for f in feats]
+        if self.decoder_channels_last:
+            maps = [m.contiguous(memory_format=torch.channels_last) for m in maps]
         paths = self.depth_head(maps)
-        return {("disp", s): self.disp_heads[s](paths[s]) for s in wanted}
+        return {("disp", s): self.disp_heads[s](paths[s]).contiguous() for s in wanted}

@@ -114,3 +114,33 @@ class ResDSC(nn.Module):
         y = self.act(self.norm3(self.conv_pw(y)))
         y = self.norm4(self.conv_expand(y))
         return self.cbam(y) + x
+
+    def forward_channels_last(self, x: torch.Tensor) -> torch.Tensor:
+        """The same block on channels-last features: B×h×w×dim → B×h×w×dim (what ViT tokens already are).
+
+        Identical math to ``forward`` (1×1 convolutions as linear maps, LayerNorms over the last axis, CBAM's
+        pools over the pixels), without the channels-first copies: the 1×1 convolutions and LayerNorms of
+        a ViT-B Res-DSC run on a 16×20 grid of 768 channels, where those copies cost more than the maths.
+        """
+        if x.dim() != 4 or x.shape[-1] != self.dim:
+            raise ValueError(f"ResDSC({self.dim}).forward_channels_last expects B×h×w×{self.dim}, "
+                             f"got {tuple(x.shape)}")
+        b = self.bottleneck
+
+        def ln(t: torch.Tensor, norm: LayerNorm2d) -> torch.Tensor:
+            return F.layer_norm(t, (t.shape[-1],), norm.weight, norm.bias, norm.eps)
+
+        y = self.act(ln(F.linear(x, self.conv_reduce.weight.view(b, self.dim)), self.norm1))
+        y = self.conv_dw(y.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        y = self.act(ln(y, self.norm2))
+        y = self.act(ln(F.linear(y, self.conv_pw.weight.view(b, b)), self.norm3))
+        y = ln(F.linear(y, self.conv_expand.weight.view(self.dim, b)), self.norm4)
+        mlp = self.cbam.channel.mlp
+        w1 = mlp[0].weight.flatten(1)
+        w2 = mlp[2].weight.flatten(1)
+        pooled = torch.stack((y.mean(dim=(1, 2)), y.amax(dim=(1, 2))), 0)  # 2×B×dim
+        attn = F.linear(torch.relu(F.linear(pooled, w1)), w2)
+        y = y * torch.sigmoid(attn[0] + attn[1])[:, None, None, :]
+        maps = torch.stack((y.amax(dim=-1), y.mean(dim=-1)), 1)  # B×2×h×w
+        y = y * torch.sigmoid(self.cbam.spatial.conv(maps)).permute(0, 2, 3, 1)
+        return y + x
