@@ -94,7 +94,8 @@ def parse(argv=None) -> argparse.Namespace:
 
 
 def build_variants(opts: argparse.Namespace, device: torch.device):
-    """{name: (module, call)}: the four depth-network variants on ``device`` in eval mode."""
+    """{name: (module, call)}: the depth-network variants on ``device`` in eval mode; ``call(module, x)``
+    runs one (the same call counts its FLOPs on a meta-device copy of the module)."""
     from endoufm.checkpoints import build_seeded
     from endoufm.networks.adapters import merge_adapters
 
@@ -109,16 +110,25 @@ def build_variants(opts: argparse.Namespace, device: torch.device):
     for net in (plain, plain_cl, endoufm, merged_nchw, merged):
         net.to(device).eval().requires_grad_(False)
 
-    def plain_channels_last(x):
-        return plain_cl(x.contiguous(memory_format=torch.channels_last))
+    def plain_call(net, x):
+        return net(x)
+
+    def plain_channels_last(net, x):
+        return net(x.contiguous(memory_format=torch.channels_last))
+
+    def finest(net, x):
+        return net(x, scales=(0,))[("disp", 0)]
+
+    def all_scales(net, x):
+        return net(x)
 
     return {
-        "plain_depth_anything": (plain, lambda x: plain(x)),
+        "plain_depth_anything": (plain, plain_call),
         "plain_depth_anything_channels_last": (plain_cl, plain_channels_last),
-        "endoufm_merged_nchw": (merged_nchw, lambda x: merged_nchw(x, scales=(0,))[("disp", 0)]),
-        "endoufm_unmerged": (endoufm, lambda x: endoufm(x, scales=(0,))[("disp", 0)]),
-        "endoufm_merged": (merged, lambda x: merged(x, scales=(0,))[("disp", 0)]),
-        "endoufm_merged_all_scales": (merged, lambda x: merged(x)),
+        "endoufm_merged_nchw": (merged_nchw, finest),
+        "endoufm_unmerged": (endoufm, finest),
+        "endoufm_merged": (merged, finest),
+        "endoufm_merged_all_scales": (merged, all_scales),
     }
 
 
@@ -139,16 +149,16 @@ def main(argv=None) -> dict:
     x = torch.rand(opts.batch_size, 3, opts.height, opts.width, generator=g).to(device)
     times = {name: [] for name in variants}
     with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-        unmerged = variants["endoufm_unmerged"][1](x).float()
-        merged = variants["endoufm_merged"][1](x).float()
+        unmerged, merged = (call(module, x).float() for module, call in
+                            (variants["endoufm_unmerged"], variants["endoufm_merged"]))
         merge_diff = float((unmerged - merged).abs().max())
         for _ in range(opts.warmup_iters):
-            for name, (_, call) in variants.items():
-                call(x)
+            for module, call in variants.values():
+                call(module, x)
         for _ in range(opts.iters):
-            for name, (_, call) in variants.items():
+            for name, (module, call) in variants.items():
                 with Timer(device) as t:
-                    call(x)
+                    call(module, x)
                 times[name].append(t.seconds)
 
     per_variant = {}
@@ -156,14 +166,8 @@ def main(argv=None) -> dict:
         lat = median(times[name])
         x1 = torch.empty(1, 3, opts.height, opts.width, device="meta")
         meta = copy.deepcopy(module).to("meta")
-        meta_call = {"plain_depth_anything": lambda: meta(x1),
-                     "plain_depth_anything_channels_last": lambda: meta(x1),
-                     "endoufm_merged_nchw": lambda: meta(x1, scales=(0,)),
-                     "endoufm_unmerged": lambda: meta(x1, scales=(0,)),
-                     "endoufm_merged": lambda: meta(x1, scales=(0,)),
-                     "endoufm_merged_all_scales": lambda: meta(x1)}[name]
         with torch.no_grad():
-            flops = count_flops(meta_call)
+            flops = count_flops(lambda: call(meta, x1))
         per_variant[name] = {
             "latency_ms": lat * 1e3,
             "latency_min_ms": min(times[name]) * 1e3,

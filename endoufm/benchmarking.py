@@ -210,6 +210,31 @@ def _param_names(nets: Dict[str, nn.Module]) -> Dict[int, str]:
     return {id(p): f"{net_name}.{n}" for net_name, net in nets.items() for n, p in net.named_parameters()}
 
 
+def _step_setup(spec: Dict[str, Any]):
+    """What both timing children start from: torch threads, the device, ``amp`` (CUDA only), the four
+    networks with seeded random weights and their all-zero tensors perturbed (``perturb_std``), in training
+    mode at step 0 on the device, Adam over their trainable tensors, and one seeded random batch.
+    Returns ``(device, amp, nets, perturbed names, optimizer, inputs)``."""
+    from .checkpoints import NETWORK_NAMES, build_seeded
+    from .options import resolve_device
+
+    opts: argparse.Namespace = spec["opts"]
+    if opts.num_threads > 0:
+        torch.set_num_threads(opts.num_threads)
+    torch.set_flush_denormal(True)
+    device = resolve_device(opts)
+    amp = bool(opts.amp) and device.type == "cuda"
+    nets = build_seeded(opts, NETWORK_NAMES)
+    perturbed = perturb_zero_init_(nets, seed=opts.seed + 1, std=float(spec.get("perturb_std", 0.05)))
+    for net in nets.values():
+        net.to(device).train(True)
+        net.set_step(0)
+    params = [p for net in nets.values() for p in net.trainable_parameters()]
+    optimizer = torch.optim.Adam(params, lr=opts.learning_rate, betas=(0.9, 0.999))
+    inputs = random_batch(opts, opts.batch_size, device, seed=opts.seed + 2)
+    return device, amp, nets, perturbed, optimizer, inputs
+
+
 def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     """One path of the training-step benchmark, meant to run in its own process (``run_in_child``).
 
@@ -223,30 +248,15 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     trainer does: forward (bf16 autocast with ``--amp`` on CUDA) + all losses (``process_batch``),
     ``zero_grad``, backward, Adam step. The timed part of a step is forward + backward + optimiser step.
     """
-    from .checkpoints import NETWORK_NAMES, build_seeded
-    from .options import resolve_device
     from .trainer import process_batch
 
     opts: argparse.Namespace = spec["opts"]
     steps, warmup = int(spec["steps"]), int(spec["warmup"])
-    if opts.num_threads > 0:
-        torch.set_num_threads(opts.num_threads)
-    torch.set_flush_denormal(True)
-    device = resolve_device(opts)
-    amp = bool(opts.amp) and device.type == "cuda"
-
-    nets = build_seeded(opts, NETWORK_NAMES)
+    device, amp, nets, perturbed, optimizer, inputs = _step_setup(spec)
+    params = optimizer.param_groups[0]["params"]
     if opts.optimized and spec.get("sam_attention"):
         set_execution(nets, True, bool(opts.checkpoint_sam), spec["sam_attention"])
-    perturbed = perturb_zero_init_(nets, seed=opts.seed + 1, std=float(spec.get("perturb_std", 0.05)))
-    for net in nets.values():
-        net.to(device)
-        net.train(True)
-        net.set_step(0)
-    params = [p for net in nets.values() for p in net.trainable_parameters()]
     names = _param_names(nets)
-    optimizer = torch.optim.Adam(params, lr=opts.learning_rate, betas=(0.9, 0.999))
-    inputs = random_batch(opts, opts.batch_size, device, seed=opts.seed + 2)
 
     if device.type == "cuda":
         torch.cuda.empty_cache()
@@ -319,24 +329,10 @@ def interleaved_timing_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     ``spec``: ``opts``, ``steps`` (timed steps per path), ``warmup`` (untimed steps per path first),
     ``perturb_std``. Peak memory is not meaningful here (``train_steps_child`` measures it).
     """
-    from .checkpoints import NETWORK_NAMES, build_seeded
-    from .options import resolve_device
     from .trainer import process_batch
 
     opts: argparse.Namespace = spec["opts"]
-    if opts.num_threads > 0:
-        torch.set_num_threads(opts.num_threads)
-    torch.set_flush_denormal(True)
-    device = resolve_device(opts)
-    amp = bool(opts.amp) and device.type == "cuda"
-    nets = build_seeded(opts, NETWORK_NAMES)
-    perturb_zero_init_(nets, seed=opts.seed + 1, std=float(spec.get("perturb_std", 0.05)))
-    for net in nets.values():
-        net.to(device).train(True)
-        net.set_step(0)
-    params = [p for net in nets.values() for p in net.trainable_parameters()]
-    optimizer = torch.optim.Adam(params, lr=opts.learning_rate, betas=(0.9, 0.999))
-    inputs = random_batch(opts, opts.batch_size, device, seed=opts.seed + 2)
+    device, amp, nets, _, optimizer, inputs = _step_setup(spec)
     times: Dict[bool, List[float]] = {False: [], True: []}
     for i in range(int(spec["warmup"]) + int(spec["steps"])):
         for flag in (False, True):
@@ -479,16 +475,12 @@ class PlainDepthAnything(nn.Module):
             nn.Conv2d(32, 1, kernel_size=1, stride=1, padding=0), nn.ReLU(True))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, _, H, W = x.shape
-        if H % 16 or W % 16:
-            raise ValueError(f"PlainDepthAnything: input height and width must be multiples of 16, got {H}×{W}")
-        h, w = H // 16, W // 16
-        patch = self.encoder.patch_size
-        x = F.interpolate(x, size=(h * patch, w * patch), mode="bilinear", align_corners=True)
+        from .networks.depth_net import resize_to_patch_grid, token_maps
+
+        x = resize_to_patch_grid(x, self.encoder.patch_size, "PlainDepthAnything")
         feats, grid = self.encoder.get_intermediate_layers(x, self.taps)
-        maps = [f.transpose(1, 2).reshape(B, f.shape[-1], grid[0], grid[1]) for f in feats]
-        out = self.output_conv1(self.depth_head(maps)[0])
-        out = F.interpolate(out, size=(h * patch, w * patch), mode="bilinear", align_corners=True)
+        out = self.output_conv1(self.depth_head(token_maps(feats, grid))[0])
+        out = F.interpolate(out, size=x.shape[-2:], mode="bilinear", align_corners=True)
         return self.output_conv2(out)
 
 

@@ -215,8 +215,6 @@ class Predictor:
         device = torch.device("cpu") if device is None else torch.device(device)
         self.opts, self.nets = load_networks(weights_folder, names, device=device)
         self.nets["depth"].for_inference()  # adapters merged into the ViT: no adapter latency
-        for net in self.nets.values():
-            net.eval()
         self.device = device
         self.height, self.width = int(self.opts.height), int(self.opts.width)
 

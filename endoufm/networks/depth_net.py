@@ -64,6 +64,22 @@ def depth_taps(encoder: str, version: str, depth: int) -> Tuple[int, ...]:
     raise ValueError(f"depth_anything_version must be 'v1' or 'v2', got {version!r}")
 
 
+def resize_to_patch_grid(x: torch.Tensor, patch_size: int, who: str) -> torch.Tensor:
+    """B×3×H×W (H, W multiples of 16) → B×3×(H/16·patch)×(W/16·patch), bilinear, align_corners=True: the
+    H/16 × W/16 token grid Depth Anything's ViT (patch 14) sees at EndoUFM's input sizes. ``who`` names the
+    caller in the error."""
+    H, W = x.shape[-2:]
+    if H % 16 or W % 16:
+        raise ValueError(f"{who}: input height and width must be multiples of 16, got {H}×{W}")
+    return F.interpolate(x, size=(H // 16 * patch_size, W // 16 * patch_size), mode="bilinear",
+                         align_corners=True)
+
+
+def token_maps(feats: Sequence[torch.Tensor], grid: Tuple[int, int]) -> List[torch.Tensor]:
+    """Patch tokens B×(h·w)×C of each tapped block → feature maps B×C×h×w (what the DPT reads)."""
+    return [f.transpose(1, 2).reshape(f.shape[0], f.shape[-1], grid[0], grid[1]) for f in feats]
+
+
 class DepthNet(nn.Module):
     """Depth network of EndoUFM (see the module docstring).
 
@@ -212,16 +228,11 @@ class DepthNet(nn.Module):
             raise ValueError(f"DepthNet: scales must be a non-empty subset of 0..3, got {list(wanted)}")
         if x.dim() != 4 or x.shape[1] != 3:
             raise ValueError(f"DepthNet expects B×3×H×W images, got {tuple(x.shape)}")
-        B, _, H, W = x.shape
-        if H % 16 or W % 16:
-            raise ValueError(f"DepthNet: input height and width must be multiples of 16, got {H}×{W}")
-        h, w = H // 16, W // 16
-        patch = self.encoder.patch_size
-        x = F.interpolate(x, size=(h * patch, w * patch), mode="bilinear", align_corners=True)
+        x = resize_to_patch_grid(x, self.encoder.patch_size, "DepthNet")
         if self.imagenet_normalize:
             x = (x - self._mean) / self._std
         feats, grid = self.encoder.get_intermediate_layers(x, self.taps, after_block=self._after_block)
-        maps = [f.transpose(1, 2).reshape(B, f.shape[-1], grid[0], grid[1]) for f in feats]
+        maps = token_maps(feats, grid)
         if self.decoder_channels_last:
             maps = [m.contiguous(memory_format=torch.channels_last) for m in maps]
         paths = self.depth_head(maps)
