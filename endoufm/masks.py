@@ -302,12 +302,24 @@ def generate_label_maps(frames: Sequence[str], data_path: str, mask_dir: str, ge
     return counts
 
 
+SAM_INSTALL_HINT = 'segment-anything is not installed; SAM mask generation needs it: pip install -e ".[sam]"'
+
+
+def require_segment_anything() -> None:
+    """Raise ``MaskError`` (one line, with the install command) when ``segment_anything`` cannot be imported."""
+    try:
+        import segment_anything  # noqa: F401
+    except ImportError as exc:
+        raise MaskError(SAM_INSTALL_HINT) from exc
+
+
 def build_sam_generator(checkpoint: Optional[str], model_type: str = "vit_b", device: str = "cpu",
                         **generator_kwargs: Any):
     """``SamAutomaticMaskGenerator`` on a SAM / MedSAM checkpoint, loaded strictly (all keys must fit).
 
     ``checkpoint=None`` builds random weights (only useful for testing the pipeline).
     """
+    require_segment_anything()
     import torch
     from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
 

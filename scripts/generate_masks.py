@@ -30,6 +30,7 @@ from endoufm.masks import (  # noqa: E402
     build_sam_generator,
     frames_of_lines,
     generate_label_maps,
+    require_segment_anything,
 )
 from endoufm.options import OptionsError, parse_options, resolve_device  # noqa: E402
 
@@ -72,6 +73,12 @@ def main(argv: Optional[Sequence[str]] = None, generator: Any = None) -> int:
     if opts.data_path is None:
         print("error: give --data_path", file=sys.stderr)
         return 1
+    if opts.method == "sam" and opts.source_mask_dir is None and generator is None:
+        try:  # before any long work: SAM is an optional extra
+            require_segment_anything()
+        except MaskError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     mask_dir = opts.mask_dir or os.path.join(opts.data_path, "sam_masks")
     if opts.source_mask_dir and os.path.abspath(opts.source_mask_dir) == os.path.abspath(mask_dir):
         print("error: --source_mask_dir and --mask_dir must differ", file=sys.stderr)

@@ -1,7 +1,8 @@
 """PoseNet: ResNet-18 on two stacked frames + monodepth2's pose decoder (IID-SfMLearner / AF-SfMLearner).
 
-The encoder uses torchvision's ResNet key layout (``conv1``, ``bn1``, ``layer1..4.N.{conv1,bn1,conv2,bn2,
-downsample.0,downsample.1}``) with a 6-channel ``conv1`` so that an ImageNet ``resnet18-*.pth`` loads
+The encoder is torchvision's ResNet (built as monodepth2's ``ResNetMultiImageInput``), so it has its key
+layout (``conv1``, ``bn1``, ``layer1..4.N.{conv1,bn1,conv2,bn2,downsample.0,downsample.1}``), with a 6-channel
+``conv1`` so that an ImageNet ``resnet18-*.pth`` loads
 (``endoufm.pretrained.resnet``: conv1 duplicated along the input channels and halved). No input
 normalisation (as the authors' IID-SfMLearner lineage).
 
@@ -21,6 +22,8 @@ from typing import Dict, List, Tuple
 
 import torch
 from torch import nn
+from torchvision import models as tv_models
+from torchvision.models.resnet import BasicBlock
 
 __all__ = ["PoseEncoderConfig", "POSE_PRESETS", "BasicBlock", "ResNetPairEncoder", "PoseDecoder", "PoseNet"]
 
@@ -42,52 +45,28 @@ POSE_PRESETS: Dict[str, PoseEncoderConfig] = {
 }
 
 
-class BasicBlock(nn.Module):
-    """torchvision's ResNet BasicBlock (same names): two 3×3 convs + BN, optional 1×1 downsample."""
-
-    expansion = 1
-
-    def __init__(self, inplanes: int, planes: int, stride: int = 1) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride=stride, padding=1, bias=False)
-        self.bn1 = nn.BatchNorm2d(planes)
-        self.relu = nn.ReLU(inplace=True)
-        self.conv2 = nn.Conv2d(planes, planes, 3, stride=1, padding=1, bias=False)
-        self.bn2 = nn.BatchNorm2d(planes)
-        self.downsample = None
-        if stride != 1 or inplanes != planes:
-            self.downsample = nn.Sequential(nn.Conv2d(inplanes, planes, 1, stride=stride, bias=False),
-                                            nn.BatchNorm2d(planes))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        identity = x if self.downsample is None else self.downsample(x)
-        out = self.relu(self.bn1(self.conv1(x)))
-        out = self.bn2(self.conv2(out))
-        return self.relu(out + identity)
-
-
-class ResNetPairEncoder(nn.Module):
-    """ResNet trunk (no avgpool/fc) on ``num_input_frames`` stacked RGB frames.
+class ResNetPairEncoder(tv_models.ResNet):
+    """torchvision's ResNet (BasicBlocks, its own key names) on ``num_input_frames`` stacked RGB frames, as
+    monodepth2's ``ResNetMultiImageInput``: ``conv1`` takes ``3·n`` channels; no ``avgpool``/``fc``.
 
     ``forward(x: B×3n×H×W) -> B×8·base×H/32×W/32`` (the last stage; 512 channels for ResNet-18).
+    Stage widths are ``base, 2·base, 4·base, 8·base`` (64… for ResNet-18, smaller for test models).
     Initialisation as torchvision (kaiming-normal fan_out convs, BN 1/0).
     """
 
     def __init__(self, config: PoseEncoderConfig) -> None:
-        super().__init__()
+        nn.Module.__init__(self)  # not ResNet.__init__: that would build (and initialise) a full ResNet-18 first
         self.config = config
         w = config.base_width
         self.num_ch_enc = [w, w, 2 * w, 4 * w, 8 * w]
+        # the attributes ResNet._make_layer reads (torchvision's defaults for BasicBlock ResNets)
+        self._norm_layer, self.dilation, self.groups, self.base_width, self.inplanes = nn.BatchNorm2d, 1, 1, 64, w
         self.conv1 = nn.Conv2d(3 * config.num_input_frames, w, kernel_size=7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(w)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
-        inplanes = w
         for stage, (blocks, stride) in enumerate(zip(config.layers, (1, 2, 2, 2))):
-            planes = w * 2 ** stage
-            layer = [BasicBlock(inplanes, planes, stride)] + [BasicBlock(planes, planes) for _ in range(blocks - 1)]
-            inplanes = planes
-            self.add_module(f"layer{stage + 1}", nn.Sequential(*layer))
+            self.add_module(f"layer{stage + 1}", self._make_layer(BasicBlock, w * 2 ** stage, blocks, stride))
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
