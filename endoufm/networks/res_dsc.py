@@ -1,13 +1,18 @@
 """Res-DSC: residual depthwise-separable convolution block with CBAM (paper §III-A.2, as the authors code it).
 
-branch = LN(Conv1×1(GELU(LN(Conv1×1(GELU(LN(DWConv3×3(GELU(LN(Conv1×1(x)))))))))))  (dim→b→b→b→dim)
-out = branch · CA(branch);  out = out · SA(out);  return out + x
-All convolutions bias-free except CBAM's 7×7; MSRA init (kaiming-normal, fan_out); the last LayerNorm's
-weight and bias start at zero, so the block is the identity at init. LN = channels-first LayerNorm, eps 1e-6.
+y = DSC(x) = LN(Conv1×1(GELU(LN(Conv1×1(GELU(LN(DWConv3×3(GELU(LN(Conv1×1(x)))))))))))  (dim→b→b→b→dim)
+CBAM(y) = y + y·CA(y)·SA(y·CA(y))   (the authors' CBAM: out = y·CA(y); out = out·SA(out); return out + y)
+ResDSC(x) = x + CBAM(y) = x + y + y·CA(y)·SA(y·CA(y))
+All convolutions bias-free except CBAM's 7×7. The four DSC convolutions get MSRA init (kaiming-normal,
+fan_out); CBAM's three convolutions keep PyTorch's default init (the authors never call CBAM's own init).
+The last LayerNorm's weight and bias start at zero (y = 0), so the block is the identity at init.
+LN = channels-first LayerNorm, eps 1e-6.
 Parameters for dim 768, bottleneck 96: 159,648 (DSC) + 73,827 (CBAM).
 """
 
 from __future__ import annotations
+
+from typing import Tuple
 
 import torch
 import torch.nn.functional as F
@@ -63,7 +68,7 @@ class SpatialAttention(nn.Module):
 
 
 class CBAM(nn.Module):
-    """out = x · CA(x); out = out · SA(out) (no residual here)."""
+    """out = x · CA(x); out = out · SA(out); return out + x (CBAM's own residual, as the authors code it)."""
 
     def __init__(self, channels: int, reduction: int = 16, kernel_size: int = 7) -> None:
         super().__init__()
@@ -72,11 +77,11 @@ class CBAM(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = x * self.channel(x)
-        return out * self.spatial(out)
+        return out * self.spatial(out) + x
 
 
 class ResDSC(nn.Module):
-    """Res-DSC block. forward: B×dim×h×w → B×dim×h×w (input + branch; identity at init)."""
+    """Res-DSC block. forward: B×dim×h×w → B×dim×h×w, x + CBAM(DSC(x)) (identity at init)."""
 
     def __init__(self, dim: int, bottleneck: int, cbam_reduction: int = 16) -> None:
         super().__init__()
@@ -94,15 +99,18 @@ class ResDSC(nn.Module):
         self.cbam = CBAM(dim, reduction=cbam_reduction)
         self.reset_parameters()
 
+    def dsc_convs(self) -> Tuple[nn.Conv2d, ...]:
+        """The four convolutions of the DSC branch (MSRA init; CBAM's are not among them)."""
+        return self.conv_reduce, self.conv_dw, self.conv_pw, self.conv_expand
+
     def reset_parameters(self) -> None:
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-                if m.bias is not None:
-                    nn.init.zeros_(m.bias)
-            elif isinstance(m, LayerNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        """MSRA (kaiming-normal, fan_out) on the four DSC convolutions, LayerNorms 1/0 (norm4 0/0); CBAM's
+        convolutions stay at PyTorch's default initialisation, as in the authors' code."""
+        for conv in self.dsc_convs():
+            nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
+        for norm in (self.norm1, self.norm2, self.norm3, self.norm4):
+            nn.init.ones_(norm.weight)
+            nn.init.zeros_(norm.bias)
         nn.init.zeros_(self.norm4.weight)
         nn.init.zeros_(self.norm4.bias)
 
@@ -113,7 +121,7 @@ class ResDSC(nn.Module):
         y = self.act(self.norm2(self.conv_dw(y)))
         y = self.act(self.norm3(self.conv_pw(y)))
         y = self.norm4(self.conv_expand(y))
-        return self.cbam(y) + x
+        return self.cbam(y) + x  # x + y + y·CA(y)·SA(y·CA(y))
 
     def forward_channels_last(self, x: torch.Tensor) -> torch.Tensor:
         """The same block on channels-last features: B×h×w×dim → B×h×w×dim (what ViT tokens already are).
@@ -140,7 +148,7 @@ class ResDSC(nn.Module):
         w2 = mlp[2].weight.flatten(1)
         pooled = torch.stack((y.mean(dim=(1, 2)), y.amax(dim=(1, 2))), 0)  # 2×B×dim
         attn = F.linear(torch.relu(F.linear(pooled, w1)), w2)
-        y = y * torch.sigmoid(attn[0] + attn[1])[:, None, None, :]
-        maps = torch.stack((y.amax(dim=-1), y.mean(dim=-1)), 1)  # B×2×h×w
-        y = y * torch.sigmoid(self.cbam.spatial.conv(maps)).permute(0, 2, 3, 1)
-        return y + x
+        z = y * torch.sigmoid(attn[0] + attn[1])[:, None, None, :]  # y·CA(y)
+        maps = torch.stack((z.amax(dim=-1), z.mean(dim=-1)), 1)  # B×2×h×w
+        z = z * torch.sigmoid(self.cbam.spatial.conv(maps)).permute(0, 2, 3, 1)
+        return x + y + z  # CBAM's own residual (y), then the block's (x)
