@@ -35,7 +35,7 @@ mes_variant: reference
 batch_size: 8
 learning_rate: 5.0e-5
 num_epochs: 30
-scheduler_step_size: 10
+lr_milestones: [10]
 scheduler_gamma: 0.1
 seed: 314
 min_depth: 0.1

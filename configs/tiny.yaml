@@ -23,7 +23,7 @@ lambda_mes: 0.003
 batch_size: 4
 learning_rate: 1.0e-3
 num_epochs: 2
-scheduler_step_size: 10
+lr_milestones: [10]
 num_workers: 0
 log_frequency: 50
 seed: 314

@@ -185,7 +185,10 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--batch_size", type=int, default=8, help="global batch size (split across DDP processes)")
     g.add_argument("--learning_rate", type=float, default=1e-4, help="Adam learning rate")
     g.add_argument("--num_epochs", type=int, default=30, help="training epochs")
-    g.add_argument("--scheduler_step_size", type=int, default=10, help="epochs between lr x gamma steps")
+    g.add_argument("--lr_milestones", type=int, nargs="*", default=[10],
+                   help="epochs after which the learning rate is multiplied by --scheduler_gamma (MultiStepLR, "
+                        "stepped at each epoch end; ref: 10 = one decay, lr 1e-4 for epochs 0-9 and 1e-5 for "
+                        "10-29); a periodic decay is listed explicitly, e.g. 10 20; none: a constant rate")
     g.add_argument("--scheduler_gamma", type=float, default=0.1, help="MultiStepLR factor")
     g.add_argument("--max_steps", type=int, default=0, help="stop after this many optimiser steps (0 = no limit)")
     g.add_argument("--log_frequency", type=int, default=200, help="steps between TensorBoard logs")
@@ -372,6 +375,13 @@ def save_options(opts: argparse.Namespace, folder: str, name: str = "opts.json")
     return path
 
 
+# options older versions stored in opts.json that no longer exist and do not change a network: ignored on load
+# (option -> what replaced it)
+RETIRED_OPTIONS: Dict[str, str] = {
+    "scheduler_step_size": "lr_milestones (its decay every N epochs was not the authors' single decay)",
+}
+
+
 def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> argparse.Namespace:
     """Options saved by ``save_options`` (a run folder, a weights_N folder or the JSON file itself).
 
@@ -385,6 +395,7 @@ def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> 
     with open(path) as f:
         values = json.load(f)
     known = _actions(build_parser(groups))
+    values = {k: v for k, v in values.items() if k not in RETIRED_OPTIONS}
     unknown = sorted(k for k in values if k not in known)
     if unknown:
         raise OptionsError(f"{path}: options unknown to this version of EndoUFM: {unknown}")

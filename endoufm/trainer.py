@@ -216,6 +216,16 @@ def move_to(inputs: Dict, device: torch.device) -> Dict:
     return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in inputs.items()}
 
 
+def build_lr_scheduler(optimizer: torch.optim.Optimizer, opts: argparse.Namespace
+                       ) -> torch.optim.lr_scheduler.MultiStepLR:
+    """``MultiStepLR(optimizer, --lr_milestones, --scheduler_gamma)``, stepped once at the end of each epoch:
+    the lr of epoch e is ``learning_rate · gamma^(number of milestones <= e)`` (ref: milestones [10])."""
+    milestones = [int(m) for m in (opts.lr_milestones or [])]
+    if any(m < 1 for m in milestones) or milestones != sorted(set(milestones)):
+        raise ValueError(f"option lr_milestones: expected increasing epoch numbers >= 1, got {milestones}")
+    return torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones, opts.scheduler_gamma)
+
+
 # --------------------------------------------------------------------------------------------------
 # Trainer
 # --------------------------------------------------------------------------------------------------
@@ -255,9 +265,7 @@ class Trainer:
             net.to(self.device)
         self.params = [p for net in self.nets.values() for p in net.trainable_parameters()]
         self.optimizer = torch.optim.Adam(self.params, lr=opts.learning_rate, betas=(0.9, 0.999))
-        milestones = list(range(opts.scheduler_step_size, max(opts.num_epochs, opts.scheduler_step_size) + 1,
-                                opts.scheduler_step_size))
-        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, milestones, opts.scheduler_gamma)
+        self.scheduler = build_lr_scheduler(self.optimizer, opts)
         self.model = EndoUFMModel(self.nets, opts)
         self.step_model: nn.Module = self.model
         if self.distributed:
@@ -375,6 +383,7 @@ class Trainer:
                 raise NonFiniteLossError(msg + f"; the last good weights are in {self.models_dir}/weights_last")
             self.optimizer.zero_grad(set_to_none=True)
             total.backward()
+            lr = self.optimizer.param_groups[0]["lr"]  # the rate this step used
             self.optimizer.step()
             self.step += 1
             self.start_batch += 1
@@ -382,7 +391,7 @@ class Trainer:
             self.history.append(record)
             if self.is_main:
                 with open(os.path.join(self.run_dir, "losses.jsonl"), "a") as f:
-                    f.write(json.dumps(dict(record, step=self.step, epoch=self.epoch)) + "\n")
+                    f.write(json.dumps(dict(record, step=self.step, epoch=self.epoch, lr=lr)) + "\n")
             bar.set_postfix(loss=f"{record['total']:.4f}", step=self.step)
             if self.is_main and (self.step % opts.log_frequency == 0 or self.step == 1):
                 self.log("train", record, inputs, outputs)

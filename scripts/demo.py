@@ -83,7 +83,7 @@ def main(argv=None) -> dict:
 
     epochs = 1000  # --max_steps ends the run
     run([py, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps", str(args.steps),
-         "--num_epochs", str(epochs), "--scheduler_step_size", str(epochs)])
+         "--num_epochs", str(epochs), "--lr_milestones"])  # no value: a constant rate
 
     results = {}
     for name in ("weights_init", "weights_last"):

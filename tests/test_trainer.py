@@ -196,3 +196,28 @@ def test_validation_reports_depth_metrics_when_val_has_gt_and_selects_on_them(ti
     best = json.load(open(os.path.join(opts.log_dir, opts.model_name, "models", "best.json")))
     assert best["criterion"] == "val depth/abs_rel"
     assert os.path.isdir(os.path.join(opts.log_dir, opts.model_name, "models", best["weights"]))
+
+
+def test_lr_is_decayed_once_after_epoch_10_and_logged_per_step(tiny_opts, synthetic, tmp_path):
+    """Paper §IV-A / the authors' MultiStepLR([10], 0.1) stepped per epoch: 30 epochs run at
+    [1e-4] * 10 + [1e-5] * 20 (not a decay every 10 epochs). One step per epoch, read from losses.jsonl."""
+    from endoufm.datasets import build_dataset
+    from endoufm.options import options_from_dict
+
+    assert options_from_dict({}).lr_milestones == [10]  # the default is the single decay
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, num_epochs=30, learning_rate=1e-4,
+                      lr_milestones=[10], scheduler_gamma=0.1, save_frequency=1000, height=32, width=48,
+                      sam_input_size=[32, 48], batch_size=1, frame_ids=[0, 1], scales=[0])
+    train = build_dataset(opts, "train", is_train=False)
+    datasets = {"train": torch.utils.data.Subset(train, [0]), "val": torch.utils.data.Subset(train, [])}
+    Trainer(opts, datasets=datasets).train()
+    with open(os.path.join(opts.log_dir, opts.model_name, "losses.jsonl")) as f:
+        records = [json.loads(line) for line in f]
+    assert [r["epoch"] for r in records] == list(range(30))
+    assert [r["lr"] for r in records] == pytest.approx([1e-4] * 10 + [1e-5] * 20, rel=1e-12)
+
+
+def test_lr_milestones_must_increase(tiny_opts, synthetic, tmp_path):
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lr_milestones=[20, 10])
+    with pytest.raises(ValueError, match="lr_milestones"):
+        Trainer(opts)
