@@ -46,6 +46,7 @@ __all__ = [
 SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
 MES_VARIANTS = ("reference", "paper")
+MES_DISP_EPS = 1e-7  # d̄ = disp / (per-image mean + 1e-7), as the authors' code
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -207,14 +208,15 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tens
 
 
 def mask_guided_smoothness(disp: torch.Tensor, image: torch.Tensor, labels: torch.Tensor,
-                           variant: str = "reference", min_pixels: int = 10,
-                           disp_mean: str = "batch") -> torch.Tensor:
+                           variant: str = "reference", min_pixels: int = 10) -> torch.Tensor:
     """L_mes, the mask-guided edge-aware smoothness (paper eq. (6); REFERENCE §5). Scalar.
 
     Inputs: ``disp`` ``B×1×H×W`` (the finest disparity, scale 0), ``image`` ``B×3×H×W`` (I_t), ``labels``
     ``B×H×W`` int64 label map (≥ 0; one region per value; from SAM's automatic mask generator).
 
-    With d̄ = disp / mean(disp) and, at pixel p = (y, x) of image b,
+    With d̄ = disp / (mean_{H,W}(disp) + 1e-7), the mean taken per image (the authors' code, monodepth2's
+    ``disp.mean(2, True).mean(3, True)`` normalisation: one image's disparity scale does not change another's
+    loss), and, at pixel p = (y, x) of image b,
     ``e_x(p) = |d̄(y,x) − d̄(y,x+1)|·e^{−mean_c|I(y,x) − I(y,x+1)|}`` (0 in the last column) and the same
     ``e_y(p)`` with the pixel below (0 in the last row) — a gradient pair belongs to its left / top pixel:
 
@@ -227,9 +229,6 @@ def mask_guided_smoothness(disp: torch.Tensor, image: torch.Tensor, labels: torc
       e_x(p) (e_y(p)) is dropped when p and its right (lower) neighbour have different labels. |M_i|, the
       ``min_pixels`` test and L are unchanged.
 
-    ``disp_mean``: ``"batch"`` divides by the mean over the whole batch tensor (REFERENCE §5 writes
-    ``disp_0/mean(disp_0)``, no per-image axis), ``"image"`` by each image's own mean (monodepth2's
-    ``get_smooth_loss`` normalisation). The two agree for B = 1.
     Vectorised over labels (``scatter_add`` / ``bincount``): no Python loop over regions.
     """
     if variant not in MES_VARIANTS:
@@ -247,12 +246,7 @@ def mask_guided_smoothness(disp: torch.Tensor, image: torch.Tensor, labels: torc
     if labels.numel() and int(labels.min()) < 0:
         raise ValueError("mask_guided_smoothness: labels must be ≥ 0 (one non-negative id per region)")
 
-    if disp_mean == "batch":
-        norm_disp = disp / disp.mean()
-    elif disp_mean == "image":
-        norm_disp = disp / disp.mean(dim=(2, 3), keepdim=True)
-    else:
-        raise ValueError(f"mask_guided_smoothness: disp_mean must be 'batch' or 'image', got '{disp_mean}'")
+    norm_disp = disp / (disp.mean(dim=(2, 3), keepdim=True) + MES_DISP_EPS)
 
     term_x, term_y = _gradient_terms(norm_disp, image)                     # B×1×H×(W−1), B×1×(H−1)×W
     term_x, term_y = term_x[:, 0], term_y[:, 0]

@@ -38,15 +38,14 @@ def np_pe(pred: np.ndarray, target: np.ndarray, alpha: float = 0.85) -> np.ndarr
             + (1 - alpha) * np.abs(pred - target).mean(1, keepdims=True))
 
 
-def loop_mes(disp: np.ndarray, image: np.ndarray, labels: np.ndarray, variant: str, min_pixels: int,
-             disp_mean: str = "batch") -> float:
-    """L_mes by a direct per-label, per-pixel loop (REFERENCE §5 description)."""
+def loop_mes(disp: np.ndarray, image: np.ndarray, labels: np.ndarray, variant: str, min_pixels: int) -> float:
+    """L_mes by a direct per-label, per-pixel loop (REFERENCE §5 description); d̄ = disp / (mean of that
+    image's disparity + 1e-7), as the authors' code."""
     disp = disp.astype(np.float64)
     image = image.astype(np.float64)
-    if disp_mean == "batch":
-        d = disp / disp.mean()
-    else:
-        d = disp / disp.mean(axis=(2, 3), keepdims=True)
+    d = np.empty_like(disp)
+    for n in range(disp.shape[0]):
+        d[n] = disp[n] / (disp[n].mean() + 1e-7)
     b, _, h, w = disp.shape
     num = int(labels.max()) + 1
     total = 0.0
@@ -227,15 +226,41 @@ def _labels_with_absent_and_small():
 
 
 @pytest.mark.parametrize("variant", ["reference", "paper"])
-@pytest.mark.parametrize("disp_mean", ["batch", "image"])
-def test_mask_guided_smoothness_matches_loop(variant, disp_mean):
+def test_mask_guided_smoothness_matches_loop(variant):
     labels = _labels_with_absent_and_small()
     disp = torch.rand(2, 1, 6, 7, dtype=torch.float64)
     image = torch.rand(2, 3, 6, 7, dtype=torch.float64)
-    value = L.mask_guided_smoothness(disp, image, labels, variant=variant, min_pixels=10, disp_mean=disp_mean)
-    expected = loop_mes(disp.numpy(), image.numpy(), labels.numpy(), variant, 10, disp_mean)
+    value = L.mask_guided_smoothness(disp, image, labels, variant=variant, min_pixels=10)
+    expected = loop_mes(disp.numpy(), image.numpy(), labels.numpy(), variant, 10)
     assert value.dim() == 0
     assert float(value) == pytest.approx(expected, rel=1e-12, abs=1e-14)
+
+
+@pytest.mark.parametrize("variant", ["reference", "paper"])
+def test_mask_guided_smoothness_normalises_each_image_by_its_own_mean(variant):
+    # the disparity of one image times 3 leaves L_mes unchanged (d̄ = disp / (per-image mean + 1e-7))
+    labels = _labels_with_absent_and_small()
+    disp = torch.rand(2, 1, 6, 7, dtype=torch.float64) + 0.1
+    image = torch.rand(2, 3, 6, 7, dtype=torch.float64)
+    scaled = disp.clone()
+    scaled[1] *= 3.0
+    a = float(L.mask_guided_smoothness(disp, image, labels, variant=variant, min_pixels=10))
+    b = float(L.mask_guided_smoothness(scaled, image, labels, variant=variant, min_pixels=10))
+    assert a > 0 and b == pytest.approx(a, rel=1e-6)
+
+
+def test_mask_guided_smoothness_batch_of_one_is_the_formula():
+    # one image, one region of 3 x 2 pixels: L_mes = (sum of the 7 pair terms) / 6 pixels / 1 label,
+    # with d̄ = disp / (mean + 1e-7), e_x = |Δx d̄| e^{-mean_c |Δx I|}, e_y likewise
+    disp = torch.tensor([[[[1.0, 2.0], [4.0, 3.0], [0.5, 1.5]]]], dtype=torch.float64)   # 1×1×3×2
+    image = torch.zeros(1, 3, 3, 2, dtype=torch.float64)
+    image[0, :, :, 1] = 0.3                                                             # |Δx I| = 0.3
+    labels = torch.zeros(1, 3, 2, dtype=torch.int64)
+    d = disp[0, 0].numpy() / (disp.mean().item() + 1e-7)
+    ex = sum(abs(d[y, 0] - d[y, 1]) * np.exp(-0.3) for y in range(3))
+    ey = sum(abs(d[y, x] - d[y + 1, x]) for y in range(2) for x in range(2))
+    value = float(L.mask_guided_smoothness(disp, image, labels, "reference", min_pixels=1))
+    assert value == pytest.approx((ex + ey) / 6, rel=1e-12)
 
 
 def test_mask_guided_smoothness_skipped_labels_still_counted():
@@ -244,7 +269,7 @@ def test_mask_guided_smoothness_skipped_labels_still_counted():
     image = torch.rand(2, 3, 6, 7, dtype=torch.float64)
     value = float(L.mask_guided_smoothness(disp, image, labels, "reference", min_pixels=10))
     # by hand: labels 0, 1, 2, 4 kept, 3 absent and 5 (3 px) skipped, the sum divided by max label + 1 = 6
-    d = disp.numpy() / disp.numpy().mean()
+    d = disp.numpy() / (disp.numpy().mean(axis=(1, 2, 3), keepdims=True) + 1e-7)  # per image
     im = image.numpy()
     lab = labels.numpy()
     per_label = []
@@ -277,8 +302,9 @@ def test_mask_guided_smoothness_paper_variant_excludes_border_pairs():
     paper = float(L.mask_guided_smoothness(disp, image, labels, "paper", min_pixels=1))
     ref = float(L.mask_guided_smoothness(disp, image, labels, "reference", min_pixels=1))
     assert paper == pytest.approx(0.0, abs=1e-15)
-    # ref: d̄ = disp / 2; the 4 border pairs (|1/2 − 3/2| = 1, e^0 = 1) belong to label 0 (left pixel, 8 px)
-    assert ref == pytest.approx((4 * 1.0 / 8 + 0.0) / 2, rel=1e-12)
+    # ref: d̄ = disp / (2 + 1e-7); the 4 border pairs (|1 − 3| / (2 + 1e-7), e^0 = 1) belong to label 0 (left
+    # pixel, 8 px)
+    assert ref == pytest.approx((4 * 2.0 / (2 + 1e-7) / 8 + 0.0) / 2, rel=1e-12)
     # with one region both variants agree
     one = torch.zeros_like(labels)
     assert float(L.mask_guided_smoothness(disp, image, one, "paper", 1)) == pytest.approx(
