@@ -110,7 +110,8 @@ def add_depth_options(p: argparse.ArgumentParser) -> None:
                    choices=["rvlora", "lora", "vera", "dvlora", "none"], help="adapter of the depth ViT")
     g.add_argument("--adapter_rank", type=int, default=4, help="adapter rank r (depth ViT)")
     g.add_argument("--adapter_alpha", type=float, default=4.0,
-                   help="adapter scale numerator: s = alpha / r (ref RVLoRA: 4 -> s = 1; ref LoRA: 1)")
+                   help="adapter scale numerator: s = alpha / r (ref RVLoRA / DV-LoRA: alpha = r, s = 1 at every "
+                        "rank; ref LoRA: 1 at r 4)")
     g.add_argument("--adapter_init", type=str, default="kaiming_uniform",
                    choices=["kaiming_uniform", "kaiming_normal", "uniform"],
                    help="initialisation of the a/b (u/v) vectors of RVLoRA / DV-LoRA")

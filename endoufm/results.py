@@ -244,8 +244,8 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("targets_attn", "RVLoRA on the attention qkv only", overlay=_abl("targets_attn")),
     Experiment("targets_attn_mlp", "RVLoRA on attention qkv and the MLPs", overlay=_abl("targets_attn_mlp")),
     # Table IX: rank
-    Experiment("rank2", "RVLoRA rank 2 (alpha kept at 4: s = 2)", overlay=_abl("rank2")),
-    Experiment("rank8", "RVLoRA rank 8 (alpha kept at 4: s = 0.5)", overlay=_abl("rank8")),
+    Experiment("rank2", "RVLoRA rank 2 (alpha = rank as the authors: s = 1)", overlay=_abl("rank2")),
+    Experiment("rank8", "RVLoRA rank 8 (alpha = rank as the authors: s = 1)", overlay=_abl("rank8")),
     # Table X: Res-DSC count
     Experiment("res_dsc2", "2 Res-DSC (after the 6th and 12th blocks = 0-based 5, 11)", overlay=_abl("res_dsc2")),
     Experiment("res_dsc12", "12 Res-DSC (after every block)", overlay=_abl("res_dsc12")),

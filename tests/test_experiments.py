@@ -59,6 +59,21 @@ def _tiny(opts: argparse.Namespace) -> argparse.Namespace:
     return o
 
 
+@pytest.mark.parametrize("exp", TRAINED, ids=lambda e: e.name)
+def test_rvlora_and_dvlora_keep_scale_one_at_every_rank(exp):
+    """The authors build RVLoRA and DV-LoRA with lora_alpha = r (s = alpha / r = 1) at every rank (Table IX);
+    the plain LoRA baseline is alpha 1 at r 4 (s = 0.25)."""
+    opts = _opts(exp.configs)
+    for kind, rank, alpha in ((opts.depth_adapter, opts.adapter_rank, opts.adapter_alpha),
+                              (opts.decomp_adapter, opts.decomp_adapter_rank, opts.decomp_adapter_alpha)):
+        if kind in ("rvlora", "dvlora"):
+            assert alpha == rank, f"{exp.name}: {kind} rank {rank} with alpha {alpha} (s = {alpha / rank})"
+        if kind == "lora":
+            assert (rank, alpha) == (4, 1.0), exp.name
+    if exp.name in ("rank2", "rank8"):
+        assert opts.adapter_rank == int(exp.name[-1])
+
+
 def test_every_overlay_file_belongs_to_one_experiment():
     files = sorted(os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "configs", "ablations", "*.yaml")))
     used = sorted(e.overlay for e in EXPERIMENTS.values() if e.overlay)
