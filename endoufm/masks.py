@@ -1,4 +1,6 @@
-"""SAM automatic masks → one lossless integer label map per frame; degradation for the robustness study.
+"""SAM automatic masks → one lossless integer label map per frame; degradation for the robustness study
+(online per batch during training: ``perturb_label_maps``, ``--mask_perturbation online``, as the authors;
+offline per file: ``degrade_label_map``, ``generate_masks.py --degrade``, a separate variant).
 
 Label-map rule (``flatten_masks``)
 ----------------------------------
@@ -20,10 +22,25 @@ from __future__ import annotations
 
 import os
 import zlib
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import (
+    TYPE_CHECKING,
+    Any,
+    Callable,
+    Dict,
+    Iterable,
+    List,
+    Mapping,
+    NamedTuple,
+    Optional,
+    Sequence,
+    Tuple,
+)
 
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:  # torch is imported where the online perturbation runs
+    import torch
 
 __all__ = [
     "MaskError",
@@ -33,6 +50,13 @@ __all__ = [
     "save_label_map",
     "load_label_map",
     "degrade_label_map",
+    "MASK_PERTURBATIONS",
+    "MaskPerturbation",
+    "draw_mask_perturbation",
+    "apply_mask_perturbation",
+    "perturb_label_maps",
+    "dilate_labels",
+    "erode_labels",
     "generate_label_maps",
     "build_sam_generator",
     "LABEL_MAP_EXTS",
@@ -217,6 +241,98 @@ def degrade_label_map(labels: np.ndarray, rng: np.random.Generator, morph_prob: 
         bx = int(rng.integers(0, max(1, w - block_size + 1)))
         out[by:by + block_size, bx:bx + block_size] = int(present[rng.integers(0, len(present))])
     return out
+
+
+# --------------------------------------------------------------------------------------------------
+# online perturbation (Table XIII as the authors run it: per batch, during training)
+# --------------------------------------------------------------------------------------------------
+
+MASK_PERTURBATIONS = ("none", "online")
+
+
+def dilate_labels(ids: torch.Tensor, kernel: int) -> torch.Tensor:
+    """Max-pool of the label ids (``k×k``, stride 1, padding ``k//2``): ``B×H×W`` int64 → ``B×H×W`` int64."""
+    import torch.nn.functional as F
+
+    return F.max_pool2d(ids[:, None].double(), kernel, stride=1, padding=kernel // 2)[:, 0].to(ids.dtype)
+
+
+def erode_labels(ids: torch.Tensor, kernel: int) -> torch.Tensor:
+    """``−max-pool(−ids)`` (a min-pool of the label ids), same window as ``dilate_labels``."""
+    import torch.nn.functional as F
+
+    return (-F.max_pool2d(-ids[:, None].double(), kernel, stride=1, padding=kernel // 2))[:, 0].to(ids.dtype)
+
+
+class MaskPerturbation(NamedTuple):
+    """One draw of the online perturbation, applied alike to every label map of a batch.
+
+    ``kernel``: odd window 3..15 of the dilation/erosion, or None (no morphology); ``dilate``: True = dilate,
+    False = erode; ``blocks``: ``(top, left, height, width, id_offset)`` per noise block, id_offset 1..4.
+    """
+
+    kernel: Optional[int]
+    dilate: bool
+    blocks: Tuple[Tuple[int, int, int, int, int], ...]
+
+
+def _randint(low: int, high: int, generator: Any) -> int:
+    """An integer in ``low .. high-1`` (``random.randint(low, high-1)``; torch RNG)."""
+    import torch
+
+    return int(torch.randint(low, high, (1,), generator=generator))
+
+
+def _rand(generator: Any) -> float:
+    import torch
+
+    return float(torch.rand((), generator=generator))
+
+
+def draw_mask_perturbation(height: int, width: int, generator: Any = None) -> MaskPerturbation:
+    """Draw one perturbation for ``height×width`` label maps (torch RNG: ``generator`` or the global one).
+
+    With probability 0.8: k ~ 3..14, k + 1 if even (so 3..15), dilation or erosion with probability 0.5 each.
+    Then with probability 0.5: 1-3 blocks, each of height and width 10..29 at top-left row 0..H−h−1, column
+    0..W−w−1 (no block where the map is smaller than 11 px), filled with a new id ``max + (1..4)``.
+    """
+    kernel, dilate = None, False
+    if _rand(generator) < 0.8:
+        kernel = _randint(3, 15, generator)
+        kernel += 1 - kernel % 2
+        dilate = _rand(generator) < 0.5
+    blocks = []
+    if _rand(generator) < 0.5:
+        for _ in range(_randint(1, 4, generator)):
+            h, w = _randint(10, 30, generator), _randint(10, 30, generator)
+            if h >= height or w >= width:
+                continue
+            top, left = _randint(0, height - h, generator), _randint(0, width - w, generator)
+            blocks.append((top, left, h, w, _randint(1, 5, generator)))
+    return MaskPerturbation(kernel, dilate, tuple(blocks))
+
+
+def apply_mask_perturbation(labels: torch.Tensor, op: MaskPerturbation) -> torch.Tensor:
+    """``labels`` ``B×H×W`` int64 → perturbed copy: dilate/erode every map with ``op.kernel``, then paint each
+    block into every map with id ``max(labels of the whole batch so far) + id_offset`` (a new region)."""
+    import torch
+
+    with torch.no_grad():
+        out = labels
+        if op.kernel is not None:
+            out = dilate_labels(out, op.kernel) if op.dilate else erode_labels(out, op.kernel)
+        out = out.clone() if out is labels else out
+        for top, left, h, w, offset in op.blocks:
+            out[:, top:top + h, left:left + w] = int(out.max()) + offset
+    return out
+
+
+def perturb_label_maps(labels: torch.Tensor, generator: Any = None) -> torch.Tensor:
+    """One online perturbation of a batch of label maps (``B×H×W`` int64), the same draw for the whole batch;
+    the authors' degraded-mask study (Table XIII). Returns a new tensor; ``labels`` is unchanged."""
+    if labels.dim() != 3:
+        raise MaskError(f"perturb_label_maps: expected B×H×W label maps, got shape {tuple(labels.shape)}")
+    return apply_mask_perturbation(labels, draw_mask_perturbation(labels.shape[1], labels.shape[2], generator))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -176,6 +176,11 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mes_scale_by_num_scales", type=_bool, default=True,
                    help="divide L_mes by the number of scales as ref does (effective 0.00075 at 0.003)")
     g.add_argument("--mes_min_pixels", type=int, default=10, help="L_mes ignores regions smaller than this")
+    g.add_argument("--mask_perturbation", type=str, default="none", choices=["none", "online"],
+                   help="'online': degrade the target's SAM label maps of every training batch before L_mes, as the "
+                        "authors' Table XIII (p 0.8 dilation/erosion with an odd 3..15 kernel, p 0.5 one to three "
+                        "10..29 px blocks of new ids; one draw per batch from --seed and the step); 'none': as "
+                        "loaded")
     g.add_argument("--ssim_weight", type=float, default=0.85, help="SSIM share of the photometric error")
 
 

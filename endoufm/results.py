@@ -253,14 +253,18 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("mes_1e-3", "λ_mes = 0.001", overlay=_abl("mes_1e-3")),
     Experiment("mes_1e-2", "λ_mes = 0.01", overlay=_abl("mes_1e-2")),
     # Table XIII: degraded masks
-    Experiment("masks_degraded", "L_mes with degraded SAM masks (random dilation/erosion + block noise)",
+    Experiment("masks_degraded", "L_mes with SAM masks degraded online, per batch, as the authors (random "
+               "dilation/erosion + block noise; --mask_perturbation online)", overlay=_abl("masks_online")),
+    Experiment("masks_degraded_offline", "L_mes with SAM mask files degraded once, offline (a variant, not the "
+               "authors' procedure)",
                extra_args=("--mask_dir", "$SCARED/sam_masks_degraded"),
                prepare=("python scripts/generate_masks.py --data_path \"$SCARED\" --split endovis --degrade "
                         "--source_mask_dir \"$SCARED/sam_masks\" --mask_dir \"$SCARED/sam_masks_degraded\"",),
-               notes="The masks are the normal ones (docs/reproduction.md §3, `$SCARED/sam_masks`) degraded by "
+               notes="Not in the paper's table: the authors perturb the masks online (`masks_degraded`). Here the "
+                     "normal masks (docs/reproduction.md §3, `$SCARED/sam_masks`) are degraded once by "
                      "scripts/generate_masks.py --degrade (random dilation/erosion of every region up to 5 px and "
                      "16 px noise blocks over 5 % of the image, seeded per frame from --seed; see its --degrade_* "
-                     "options); only --mask_dir changes, so there is no overlay file."),
+                     "options), so every epoch sees the same degraded map; only --mask_dir changes."),
 )}
 
 OURS = (0.050, 0.317, 4.141, 0.070, 0.982, 0.999, 1.000)
@@ -956,6 +960,28 @@ NOT_REPRODUCIBLE = """\
 """
 
 
+def _experiment_section(exp: Experiment, root: str) -> List[str]:
+    """The ``### name`` section of one experiment in docs/experiments.md: what it changes, its commands."""
+    out = [f"### `{exp.name}` — {exp.summary}\n"]
+    if exp.overlay:
+        opts = _overlay_options(os.path.join(root, exp.overlay))
+        changes = ", ".join(f"`{k}: {json.dumps(v)}`" for k, v in opts.items())
+        out.append(f"Overlay `{exp.overlay}`: {changes}.")
+    elif exp.trains:
+        out.append(f"Base config `{exp.base}` as it is.")
+    else:
+        out.append("Evaluation only (no training).")
+    missing = [f"`--{c}`" for c in ALL_CKPTS if c not in exp.checkpoints]
+    if exp.trains and missing:
+        out.append(f"Not pretrained (left out of the command): {', '.join(missing)}.")
+    if exp.extra_args:
+        out.append(f"Extra options: `{' '.join(exp.extra_args)}`.")
+    if exp.notes:
+        out.append(exp.notes)
+    out += ["", _commands_block(exp), ""]
+    return out
+
+
 def render_experiments_doc() -> str:
     """The whole ``docs/experiments.md`` (from the registry and the overlay files)."""
     root = _repo_root()
@@ -975,26 +1001,12 @@ def render_experiments_doc() -> str:
             if r.run is None or r.run in described:
                 continue
             described.add(r.run)
-            exp = EXPERIMENTS[r.run]
-            out.append(f"### `{exp.name}` — {exp.summary}\n")
-            if exp.overlay:
-                opts = _overlay_options(os.path.join(root, exp.overlay))
-                changes = ", ".join(f"`{k}: {json.dumps(v)}`" for k, v in opts.items())
-                out.append(f"Overlay `{exp.overlay}`: {changes}.")
-            elif exp.trains:
-                out.append(f"Base config `{exp.base}` as it is.")
-            else:
-                out.append("Evaluation only (no training).")
-            missing = [f"`--{c}`" for c in ALL_CKPTS if c not in exp.checkpoints]
-            if exp.trains and missing:
-                out.append(f"Not pretrained (left out of the command): {', '.join(missing)}.")
-            if exp.extra_args:
-                out.append(f"Extra options: `{' '.join(exp.extra_args)}`.")
-            if exp.notes:
-                out.append(exp.notes)
-            out.append("")
-            out.append(_commands_block(exp))
-            out.append("")
+            out.extend(_experiment_section(EXPERIMENTS[r.run], root))
+    variants = [e for e in EXPERIMENTS.values() if e.name not in described]
+    if variants:
+        out.append("## Variants (not rows of the paper's tables)\n")
+        for exp in variants:
+            out.extend(_experiment_section(exp, root))
     out.append(DISCUSSION)
     out.append(NOT_REPRODUCIBLE)
     return "\n".join(out).rstrip() + "\n"

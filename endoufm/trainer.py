@@ -200,6 +200,13 @@ def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Names
     return outputs, total, terms
 
 
+def mask_perturbation_rng(seed: int, step: int) -> torch.Generator:
+    """The CPU generator of step ``step``'s online mask perturbation (``--mask_perturbation online``): a
+    function of (seed, step) alone, so a resumed run and every DDP process draw the same perturbation."""
+    state = np.random.SeedSequence([int(seed), 0x4D41534B, int(step)]).generate_state(1, np.uint64)[0]
+    return torch.Generator().manual_seed(int(state))
+
+
 class EndoUFMModel(nn.Module):
     """The four networks as one module, so one DDP wrapper covers a whole step."""
 
@@ -266,6 +273,9 @@ class Trainer:
         self.params = [p for net in self.nets.values() for p in net.trainable_parameters()]
         self.optimizer = torch.optim.Adam(self.params, lr=opts.learning_rate, betas=(0.9, 0.999))
         self.scheduler = build_lr_scheduler(self.optimizer, opts)
+        if opts.mask_perturbation == "online" and opts.lambda_mes <= 0:
+            raise ValueError("option mask_perturbation online perturbs the SAM label maps of L_mes: it needs "
+                             "--lambda_mes > 0 (no masks are loaded otherwise)")
         self.model = EndoUFMModel(self.nets, opts)
         self.step_model: nn.Module = self.model
         if self.distributed:
@@ -364,6 +374,11 @@ class Trainer:
             for net in self.nets.values():
                 net.set_step(self.step)
             inputs = move_to(inputs, self.device)
+            if opts.mask_perturbation == "online":  # Table XIII: the target's label maps, one draw per batch
+                from .masks import perturb_label_maps
+
+                rng = mask_perturbation_rng(opts.seed, self.step)
+                inputs[("mask", 0)] = perturb_label_maps(inputs[("mask", 0)], rng)
             with torch.autocast(self.device.type, dtype=torch.bfloat16,
                                 enabled=opts.amp and self.device.type == "cuda"):
                 outputs, total, terms = self.step_model(inputs)

@@ -7,12 +7,18 @@ import torch
 
 from endoufm.masks import (
     MaskError,
+    MaskPerturbation,
+    apply_mask_perturbation,
     degrade_label_map,
+    dilate_labels,
+    draw_mask_perturbation,
+    erode_labels,
     find_label_map,
     flatten_masks,
     generate_label_maps,
     load_label_map,
     mask_stem,
+    perturb_label_maps,
     save_label_map,
 )
 
@@ -190,3 +196,72 @@ def test_slic_stand_in_generator_gives_sam_style_masks_that_flatten():
     assert labels.min() >= 1  # superpixels cover every pixel: no label 0
     # no region crosses the strong vertical edge
     assert not set(np.unique(labels[:, :30])) & set(np.unique(labels[:, 34:]))
+
+
+# ------------------------------------------------------------------ online perturbation (Table XIII, issue #12)
+
+
+def _window_loop(ids: np.ndarray, k: int, reduce) -> np.ndarray:
+    """Per pixel, ``reduce`` over the k×k window centred on it, clipped at the border (stride 1, pad k//2)."""
+    b, h, w = ids.shape
+    r = k // 2
+    out = np.empty_like(ids)
+    for n in range(b):
+        for y in range(h):
+            for x in range(w):
+                out[n, y, x] = reduce(ids[n, max(0, y - r):y + r + 1, max(0, x - r):x + r + 1])
+    return out
+
+
+@pytest.mark.parametrize("k", [3, 5, 15])
+def test_dilate_is_the_window_max_and_erode_the_window_min_of_the_ids(k):
+    ids = torch.randint(0, 50, (2, 9, 11))
+    d, e = dilate_labels(ids, k), erode_labels(ids, k)
+    assert d.dtype == torch.int64 and d.shape == ids.shape
+    np.testing.assert_array_equal(d.numpy(), _window_loop(ids.numpy(), k, np.max))
+    np.testing.assert_array_equal(e.numpy(), _window_loop(ids.numpy(), k, np.min))
+
+
+def test_perturbation_draws_follow_the_authors_distribution():
+    H, W = 64, 80
+    g = torch.Generator().manual_seed(0)
+    draws = [draw_mask_perturbation(H, W, g) for _ in range(2000)]
+    kernels = [d.kernel for d in draws if d.kernel is not None]
+    # p 0.8: k ~ 3..14, +1 if even -> every odd size 3..15 and nothing else
+    assert set(kernels) == {3, 5, 7, 9, 11, 13, 15}
+    assert len(kernels) / len(draws) == pytest.approx(0.8, abs=0.03)
+    assert np.mean([d.dilate for d in draws if d.kernel is not None]) == pytest.approx(0.5, abs=0.04)
+    with_blocks = [d for d in draws if d.blocks]
+    assert len(with_blocks) / len(draws) == pytest.approx(0.5, abs=0.04)
+    assert {len(d.blocks) for d in with_blocks} == {1, 2, 3}
+    blocks = [b for d in with_blocks for b in d.blocks]
+    assert {h for _, _, h, _, _ in blocks} == set(range(10, 30))
+    assert {w for _, _, _, w, _ in blocks} == set(range(10, 30))
+    assert {o for *_, o in blocks} == {1, 2, 3, 4}
+    for top, left, h, w, _ in blocks:  # top-left in 0..H-h-1, 0..W-w-1
+        assert 0 <= top <= H - h - 1 and 0 <= left <= W - w - 1
+    assert min(t for t, *_ in blocks) == 0 and max(t + h for t, _, h, _, _ in blocks) == H - 1
+
+
+def test_perturbation_applies_one_op_to_the_whole_batch_with_new_ids():
+    labels = torch.randint(0, 7, (3, 40, 50))
+    labels[1] += 20  # image 1 holds the batch's largest id, 26
+    before = labels.clone()
+    op = MaskPerturbation(kernel=5, dilate=False, blocks=((2, 3, 10, 12, 2), (20, 30, 11, 15, 4)))
+    out = apply_mask_perturbation(labels, op)
+    assert torch.equal(labels, before)  # the input is not modified
+    eroded = erode_labels(labels, 5)
+    top = int(eroded.max())
+    assert torch.equal(out[:, 2:12, 3:15], torch.full((3, 10, 12), top + 2))  # new id: batch max + offset
+    assert torch.equal(out[:, 20:31, 30:45], torch.full((3, 11, 15), top + 2 + 4))  # > every id before it
+    keep = torch.ones(40, 50, dtype=torch.bool)
+    keep[2:12, 3:15] = False
+    keep[20:31, 30:45] = False
+    assert torch.equal(out[:, keep], eroded[:, keep])
+    # nothing drawn: unchanged; and a seeded generator repeats its draw
+    assert torch.equal(apply_mask_perturbation(labels, MaskPerturbation(None, False, ())), labels)
+    a = perturb_label_maps(labels, torch.Generator().manual_seed(5))
+    b = perturb_label_maps(labels, torch.Generator().manual_seed(5))
+    assert torch.equal(a, b)
+    with pytest.raises(MaskError, match="B×H×W"):
+        perturb_label_maps(labels[0])

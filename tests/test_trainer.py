@@ -221,3 +221,55 @@ def test_lr_milestones_must_increase(tiny_opts, synthetic, tmp_path):
     opts = small_opts(tiny_opts, synthetic, tmp_path, lr_milestones=[20, 10])
     with pytest.raises(ValueError, match="lr_milestones"):
         Trainer(opts)
+
+
+class _WithStripes(torch.utils.data.Dataset):
+    """A dataset's samples plus a fixed label map ("mask", 0) of vertical stripes (ids 0..4)."""
+
+    def __init__(self, dataset, height, width):
+        self.dataset = dataset
+        self.labels = (torch.arange(width) * 5 // width).expand(height, width).clone()
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        sample = dict(self.dataset[index])
+        sample[("mask", 0)] = self.labels.clone()
+        return sample
+
+
+def test_online_mask_perturbation_reaches_l_mes_seeded_by_seed_and_step(tiny_opts, synthetic, tmp_path,
+                                                                        monkeypatch):
+    from endoufm import losses
+    from endoufm.datasets import build_dataset
+    from endoufm.masks import perturb_label_maps
+    from endoufm.trainer import mask_perturbation_rng
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.003, max_steps=3, batch_size=1,
+                      height=32, width=48, sam_input_size=[32, 48], frame_ids=[0, 1], scales=[0],
+                      mask_perturbation="online")
+    import copy
+
+    no_files = copy.copy(opts)
+    no_files.lambda_mes = 0.0  # the synthetic data has no mask files: the wrapper supplies the label maps
+    base = _WithStripes(build_dataset(no_files, "train", is_train=False), 32, 48)
+    seen = []
+    real = losses.mask_guided_smoothness
+
+    def record(disp, image, labels, **kwargs):
+        seen.append(labels.clone())
+        return real(disp, image, labels, **kwargs)
+
+    monkeypatch.setattr(losses, "mask_guided_smoothness", record)
+    Trainer(opts, datasets={"train": torch.utils.data.Subset(base, [0, 1, 2]),
+                            "val": torch.utils.data.Subset(base, [])}).train()
+    assert len(seen) == 3
+    stripes = base.labels[None]
+    for step, labels in enumerate(seen):  # the op of step k, drawn from (seed, k) alone, on the loaded map
+        assert torch.equal(labels, perturb_label_maps(stripes, mask_perturbation_rng(opts.seed, step)))
+    assert any(not torch.equal(labels, stripes) for labels in seen)
+
+    opts.lambda_mes = 0.0
+    with pytest.raises(ValueError, match="mask_perturbation"):
+        Trainer(opts)
