@@ -4,9 +4,12 @@ A ``weights_N`` folder holds
 
 - ``opts.json``: the resolved options, enough to rebuild every network (``options.load_options``);
 - ``<name>.pth`` for each network (``depth``, ``decomposition``, ``pose``, ``adjust``): either the full state
-  dict or, with ``trainable_only``, ``{"trainable": {...}, "base_weights": [names], "base_sources": {...}}``
-  (an adapter checkpoint of a few MB; the frozen base weights are rebuilt from the pretrained files named in
-  the options, or from the seeded random initialisation when there were none);
+  dict or, with ``trainable_only``, ``{"own": {...}, "base_weights": [names], "base_source": file}``: every
+  tensor that is not in the pretrained file (trained tensors, frozen random ones such as RVLoRA's u, v and
+  VeRA's shared A, B, the randomly initialised frozen decomposition decoder, BatchNorm statistics) is saved;
+  only the frozen tensors the pretrained file named in the options provides (``pretrained_base_keys``) are
+  left out and rebuilt from it (an adapter checkpoint of a few MB). Without a pretrained file nothing is
+  left out, so a network loads alone, under any ``--seed``, with the same tensors;
 - ``training_state.pth`` (training checkpoints only): optimiser, scheduler, epoch, step, RNG states.
 
 Folders are written to a temporary sibling and renamed into place, so a killed process never leaves a
@@ -21,7 +24,7 @@ import os
 import random
 import shutil
 import tempfile
-from typing import Any, Dict, Iterable, Optional, Tuple
+from typing import Any, Dict, Iterable, Optional, Set, Tuple
 
 import numpy as np
 import torch
@@ -66,19 +69,39 @@ def _atomic_folder(folder: str):
     return _Ctx()
 
 
+def pretrained_base_keys(net: nn.Module, base_source: Optional[str]) -> Set[str]:
+    """State-dict keys of ``net`` whose values the pretrained file ``base_source`` gives and that never train
+    (the network's ``pretrained_tensors()`` less its ``trainable_parameters()``): what a trainable-only
+    checkpoint leaves out. Empty without a pretrained file (random weights are saved, never re-drawn)."""
+    if not base_source or not hasattr(net, "pretrained_tensors"):
+        return set()
+    frozen = {id(t) for t in net.pretrained_tensors()} - {id(p) for p in net.trainable_parameters()}
+    return {k for k, v in net.state_dict(keep_vars=True).items() if id(v) in frozen}
+
+
 def network_state(net: nn.Module, trainable_only: bool, base_source: Optional[str]) -> Dict[str, Any]:
-    """What ``<name>.pth`` holds for one network."""
+    """What ``<name>.pth`` holds for one network: the full state dict, or with ``trainable_only``
+    ``{"own": every tensor not in the pretrained file (trained, frozen random such as RVLoRA's u, v or VeRA's
+    A, B, randomly initialised frozen layers, BatchNorm statistics), "base_weights": [names rebuilt from the
+    file], "base_source": the file}``."""
     net = _unwrap(net)
     state = net.state_dict()
     if not trainable_only:
         return state
-    ids = {id(p) for p in net.trainable_parameters()}
-    names = {n for n, p in net.named_parameters() if id(p) in ids}
+    base = pretrained_base_keys(net, base_source)
     return {
-        "trainable": {k: v for k, v in state.items() if k in names},
-        "base_weights": sorted(k for k in state if k not in names),
+        "own": {k: v for k, v in state.items() if k not in base},
+        "base_weights": sorted(base),
         "base_source": base_source,
     }
+
+
+def _own_tensors(obj: Any) -> Optional[Dict[str, Any]]:
+    """The saved tensors of a trainable-only file (``"own"``; ``"trainable"`` in files of older versions),
+    or None for a full state dict."""
+    if isinstance(obj, dict) and "base_weights" in obj:
+        return obj.get("own", obj.get("trainable"))
+    return None
 
 
 def save_networks(folder: str, nets: Dict[str, nn.Module], opts: argparse.Namespace,
@@ -112,15 +135,16 @@ def load_network_state(net: nn.Module, path: str) -> None:
         raise FileNotFoundError(f"network weights not found: {path}")
     obj = torch.load(path, map_location="cpu", weights_only=True)
     net = _unwrap(net)
-    if isinstance(obj, dict) and "trainable" in obj and "base_weights" in obj:
+    saved = _own_tensors(obj)
+    if saved is not None:
         own = net.state_dict()
         base = set(obj["base_weights"])
-        expected_base = set(own) - set(obj["trainable"])
+        expected_base = set(own) - set(saved)
         if base != expected_base:
             diff = sorted(base ^ expected_base)[:10]
             raise CheckpointKeyError(f"{path}: its base-weight names do not match the rebuilt network "
                                      f"(architecture differs), e.g. {diff}")
-        load_strict(net, obj["trainable"], path, ignore_missing=base)
+        load_strict(net, saved, path, ignore_missing=base)
     else:
         load_strict(net, obj, path)
 
@@ -143,13 +167,13 @@ def load_networks(folder: str, names: Iterable[str] = ("depth",), device: Any = 
             raise FileNotFoundError(f"{folder} has no {name}.pth (networks present: "
                                     f"{sorted(f[:-4] for f in os.listdir(folder) if f.endswith('.pth'))})")
         obj = torch.load(path, map_location="cpu", weights_only=True)
-        trainable_only = isinstance(obj, dict) and "base_weights" in obj
+        needs_base = _own_tensors(obj) is not None and bool(obj["base_weights"])
         opt = PRETRAINED_OPTIONS.get(name)
-        if opt is not None and not trainable_only:
-            setattr(build_opts, opt, None)  # the full state dict overwrites the pretrained weights anyway
+        if opt is not None and not needs_base:
+            setattr(build_opts, opt, None)  # the file holds every tensor: the pretrained weights are overwritten
         elif opt is not None and getattr(opts, opt):
             if not os.path.isfile(getattr(opts, opt)):
-                raise FileNotFoundError(f"{path} holds trainable tensors only; its base weights come from "
+                raise FileNotFoundError(f"{path} leaves out the frozen pretrained tensors; they come from "
                                         f"--{opt} {getattr(opts, opt)}, which does not exist here")
     nets = build_seeded(build_opts, names)
     for name, net in nets.items():

@@ -204,7 +204,8 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--resume", type=str, nargs="?", const="last", default=None,
                    help="continue a run: a weights_N folder, or no value for <run>/models/weights_last")
     g.add_argument("--save_trainable_only", type=_bool, default=False,
-                   help="checkpoints hold trainable tensors only, plus the names of the frozen base weights")
+                   help="checkpoints leave out the frozen tensors the pretrained files provide (rebuilt from "
+                        "them on load) and hold every other tensor (trained, frozen random, statistics)")
     g.add_argument("--skip_nonfinite", action="store_true",
                    help="skip a step with a non-finite loss instead of stopping the run")
     g.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA")

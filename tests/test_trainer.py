@@ -109,12 +109,13 @@ def test_run_folder_checkpoints_and_exact_resume(tiny_opts, synthetic, tmp_path)
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=k)
 
 
-def test_trainable_only_checkpoint_is_small_and_loads(tiny_opts, synthetic, tmp_path):
+def test_trainable_only_checkpoint_of_a_run_loads(tiny_opts, synthetic, tmp_path):
     opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, max_steps=1, save_trainable_only=True)
     Trainer(opts).train()
     folder = os.path.join(opts.log_dir, opts.model_name, "models", "weights_last")
     obj = torch.load(os.path.join(folder, "depth.pth"), weights_only=True)
-    assert set(obj) == {"trainable", "base_weights", "base_source"} and obj["base_weights"]
+    # no pretrained file named: nothing can be rebuilt from one, every tensor is saved (tests/test_adapter_checkpoints)
+    assert set(obj) == {"own", "base_weights", "base_source"} and obj["base_weights"] == []
     _, nets = load_networks(folder, ("depth", "decomposition"))
     assert set(nets) == {"depth", "decomposition"}
 

@@ -16,7 +16,8 @@ view, i.e. U(−1, 1) (the authors'); "kaiming_normal" = kaiming_normal(a=√5) 
 variance); "uniform" = U(0, 1) (``nn.init.uniform_``'s default).
 
 Each adapter keeps the wrapped layer as ``.base`` (``base.weight``, ``base.bias``), lists the tensors that
-train at any point of a run in ``trainable_parameters()``, switches phases in ``set_step(step)`` and
+train at any point of a run in ``trainable_parameters()`` and every tensor it adds (trained or frozen random)
+in ``own_parameters()``, switches phases in ``set_step(step)`` and
 folds itself into a plain ``nn.Linear`` with ``merged()`` (no inference latency).
 """
 
@@ -124,6 +125,12 @@ class Adapter(nn.Module):
     def trainable_parameters(self) -> List[nn.Parameter]:
         """Every tensor of this adapter that trains at some point of a run (never ``base``)."""
         raise NotImplementedError
+
+    def own_parameters(self) -> List[nn.Parameter]:
+        """Every tensor this adapter adds to its base layer (A, B, u, v; VeRA's shared A, B, d, b), trained or
+        frozen: none of them is in a pretrained file, so a checkpoint must hold them all."""
+        base = {id(p) for p in self.base.parameters()}
+        return [p for p in self.parameters() if id(p) not in base]
 
     def set_step(self, step: int) -> None:
         """Switch phase-dependent ``requires_grad`` flags (DV-LoRA); a no-op for the other kinds."""

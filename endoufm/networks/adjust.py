@@ -35,5 +35,9 @@ class ShadingAdjustNet(nn.Module):
     def trainable_parameters(self) -> List[nn.Parameter]:
         return list(self.parameters())
 
+    def pretrained_tensors(self) -> List[nn.Parameter]:
+        """None: Φ_L has no pretrained file."""
+        return []
+
     def set_step(self, step: int) -> None:
         """No phase-dependent tensors."""

@@ -186,6 +186,12 @@ class DecompositionNet(nn.Module):
         for adapter in self.adapters().values():
             adapter.set_step(step)
 
+    def pretrained_tensors(self) -> List[torch.Tensor]:
+        """The tensors a SAM / MedSAM file provides: the image encoder (adapted layers' ``base`` included);
+        not the adapters' own tensors, Res-DSC, the (randomly initialised) DPT decoder or the heads."""
+        own = {id(p) for a in self.adapters().values() for p in a.own_parameters()}
+        return [t for t in (*self.encoder.parameters(), *self.encoder.buffers()) if id(t) not in own]
+
     def sam_input(self, x: torch.Tensor) -> torch.Tensor:
         """The encoder input ``B×3×sam_H×sam_W``: the authors' double resize (via the depth net's
         H/16·14×W/16·14) or a single one (``input_resize="direct"``); bilinear, align_corners=True."""

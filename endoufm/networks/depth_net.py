@@ -189,6 +189,13 @@ class DepthNet(nn.Module):
         for adapter in self.adapters().values():
             adapter.set_step(step)
 
+    def pretrained_tensors(self) -> List[torch.Tensor]:
+        """The tensors an official Depth Anything file provides: the ViT (adapted layers' ``base`` included)
+        and the DPT reassemble/fusion; not the adapters' own tensors, Res-DSC or the four heads."""
+        own = {id(p) for a in self.adapters().values() for p in a.own_parameters()}
+        return [t for m in (self.encoder, self.depth_head) for t in (*m.parameters(), *m.buffers())
+                if id(t) not in own]
+
     def parameter_breakdown(self) -> Dict[str, Dict[str, int]]:
         """Parameter counts per part: {"vit", "adapters", "res_dsc", "dpt", "heads"} → {"total", "trainable"}.
 

@@ -164,5 +164,10 @@ class PoseNet(nn.Module):
     def trainable_parameters(self) -> List[nn.Parameter]:
         return list(self.parameters())
 
+    def pretrained_tensors(self) -> List[torch.Tensor]:
+        """The weights a torchvision ResNet file provides (the encoder's parameters; they all train, and the
+        BatchNorm statistics change in training, so a checkpoint keeps every tensor of this network)."""
+        return list(self.encoder.parameters())
+
     def set_step(self, step: int) -> None:
         """No phase-dependent tensors."""
