@@ -6,8 +6,6 @@ import os
 import subprocess
 import sys
 
-import pytest
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "scripts", "count_params.py")
 
@@ -41,8 +39,6 @@ def test_all_four_networks_from_the_command_line(tmp_path):
     out = tmp_path / "tiny.json"
     proc = subprocess.run([sys.executable, SCRIPT, "--config", os.path.join(ROOT, "configs", "tiny.yaml"),
                            "--output_json", str(out)], capture_output=True, text=True, cwd=str(tmp_path))
-    if proc.returncode != 0 and "NotImplementedError" in proc.stderr:
-        pytest.skip("a network builder other than build_depth_net is not implemented yet")
     assert proc.returncode == 0, proc.stderr
     counts = json.loads(out.read_text())
     assert list(counts) == ["depth", "decomposition", "pose", "adjust"]
