@@ -353,12 +353,17 @@ def interleaved_timing_child(spec: Dict[str, Any]) -> Dict[str, Any]:
             "pair_speedups": [ratio(u, o) for u, o in zip(times[False], times[True])]}
 
 
+GRAD_NOISE_FLOOR = 1e-6  # compare_step_results: gradients below this share of the step's norm are rounding noise
+
+
 def compare_step_results(path_a: str, path_b: str, loss_rtol: float, grad_rtol: float) -> Dict[str, Any]:
     """Compare two first-step records written by ``train_steps_child`` (a = optimised, b = reference).
 
     Loss: ``|a − b| ≤ loss_rtol·|b|`` for the total and every term. Gradients: the same set of trainable
-    tensors has a gradient, and for each ``‖g_a − g_b‖ ≤ grad_rtol·‖g_b‖`` (tensors with ``‖g_b‖ = 0``
-    must have ``g_a = 0``). Returns the verdict (``match``) with the largest relative differences.
+    tensors has a gradient, and for each ``‖g_a − g_b‖ ≤ grad_rtol·max(‖g_b‖, GRAD_NOISE_FLOOR·‖g‖)``, ‖g‖
+    the norm of all of the reference's gradients: a tensor whose gradient is a millionth of the step's (e.g. a
+    CBAM spatial-attention bias at 1e-10) sits at float32 rounding level, where a relative error says nothing.
+    Returns the verdict (``match``) with the largest relative differences.
     """
     a = torch.load(path_a, map_location="cpu", weights_only=False)
     b = torch.load(path_b, map_location="cpu", weights_only=False)
@@ -374,10 +379,12 @@ def compare_step_results(path_a: str, path_b: str, loss_rtol: float, grad_rtol: 
     same_set = set(ga) == set(gb)
     worst_name, worst = None, 0.0
     num = den = 0.0
+    floor = GRAD_NOISE_FLOOR * sum(float(g.norm()) ** 2 for g in gb.values()) ** 0.5
     for name in sorted(set(ga) & set(gb)):
         diff = float((ga[name] - gb[name]).norm())
         ref = float(gb[name].norm())
-        r = diff / ref if ref > 0 else (0.0 if diff == 0 else float("inf"))
+        scale = max(ref, floor)
+        r = diff / scale if scale > 0 else (0.0 if diff == 0 else float("inf"))
         num += diff ** 2
         den += ref ** 2
         if r > worst:

@@ -151,4 +151,4 @@ class ResDSC(nn.Module):
         z = y * torch.sigmoid(attn[0] + attn[1])[:, None, None, :]  # y·CA(y)
         maps = torch.stack((z.amax(dim=-1), z.mean(dim=-1)), 1)  # B×2×h×w
         z = z * torch.sigmoid(self.cbam.spatial.conv(maps)).permute(0, 2, 3, 1)
-        return x + y + z  # CBAM's own residual (y), then the block's (x)
+        return z + y + x  # CBAM's own residual (y), then the block's (x), in the order of forward()
