@@ -83,6 +83,20 @@ def test_stored_options_of_another_version_are_an_error(tmp_path):
         load_options(str(tmp_path))
 
 
+def test_stored_options_with_the_retired_scheduler_step_size_still_load(tmp_path):
+    # runs of older versions stored scheduler_step_size (replaced by lr_milestones): their weights still load
+    data = dict(vars(options_from_dict({})), scheduler_step_size=10)
+    (tmp_path / "opts.json").write_text(json.dumps(data))
+    back = load_options(str(tmp_path))
+    assert back.lr_milestones == [10] and not hasattr(back, "scheduler_step_size")
+
+
+def test_paper_configs_decay_the_learning_rate_once_after_epoch_10():
+    for name in ("endoufm_scared.yaml", "endoufm_hamlyn.yaml"):
+        opts = parse_options(["--config", os.path.join(ROOT, "configs", name)])
+        assert opts.lr_milestones == [10] and opts.scheduler_gamma == 0.1 and opts.num_epochs == 30, name
+
+
 def test_each_option_is_defined_once_with_help():
     parser = build_parser(GROUPS.keys())
     for action in parser._actions:
