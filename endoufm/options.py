@@ -110,7 +110,8 @@ def add_depth_options(p: argparse.ArgumentParser) -> None:
                    choices=["rvlora", "lora", "vera", "dvlora", "none"], help="adapter of the depth ViT")
     g.add_argument("--adapter_rank", type=int, default=4, help="adapter rank r (depth ViT)")
     g.add_argument("--adapter_alpha", type=float, default=4.0,
-                   help="adapter scale numerator: s = alpha / r (ref RVLoRA: 4 -> s = 1; ref LoRA: 1)")
+                   help="adapter scale numerator: s = alpha / r (ref RVLoRA / DV-LoRA: alpha = r, s = 1 at every "
+                        "rank; ref LoRA: 1 at r 4)")
     g.add_argument("--adapter_init", type=str, default="kaiming_uniform",
                    choices=["kaiming_uniform", "kaiming_normal", "uniform"],
                    help="initialisation of the a/b (u/v) vectors of RVLoRA / DV-LoRA")
@@ -175,6 +176,11 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mes_scale_by_num_scales", type=_bool, default=True,
                    help="divide L_mes by the number of scales as ref does (effective 0.00075 at 0.003)")
     g.add_argument("--mes_min_pixels", type=int, default=10, help="L_mes ignores regions smaller than this")
+    g.add_argument("--mask_perturbation", type=str, default="none", choices=["none", "online"],
+                   help="'online': degrade the target's SAM label maps of every training batch before L_mes, as the "
+                        "authors' Table XIII (p 0.8 dilation/erosion with an odd 3..15 kernel, p 0.5 one to three "
+                        "10..29 px blocks of new ids; one draw per batch from --seed and the step); 'none': as "
+                        "loaded")
     g.add_argument("--ssim_weight", type=float, default=0.85, help="SSIM share of the photometric error")
 
 
@@ -185,7 +191,10 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--batch_size", type=int, default=8, help="global batch size (split across DDP processes)")
     g.add_argument("--learning_rate", type=float, default=1e-4, help="Adam learning rate")
     g.add_argument("--num_epochs", type=int, default=30, help="training epochs")
-    g.add_argument("--scheduler_step_size", type=int, default=10, help="epochs between lr x gamma steps")
+    g.add_argument("--lr_milestones", type=int, nargs="*", default=[10],
+                   help="epochs after which the learning rate is multiplied by --scheduler_gamma (MultiStepLR, "
+                        "stepped at each epoch end; ref: 10 = one decay, lr 1e-4 for epochs 0-9 and 1e-5 for "
+                        "10-29); a periodic decay is listed explicitly, e.g. 10 20; none: a constant rate")
     g.add_argument("--scheduler_gamma", type=float, default=0.1, help="MultiStepLR factor")
     g.add_argument("--max_steps", type=int, default=0, help="stop after this many optimiser steps (0 = no limit)")
     g.add_argument("--log_frequency", type=int, default=200, help="steps between TensorBoard logs")
@@ -195,7 +204,8 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--resume", type=str, nargs="?", const="last", default=None,
                    help="continue a run: a weights_N folder, or no value for <run>/models/weights_last")
     g.add_argument("--save_trainable_only", type=_bool, default=False,
-                   help="checkpoints hold trainable tensors only, plus the names of the frozen base weights")
+                   help="checkpoints leave out the frozen tensors the pretrained files provide (rebuilt from "
+                        "them on load) and hold every other tensor (trained, frozen random, statistics)")
     g.add_argument("--skip_nonfinite", action="store_true",
                    help="skip a step with a non-finite loss instead of stopping the run")
     g.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA")
@@ -372,6 +382,13 @@ def save_options(opts: argparse.Namespace, folder: str, name: str = "opts.json")
     return path
 
 
+# options older versions stored in opts.json that no longer exist and do not change a network: ignored on load
+# (option -> what replaced it)
+RETIRED_OPTIONS: Dict[str, str] = {
+    "scheduler_step_size": "lr_milestones (its decay every N epochs was not the authors' single decay)",
+}
+
+
 def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> argparse.Namespace:
     """Options saved by ``save_options`` (a run folder, a weights_N folder or the JSON file itself).
 
@@ -385,6 +402,7 @@ def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> 
     with open(path) as f:
         values = json.load(f)
     known = _actions(build_parser(groups))
+    values = {k: v for k, v in values.items() if k not in RETIRED_OPTIONS}
     unknown = sorted(k for k in values if k not in known)
     if unknown:
         raise OptionsError(f"{path}: options unknown to this version of EndoUFM: {unknown}")

@@ -109,12 +109,13 @@ def test_run_folder_checkpoints_and_exact_resume(tiny_opts, synthetic, tmp_path)
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=k)
 
 
-def test_trainable_only_checkpoint_is_small_and_loads(tiny_opts, synthetic, tmp_path):
+def test_trainable_only_checkpoint_of_a_run_loads(tiny_opts, synthetic, tmp_path):
     opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, max_steps=1, save_trainable_only=True)
     Trainer(opts).train()
     folder = os.path.join(opts.log_dir, opts.model_name, "models", "weights_last")
     obj = torch.load(os.path.join(folder, "depth.pth"), weights_only=True)
-    assert set(obj) == {"trainable", "base_weights", "base_source"} and obj["base_weights"]
+    # no pretrained file named: nothing can be rebuilt from one, every tensor is saved (tests/test_adapter_checkpoints)
+    assert set(obj) == {"own", "base_weights", "base_source"} and obj["base_weights"] == []
     _, nets = load_networks(folder, ("depth", "decomposition"))
     assert set(nets) == {"depth", "decomposition"}
 
@@ -196,3 +197,80 @@ def test_validation_reports_depth_metrics_when_val_has_gt_and_selects_on_them(ti
     best = json.load(open(os.path.join(opts.log_dir, opts.model_name, "models", "best.json")))
     assert best["criterion"] == "val depth/abs_rel"
     assert os.path.isdir(os.path.join(opts.log_dir, opts.model_name, "models", best["weights"]))
+
+
+def test_lr_is_decayed_once_after_epoch_10_and_logged_per_step(tiny_opts, synthetic, tmp_path):
+    """Paper §IV-A / the authors' MultiStepLR([10], 0.1) stepped per epoch: 30 epochs run at
+    [1e-4] * 10 + [1e-5] * 20 (not a decay every 10 epochs). One step per epoch, read from losses.jsonl."""
+    from endoufm.datasets import build_dataset
+    from endoufm.options import options_from_dict
+
+    assert options_from_dict({}).lr_milestones == [10]  # the default is the single decay
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, num_epochs=30, learning_rate=1e-4,
+                      lr_milestones=[10], scheduler_gamma=0.1, save_frequency=1000, height=32, width=48,
+                      sam_input_size=[32, 48], batch_size=1, frame_ids=[0, 1], scales=[0])
+    train = build_dataset(opts, "train", is_train=False)
+    datasets = {"train": torch.utils.data.Subset(train, [0]), "val": torch.utils.data.Subset(train, [])}
+    Trainer(opts, datasets=datasets).train()
+    with open(os.path.join(opts.log_dir, opts.model_name, "losses.jsonl")) as f:
+        records = [json.loads(line) for line in f]
+    assert [r["epoch"] for r in records] == list(range(30))
+    assert [r["lr"] for r in records] == pytest.approx([1e-4] * 10 + [1e-5] * 20, rel=1e-12)
+
+
+def test_lr_milestones_must_increase(tiny_opts, synthetic, tmp_path):
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lr_milestones=[20, 10])
+    with pytest.raises(ValueError, match="lr_milestones"):
+        Trainer(opts)
+
+
+class _WithStripes(torch.utils.data.Dataset):
+    """A dataset's samples plus a fixed label map ("mask", 0) of vertical stripes (ids 0..4)."""
+
+    def __init__(self, dataset, height, width):
+        self.dataset = dataset
+        self.labels = (torch.arange(width) * 5 // width).expand(height, width).clone()
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        sample = dict(self.dataset[index])
+        sample[("mask", 0)] = self.labels.clone()
+        return sample
+
+
+def test_online_mask_perturbation_reaches_l_mes_seeded_by_seed_and_step(tiny_opts, synthetic, tmp_path,
+                                                                        monkeypatch):
+    from endoufm import losses
+    from endoufm.datasets import build_dataset
+    from endoufm.masks import perturb_label_maps
+    from endoufm.trainer import mask_perturbation_rng
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.003, max_steps=3, batch_size=1,
+                      height=32, width=48, sam_input_size=[32, 48], frame_ids=[0, 1], scales=[0],
+                      mask_perturbation="online")
+    import copy
+
+    no_files = copy.copy(opts)
+    no_files.lambda_mes = 0.0  # the synthetic data has no mask files: the wrapper supplies the label maps
+    base = _WithStripes(build_dataset(no_files, "train", is_train=False), 32, 48)
+    seen = []
+    real = losses.mask_guided_smoothness
+
+    def record(disp, image, labels, **kwargs):
+        seen.append(labels.clone())
+        return real(disp, image, labels, **kwargs)
+
+    monkeypatch.setattr(losses, "mask_guided_smoothness", record)
+    Trainer(opts, datasets={"train": torch.utils.data.Subset(base, [0, 1, 2]),
+                            "val": torch.utils.data.Subset(base, [])}).train()
+    assert len(seen) == 3
+    stripes = base.labels[None]
+    for step, labels in enumerate(seen):  # the op of step k, drawn from (seed, k) alone, on the loaded map
+        assert torch.equal(labels, perturb_label_maps(stripes, mask_perturbation_rng(opts.seed, step)))
+    assert any(not torch.equal(labels, stripes) for labels in seen)
+
+    opts.lambda_mes = 0.0
+    with pytest.raises(ValueError, match="mask_perturbation"):
+        Trainer(opts)
