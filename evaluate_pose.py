@@ -14,4 +14,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from endoufm.cli import run_cli
+
+    run_cli(main)

@@ -25,6 +25,8 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 import cv2
 import numpy as np
 
+from .errors import EndoUFMError
+
 __all__ = [
     "MaskError",
     "flatten_masks",
@@ -43,7 +45,7 @@ LABEL_MAP_EXTS = (".png", ".npy")
 _PNG_MAX_LABEL = 65535
 
 
-class MaskError(ValueError):
+class MaskError(EndoUFMError, ValueError):
     """A label map or a SAM mask list is not what EndoUFM expects."""
 
 

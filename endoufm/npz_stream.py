@@ -17,13 +17,15 @@ from typing import IO, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .errors import EndoUFMError
+
 __all__ = ["NpzStreamWriter", "NpzStreamReader", "NpzStreamError"]
 
 _LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header (30 bytes)
 _COPY_CHUNK = 64 << 20
 
 
-class NpzStreamError(ValueError):
+class NpzStreamError(EndoUFMError, ValueError):
     """A streamed ``.npz`` cannot be written or read as asked."""
 
 

@@ -20,6 +20,8 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 
 import yaml
 
+from .errors import EndoUFMError
+
 __all__ = [
     "GROUPS",
     "build_parser",
@@ -29,10 +31,11 @@ __all__ = [
     "load_options",
     "load_config_file",
     "OptionsError",
+    "check_options",
 ]
 
 
-class OptionsError(ValueError):
+class OptionsError(EndoUFMError, ValueError):
     """A configuration file or an option value is not what EndoUFM expects."""
 
 
@@ -63,6 +66,9 @@ def add_general_options(p: argparse.ArgumentParser) -> None:
                    help="'auto' (cuda if available, else cpu), 'cpu', 'cuda' or 'cuda:N'")
     g.add_argument("--num_threads", type=int, default=0,
                    help="torch CPU threads (0 = leave torch's default)")
+    g.add_argument("--debug", action="store_true",
+                   help="show the full traceback of an error instead of the one-line 'error: ...' message "
+                        "(also: environment variable ENDOUFM_DEBUG=1)")
 
 
 def add_data_options(p: argparse.ArgumentParser) -> None:
@@ -194,6 +200,9 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                    help="weights_N folder to initialise the networks from (fine-tuning)")
     g.add_argument("--resume", type=str, nargs="?", const="last", default=None,
                    help="continue a run: a weights_N folder, or no value for <run>/models/weights_last")
+    g.add_argument("--overwrite", action="store_true",
+                   help="start afresh in an existing run folder: delete its contents first (without it, a run "
+                        "folder that holds a run is refused unless --resume)")
     g.add_argument("--save_trainable_only", type=_bool, default=False,
                    help="checkpoints hold trainable tensors only, plus the names of the frozen base weights")
     g.add_argument("--skip_nonfinite", action="store_true",
@@ -265,6 +274,10 @@ def _convert(action: argparse.Action, value: Any, where: str) -> Any:
         return None
 
     def one(v: Any) -> Any:
+        if action.type in (int, float) and isinstance(v, bool):
+            raise OptionsError(f"{where}: expected a number, got {v!r}")
+        if action.type is int and isinstance(v, float) and not v.is_integer():
+            raise OptionsError(f"{where}: expected an integer, got {v!r}")
         if action.type is not None and not (isinstance(v, bool) and action.type is not _bool):
             try:
                 v = action.type(v)
@@ -340,6 +353,7 @@ def parse_options(argv: Optional[Sequence[str]] = None, groups: Iterable[str] = 
         values.pop("__other__")
         parser.set_defaults(**values)
     opts = parser.parse_args(argv)
+    check_options(opts)
     return opts
 
 
@@ -401,3 +415,87 @@ def resolve_device(opts: argparse.Namespace):
 
 def list_options(groups: Iterable[str] = GROUPS.keys()) -> List[str]:
     return sorted(_actions(build_parser(groups)).keys())
+
+
+# --------------------------------------------------------------------------------------------------
+# value checks at parse time (one message naming the option)
+# --------------------------------------------------------------------------------------------------
+
+NUM_OUTPUT_SCALES = 4
+"""The depth network predicts disparities at 4 scales (0..3); ``--scales`` picks among them."""
+
+# option -> (smallest allowed value, whether the bound itself is allowed); checked when the option exists
+_LOWER_BOUNDS: Dict[str, Any] = {
+    "batch_size": (1, True), "num_epochs": (1, True), "learning_rate": (0, False), "max_steps": (0, True),
+    "log_frequency": (1, True), "save_frequency": (1, True), "scheduler_step_size": (1, True),
+    "scheduler_gamma": (0, False), "num_workers": (0, True), "num_threads": (0, True),
+    "min_depth": (0, False), "adapter_rank": (1, True), "decomp_adapter_rank": (1, True),
+    "decomp_adapter_blocks": (0, True), "dvlora_warmup_steps": (0, True), "mes_min_pixels": (0, True),
+    "lambda_ms": (0, True), "lambda_a": (0, True), "lambda_ds": (0, True), "lambda_mes": (0, True),
+    "visualize_every": (1, True), "min_valid_pixels": (0, True),
+}
+
+
+def _check_device(value: str) -> None:
+    if value in ("auto", "cpu"):
+        return
+    if not (value == "cuda" or value.startswith("cuda:")):
+        if value == "mps":
+            return
+        raise OptionsError(f"--device: expected 'auto', 'cpu', 'cuda' or 'cuda:N', got {value!r}")
+    index = value[5:]
+    if index and not index.isdigit():
+        raise OptionsError(f"--device: expected 'cuda:N' with N a GPU number, got {value!r}")
+    import torch
+
+    if not torch.cuda.is_available():
+        raise OptionsError(f"--device {value}: no CUDA GPU is available here (torch.cuda.is_available() is "
+                           "False); use --device cpu or --device auto")
+    if index and int(index) >= torch.cuda.device_count():
+        raise OptionsError(f"--device {value}: this machine has {torch.cuda.device_count()} CUDA GPU(s) "
+                           f"(cuda:0 .. cuda:{torch.cuda.device_count() - 1})")
+
+
+def check_options(opts: argparse.Namespace) -> argparse.Namespace:
+    """Check option values once parsed (defaults, configs and command line together); raises
+    ``OptionsError`` naming the first bad option and what it expects. Only the options ``opts`` has are
+    checked (each entry point holds its own groups)."""
+    values = vars(opts)
+    for name, (low, inclusive) in _LOWER_BOUNDS.items():
+        value = values.get(name)
+        if value is None or isinstance(value, bool):
+            continue
+        if value < low or (value == low and not inclusive):
+            expect = f">= {low}" if inclusive else f"> {low}"
+            raise OptionsError(f"--{name}: expected a value {expect}, got {value}")
+    for name in ("height", "width"):
+        value = values.get(name)
+        if value is not None and (value <= 0 or value % 16):
+            raise OptionsError(f"--{name}: expected a positive multiple of 16 (the depth net's token grid is "
+                               f"H/16 x W/16), got {value}")
+    if values.get("max_depth") is not None and values.get("min_depth") is not None \
+            and values["max_depth"] <= values["min_depth"]:
+        raise OptionsError(f"--max_depth: expected a value > --min_depth {values['min_depth']}, "
+                           f"got {values['max_depth']}")
+    frame_ids = values.get("frame_ids")
+    if frame_ids is not None:
+        if not frame_ids or frame_ids[0] != 0:
+            raise OptionsError(f"--frame_ids: expected the target frame 0 first, got {list(frame_ids)}")
+        if len(set(frame_ids)) != len(frame_ids):
+            raise OptionsError(f"--frame_ids: holds duplicates: {list(frame_ids)}")
+        if "learning_rate" in values and len(frame_ids) < 2:
+            raise OptionsError(f"--frame_ids: training needs at least one source frame besides 0 (e.g. 0 -1 1), "
+                               f"got {list(frame_ids)}")
+    scales = values.get("scales")
+    if scales is not None:
+        bad = [s for s in scales if not 0 <= s < NUM_OUTPUT_SCALES]
+        if not scales or bad or len(set(scales)) != len(scales):
+            raise OptionsError(f"--scales: expected distinct values among 0..{NUM_OUTPUT_SCALES - 1} (the depth "
+                               f"net's {NUM_OUTPUT_SCALES} output scales), got {list(scales)}")
+    if values.get("resume") is not None and values.get("overwrite"):
+        raise OptionsError("--overwrite: cannot be combined with --resume (one deletes what the other continues)")
+    if values.get("device") is not None:
+        _check_device(values["device"])
+    if "debug" in values:
+        opts.debug = bool(values["debug"]) or os.environ.get("ENDOUFM_DEBUG", "").strip() == "1"
+    return opts

@@ -30,6 +30,8 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from .errors import EndoUFMError
+
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "CAMERA_PRESETS", "PredictError", "add_predict_options",
            "iterate_frames", "resolve_intrinsics", "Predictor", "run_predict"]
 
@@ -48,7 +50,7 @@ CAMERA_PRESETS = ("scared", "hamlyn")
 """``--camera`` names: SCARED's normalised K (all of SCARED) and the authors' fixed Hamlyn K (288×256)."""
 
 
-class PredictError(ValueError):
+class PredictError(EndoUFMError, ValueError):
     """Bad input for prediction (the message names the file or option)."""
 
 

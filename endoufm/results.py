@@ -33,6 +33,8 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
+from .errors import EndoUFMError
+
 __all__ = [
     "Column",
     "Row",
@@ -60,7 +62,7 @@ __all__ = [
 ]
 
 
-class ResultsError(ValueError):
+class ResultsError(EndoUFMError, ValueError):
     """A result file or run folder is not what the collection expects (the message names it)."""
 
 

@@ -39,10 +39,11 @@ from .checkpoints import (
     set_rng_state,
 )
 from .distributed import convert_to_global_batchnorm
+from .errors import NonFiniteError
 from .options import resolve_device, save_options
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(NonFiniteError):
     """A loss term became NaN or infinite; the message names the step and the terms."""
 
 

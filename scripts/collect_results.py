@@ -20,10 +20,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.results import ResultsError, main  # noqa: E402
+from endoufm.results import main  # noqa: E402
 
 if __name__ == "__main__":
-    try:
-        main()
-    except ResultsError as exc:
-        sys.exit(f"error: {exc}")
+    from endoufm.cli import run_cli
+
+    run_cli(main)

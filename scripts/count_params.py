@@ -79,4 +79,6 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, int]]:
 
 
 if __name__ == "__main__":
-    main()
+    from endoufm.cli import run_cli
+
+    run_cli(main)

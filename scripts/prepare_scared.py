@@ -240,4 +240,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from endoufm.cli import run_cli
+
+    run_cli(main)

@@ -21,4 +21,6 @@ if ROOT not in sys.path:
 from endoufm.analysis import main  # noqa: E402
 
 if __name__ == "__main__":
-    main()
+    from endoufm.cli import run_cli
+
+    run_cli(main)

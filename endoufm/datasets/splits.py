@@ -21,6 +21,8 @@ import re
 from dataclasses import dataclass
 from typing import List, Optional
 
+from endoufm.errors import EndoUFMError
+
 __all__ = [
     "DatasetError",
     "SplitLine",
@@ -42,7 +44,7 @@ _FILE_OF = {"train": "train_files.txt", "val": "val_files.txt", "test": "test_fi
 _SEQUENCE_NAME = re.compile(r"^sequence(\d+)$")
 
 
-class DatasetError(ValueError):
+class DatasetError(EndoUFMError, ValueError):
     """Bad dataset input: a split line, a missing or unreadable file, a layout that matches nothing."""
 
 

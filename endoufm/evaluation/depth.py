@@ -33,6 +33,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from ..errors import EndoUFMError
+
 __all__ = [
     "METRIC_NAMES",
     "SUMMARY_KEYS",
@@ -57,7 +59,7 @@ SUMMARY_KEYS: Tuple[str, ...] = METRIC_NAMES + ("num_images", "ratio_median", "r
 ALIGNMENTS: Tuple[str, ...] = ("median", "lstsq", "none")
 
 
-class DepthEvalError(ValueError):
+class DepthEvalError(EndoUFMError, ValueError):
     """Predictions or GT are not what the evaluation expects (the message names the file and the frame)."""
 
 

@@ -26,6 +26,8 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
+from ..errors import EndoUFMError
+
 __all__ = [
     "POSE_SUMMARY_KEYS",
     "PoseEvalError",
@@ -48,7 +50,7 @@ POSE_SUMMARY_KEYS = ("ate_mean", "ate_std", "re_mean", "re_std", "num_snippets",
                      "trajectory_rmse")
 
 
-class PoseEvalError(ValueError):
+class PoseEvalError(EndoUFMError, ValueError):
     """Pose files or arrays are not what the evaluation expects (the message names the file)."""
 
 

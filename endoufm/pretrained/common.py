@@ -8,8 +8,10 @@ from typing import Dict, Iterable, Mapping, Optional
 import torch
 from torch import nn
 
+from ..errors import CheckpointError
 
-class CheckpointKeyError(RuntimeError):
+
+class CheckpointKeyError(CheckpointError):
     """A checkpoint does not fit a module: lists missing, unexpected and mis-shaped keys."""
 
 

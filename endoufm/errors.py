@@ -1,0 +1,74 @@
+"""User-facing error types: one base class, so every CLI prints them as one ``error: ...`` line.
+
+An ``EndoUFMError`` is an expected error of the user's input or environment (a bad option, a missing or
+corrupt file, a full disk); its message names the file, split line or option and what was expected.
+Anything else is a bug and keeps its traceback. ``endoufm.cli.run_cli`` turns the former into
+``error: <message>`` and exit code 1 (``--debug`` or ``ENDOUFM_DEBUG=1`` shows the traceback too).
+
+This module must stay import-light (no torch): the CLI wrapper imports it before parsing options.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+
+__all__ = ["EndoUFMError", "CheckpointError", "DiskFullError", "NonFiniteError", "atomic_write",
+           "disk_error"]
+
+
+class EndoUFMError(Exception):
+    """Base of every expected, user-facing EndoUFM error (the message says what to fix)."""
+
+
+class CheckpointError(EndoUFMError, RuntimeError):
+    """A checkpoint or ``opts.json`` is missing, truncated, not one of ours, or holds non-finite tensors."""
+
+
+class DiskFullError(EndoUFMError, OSError):
+    """A file could not be written because the disk (or the file-size limit) is full."""
+
+
+class NonFiniteError(EndoUFMError, RuntimeError):
+    """A tensor, loss, image or metric that must be finite is NaN or infinite."""
+
+
+_FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.ENOSPC)}
+
+
+def disk_error(path: str, exc: BaseException) -> EndoUFMError:
+    """An ``EndoUFMError`` naming ``path`` for a failed write: ``DiskFullError`` when the cause is a full disk
+    (ENOSPC, EFBIG of a file-size limit, a quota, or torch's ``unexpected pos`` of a short write)."""
+    text = str(exc)
+    full = (isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS) or "unexpected pos" in text \
+        or "No space left" in text or "File too large" in text
+    if full:
+        return DiskFullError(f"could not write {path}: the disk is full (or the file-size limit was reached); "
+                             "free space and rerun (earlier files were left as they were)")
+    return EndoUFMError(f"could not write {path}: {exc}")
+
+
+class atomic_write:
+    """``with atomic_write(path) as tmp:`` write ``tmp``; on success it replaces ``path`` (a rename), on any
+    error ``tmp`` is removed and ``path`` is left as it was. Write failures become ``disk_error``."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        folder = os.path.dirname(os.path.abspath(path))
+        self.tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp-{os.getpid()}")
+
+    def __enter__(self) -> str:
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            os.replace(self.tmp, self.path)
+            return False
+        try:
+            os.remove(self.tmp)
+        except OSError:
+            pass
+        if isinstance(exc, (OSError, RuntimeError)) and not isinstance(exc, EndoUFMError):
+            raise disk_error(self.path, exc) from exc
+        return False
