@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .errors import CheckpointError, CheckpointNotFoundError, NonFiniteError, disk_error
 from .options import load_options, save_options
 from .pretrained.common import CheckpointKeyError, load_strict
 
@@ -52,14 +53,14 @@ def _atomic_folder(folder: str):
             if exc_type is not None:
                 shutil.rmtree(self.tmp, ignore_errors=True)
                 return False
-            old = None
+            # a kill between the two renames leaves only ``folder.old`` (complete): see ``complete_folder``
+            old = folder + ".old"
             if os.path.exists(folder):
-                old = folder + ".old"
                 if os.path.exists(old):
                     shutil.rmtree(old)
                 os.replace(folder, old)
             os.replace(self.tmp, folder)
-            if old is not None:
+            if os.path.exists(old):
                 shutil.rmtree(old, ignore_errors=True)
             return False
 
@@ -81,17 +82,80 @@ def network_state(net: nn.Module, trainable_only: bool, base_source: Optional[st
     }
 
 
+def nonfinite_tensors(obj: Any, prefix: str = "") -> list:
+    """Names (dotted paths) of the floating-point tensors in ``obj`` (nested dicts / lists / tensors) that hold
+    a NaN or an infinity."""
+    bad = []
+    if torch.is_tensor(obj):
+        if obj.is_floating_point() or obj.is_complex():
+            if not bool(torch.isfinite(obj).all()):
+                bad.append(prefix or "<tensor>")
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            bad += nonfinite_tensors(v, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            bad += nonfinite_tensors(v, f"{prefix}[{i}]")
+    return bad
+
+
 def save_networks(folder: str, nets: Dict[str, nn.Module], opts: argparse.Namespace,
                   trainable_only: bool = False, training_state: Optional[Dict[str, Any]] = None) -> str:
-    """Write ``folder`` (a ``weights_N``) atomically: options, one file per network, optional training state."""
+    """Write ``folder`` (a ``weights_N``) atomically: options, one file per network, optional training state.
+
+    Refuses (``NonFiniteError``, nothing written) when a tensor to be saved holds NaN or inf; a failed write
+    (full disk) raises ``DiskFullError`` naming the file, and the previous ``folder`` stays as it was.
+    """
+    states = {}
+    for name, net in nets.items():
+        source = getattr(opts, PRETRAINED_OPTIONS.get(name, ""), None) if name in PRETRAINED_OPTIONS else None
+        states[name] = network_state(net, trainable_only, source)
+    bad = [f"{name}.{k}" for name, state in states.items() for k in nonfinite_tensors(state)]
+    if training_state is not None:
+        bad += [f"training_state.{k}" for k in nonfinite_tensors(training_state.get("optimizer", {}))]
+    if bad:
+        raise NonFiniteError(f"refusing to write {folder}: {len(bad)} tensor(s) hold NaN or inf, e.g. "
+                             f"{', '.join(bad[:5])} (the previous checkpoint there is left as it was)")
     with _atomic_folder(folder) as tmp:
-        save_options(opts, tmp)
-        for name, net in nets.items():
-            source = getattr(opts, PRETRAINED_OPTIONS.get(name, ""), None) if name in PRETRAINED_OPTIONS else None
-            torch.save(network_state(net, trainable_only, source), os.path.join(tmp, f"{name}.pth"))
-        if training_state is not None:
-            torch.save(training_state, os.path.join(tmp, "training_state.pth"))
+        path = os.path.join(tmp, "opts.json")
+        try:
+            save_options(opts, tmp)
+            for name, state in states.items():
+                path = os.path.join(tmp, f"{name}.pth")
+                torch.save(state, path)
+            if training_state is not None:
+                path = os.path.join(tmp, "training_state.pth")
+                torch.save(training_state, path)
+        except (OSError, RuntimeError) as exc:
+            raise disk_error(os.path.join(folder, os.path.basename(path)), exc) from exc
     return folder
+
+
+def complete_folder(folder: str, required: str = "training_state.pth") -> Optional[str]:
+    """``folder`` if it holds ``required``, else ``folder.old`` when a save was killed between its two renames
+    (the previous complete checkpoint), else ``None``."""
+    for candidate in (folder, folder + ".old"):
+        if os.path.isfile(os.path.join(candidate, required)):
+            return candidate
+    return None
+
+
+def load_torch_file(path: str, weights_only: bool = True) -> Any:
+    """``torch.load`` on the CPU; a missing, empty, truncated or foreign file is a ``CheckpointError`` naming it."""
+    if not os.path.isfile(path):
+        raise CheckpointNotFoundError(f"checkpoint file not found: {path}")
+    if os.path.getsize(path) == 0:
+        raise CheckpointError(f"{path} is empty (0 bytes): a truncated checkpoint (a killed or failed save?)")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=weights_only)
+    except Exception as exc:  # noqa: BLE001 - every failure to read is reported with the file's name
+        text = str(exc)
+        if isinstance(exc, EOFError) or "central directory" in text or "PytorchStreamReader" in text \
+                or "unexpected EOF" in text:
+            raise CheckpointError(f"{path} is truncated or damaged: it cannot be read as a PyTorch checkpoint "
+                                  "(a killed or failed save, or an incomplete copy?)") from None
+        raise CheckpointError(f"{path} is not a checkpoint written by EndoUFM (it cannot be read as a PyTorch "
+                              f"state file: {type(exc).__name__})") from None
 
 
 def build_seeded(opts: argparse.Namespace, names: Iterable[str]) -> Dict[str, nn.Module]:
@@ -109,8 +173,11 @@ def build_seeded(opts: argparse.Namespace, names: Iterable[str]) -> Dict[str, nn
 def load_network_state(net: nn.Module, path: str) -> None:
     """Load ``<name>.pth`` (full or trainable-only) into ``net``; every key mismatch is an error."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"network weights not found: {path}")
-    obj = torch.load(path, map_location="cpu", weights_only=True)
+        raise CheckpointNotFoundError(f"network weights not found: {path}")
+    obj = load_torch_file(path)
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path} is not a checkpoint written by EndoUFM (expected a state dict, got "
+                              f"{type(obj).__name__})")
     net = _unwrap(net)
     if isinstance(obj, dict) and "trainable" in obj and "base_weights" in obj:
         own = net.state_dict()
@@ -133,23 +200,23 @@ def load_networks(folder: str, names: Iterable[str] = ("depth",), device: Any = 
     frozen base from them (an error names the missing file).
     """
     if not os.path.isdir(folder):
-        raise FileNotFoundError(f"weights folder not found: {folder}")
+        raise CheckpointNotFoundError(f"weights folder not found: {folder}")
     opts = load_options(folder)
     names = tuple(names)
     build_opts = copy.copy(opts)
     for name in names:
         path = os.path.join(folder, f"{name}.pth")
         if not os.path.isfile(path):
-            raise FileNotFoundError(f"{folder} has no {name}.pth (networks present: "
+            raise CheckpointNotFoundError(f"{folder} has no {name}.pth (networks present: "
                                     f"{sorted(f[:-4] for f in os.listdir(folder) if f.endswith('.pth'))})")
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        obj = load_torch_file(path)
         trainable_only = isinstance(obj, dict) and "base_weights" in obj
         opt = PRETRAINED_OPTIONS.get(name)
         if opt is not None and not trainable_only:
             setattr(build_opts, opt, None)  # the full state dict overwrites the pretrained weights anyway
         elif opt is not None and getattr(opts, opt):
             if not os.path.isfile(getattr(opts, opt)):
-                raise FileNotFoundError(f"{path} holds trainable tensors only; its base weights come from "
+                raise CheckpointNotFoundError(f"{path} holds trainable tensors only; its base weights come from "
                                         f"--{opt} {getattr(opts, opt)}, which does not exist here")
     nets = build_seeded(build_opts, names)
     for name, net in nets.items():

@@ -13,7 +13,7 @@ from __future__ import annotations
 import errno
 import os
 
-__all__ = ["EndoUFMError", "CheckpointError", "DiskFullError", "NonFiniteError", "atomic_write",
+__all__ = ["EndoUFMError", "CheckpointError", "CheckpointNotFoundError", "DiskFullError", "NonFiniteError", "atomic_write",
            "disk_error"]
 
 
@@ -23,6 +23,10 @@ class EndoUFMError(Exception):
 
 class CheckpointError(EndoUFMError, RuntimeError):
     """A checkpoint or ``opts.json`` is missing, truncated, not one of ours, or holds non-finite tensors."""
+
+
+class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
+    """A checkpoint file or weights folder does not exist."""
 
 
 class DiskFullError(EndoUFMError, OSError):

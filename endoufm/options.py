@@ -380,8 +380,15 @@ def save_options(opts: argparse.Namespace, folder: str, name: str = "opts.json")
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, name)
     tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(vars(opts), f, indent=2, sort_keys=True)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(vars(opts), f, indent=2, sort_keys=True)
+    except OSError as exc:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        from .errors import disk_error
+
+        raise disk_error(path, exc) from exc
     os.replace(tmp, path)
     return path
 
@@ -396,8 +403,14 @@ def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> 
         path = os.path.join(path, "opts.json")
     if not os.path.isfile(path):
         raise OptionsError(f"no stored options: {path} not found")
-    with open(path) as f:
-        values = json.load(f)
+    try:
+        with open(path) as f:
+            values = json.load(f)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise OptionsError(f"{path} is corrupt or truncated (not valid JSON: {exc}); it holds the options that "
+                           "rebuild the model") from None
+    if not isinstance(values, dict):
+        raise OptionsError(f"{path}: expected a JSON object of option values, got {type(values).__name__}")
     known = _actions(build_parser(groups))
     unknown = sorted(k for k in values if k not in known)
     if unknown:

@@ -231,11 +231,12 @@ def test_check_reports_wrong_size_and_unreadable_images(tmp_path):
     paths = make_scared(data, "af", (FOLDER,), range(1, 4), size=(128, 80))  # stacked-like 80×128
     split = _split_dir(tmp_path, [(FOLDER, 2, "l")])
     msg = _check_error(opts_for(data_path=data, split=split))
-    assert "80×128" in msg and "1280×1024" in msg and "stacked" in msg and "train_files.txt:1" in msg
+    assert "80×128" in msg and "1280×1024" in msg and "stacked" in msg and "train_files.txt" in msg \
+        and "line 1 " in msg
     with open(paths[(FOLDER, 2)], "wb") as f:
         f.write(b"not a png")
     msg = _check_error(opts_for(data_path=data, split=split))
-    assert "cannot decode image" in msg and paths[(FOLDER, 2)] in msg
+    assert "not an image file" in msg and paths[(FOLDER, 2)] in msg
 
 
 def test_check_names_the_layouts_tried_when_nothing_matches(tmp_path):

@@ -22,6 +22,7 @@ from torch.utils.data import Dataset
 from torchvision.transforms import ColorJitter
 
 from endoufm.datasets.splits import DatasetError, SplitLine
+from endoufm.image_headers import HeaderProblem, image_header, label_map_header
 from endoufm.masks import MaskError, find_label_map, load_label_map, mask_stem
 
 __all__ = ["MonoDataset", "DatasetError", "NUM_SCALES", "JITTER", "read_rgb", "normalised_K_to_scale",
@@ -34,6 +35,8 @@ JITTER = {"brightness": (0.8, 1.2), "contrast": (0.8, 1.2), "saturation": (0.8, 
 JITTER_PROB = 0.5
 FLIP_PROB = 0.5
 MAX_LISTED_PROBLEMS = 10
+PROGRESS_MIN_FILES = 3000
+"""The start-up check shows a progress bar on splits with at least this many frame files."""
 
 
 def read_rgb(path: str) -> Optional[np.ndarray]:
@@ -202,8 +205,11 @@ class MonoDataset(Dataset):
         path = self.frame_path(line, offset)
         image = read_rgb(path)
         if image is None:
-            state = "missing" if not os.path.exists(path) else "unreadable"
+            state = "missing" if not os.path.exists(path) else "unreadable (corrupt or truncated)"
             raise DatasetError(f"{line.where()} ('{line.text()}'), frame {offset:+d}: {state} image {path}")
+        if not np.isfinite(image).all():
+            raise DatasetError(f"{line.where()} ('{line.text()}'), frame {offset:+d}: {path} holds non-finite "
+                               "pixel values (NaN or inf; a floating-point image?): frames must be 8- or 16-bit")
         image = self.crop(image, line)
         return _resize(image, self.width, self.height)
 
@@ -278,9 +284,11 @@ class MonoDataset(Dataset):
     # ------------------------------------------------------------------ start-up check
 
     def check(self, check_depth: Optional[bool] = None) -> None:
-        """Verify, before any training step, that every file the split needs exists.
+        """Verify, before any training step, that every file the split needs exists and is readable.
 
-        Walks every line: all ``frame_ids`` frames, their label maps (if masks are enabled), the depth GT
+        Walks every line: all ``frame_ids`` frames and their label maps (if masks are enabled) — each read
+        from its header (``endoufm.image_headers``: readable, not truncated, not a float image, the size of
+        the other files of its folder, a size ``image_size_problem`` accepts; no full decode), the depth GT
         (if ``check_depth``), the intrinsics; then decodes the first frame and checks its size. Raises one
         ``DatasetError`` listing up to 10 problems (split file and line number, the missing path, the
         layout expected) and their count. If no target frame exists at all, it says which layouts were
@@ -314,18 +322,62 @@ class MonoDataset(Dataset):
             if len(problems) < MAX_LISTED_PROBLEMS:
                 problems.append(f"  line {line.line_no} ('{line.text()}'): {what}")
 
-        for line in self.lines:
+        headers: Dict[str, Any] = {}  # path -> (width, height) or the problem's text
+        folder_sizes: Dict[Tuple[str, str], Tuple[Tuple[int, int], str]] = {}  # (kind, folder) -> size, first file
+        sizes_checked: Dict[Tuple[int, int], Optional[str]] = {}
+
+        def header(path: str, kind: str) -> Any:
+            if path not in headers:
+                try:
+                    headers[path] = (image_header if kind == "frame" else label_map_header)(path)
+                except HeaderProblem as exc:
+                    headers[path] = str(exc)
+            return headers[path]
+
+        def check_header(line: SplitLine, path: str, kind: str, what: str) -> None:
+            """Readable header, the folder's common size, and (frames) a size the dataset accepts."""
+            size = header(path, kind)
+            if isinstance(size, str):
+                report(line, f"{what} {path}: {size}", path)
+                return
+            key = (kind, line.folder)
+            if key not in folder_sizes:
+                folder_sizes[key] = (size, path)
+            expected, first = folder_sizes[key]
+            if size != expected:
+                report(line, f"{what} {path} is {size[0]}×{size[1]} pixels, expected {expected[0]}×{expected[1]} "
+                             f"(the size of {first}, the first of folder {line.folder})", path)
+                return
+            if kind == "frame":
+                if size not in sizes_checked:
+                    sizes_checked[size] = self.image_size_problem(*size)
+                if sizes_checked[size]:
+                    report(line, f"{what} {path} is {size[0]}×{size[1]} pixels: {sizes_checked[size]}", path)
+
+        lines = self.lines
+        if len(self.lines) * len(self.frame_ids) >= PROGRESS_MIN_FILES:
+            from tqdm import tqdm
+
+            lines = tqdm(self.lines, desc=f"checking {os.path.basename(self.split_file)}", unit="line",
+                         leave=False)
+        for line in lines:
             for f in self.frame_ids:
                 path = self.frame_path(line, f)
+                what = "frame" if f == 0 else f"neighbour frame {f:+d}"
                 if isfile(path):
                     if f == 0:
                         targets_found += 1
                 else:
-                    report(line, f"{'frame' if f == 0 else f'neighbour frame {f:+d}'} missing: {path}", path)
+                    report(line, f"{what} missing: {path}", path)
                     continue
-                if self.use_masks and self.mask_path(path) is None:
-                    stem = mask_stem(self.mask_dir, self.data_path, path)
-                    report(line, f"label map of frame {f:+d} missing: {stem}.png (or .npy)", stem)
+                check_header(line, path, "frame", what)
+                if self.use_masks:
+                    mask = self.mask_path(path)
+                    if mask is None:
+                        stem = mask_stem(self.mask_dir, self.data_path, path)
+                        report(line, f"label map of frame {f:+d} missing: {stem}.png (or .npy)", stem)
+                    else:
+                        check_header(line, mask, "label map", f"label map of frame {f:+d}")
             if check_depth:
                 depth = self.depth_path(line)
                 if depth is None or not isfile(depth):

@@ -30,8 +30,11 @@ def load_checkpoint_file(path: str) -> Dict[str, torch.Tensor]:
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - re-raised with the file name
-        raise CheckpointKeyError(f"{path}: cannot be read as a PyTorch checkpoint: {exc}") from exc
+    except Exception as exc:  # noqa: BLE001 - re-raised with the file name (never torch's weights_only advice)
+        kind = "empty or truncated" if isinstance(exc, EOFError) or "central directory" in str(exc) \
+            else "not a PyTorch state dict of tensors"
+        raise CheckpointKeyError(f"{path}: cannot be read as a PyTorch checkpoint ({kind}; "
+                                 f"{type(exc).__name__})") from None
     if isinstance(obj, Mapping):
         for wrapper in ("model", "state_dict"):
             if wrapper in obj and isinstance(obj[wrapper], Mapping) and not any(
