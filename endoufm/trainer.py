@@ -20,6 +20,7 @@ import json
 import math
 import os
 import random
+import shutil
 import time
 from typing import Any, Dict, Iterator, List, Optional, Tuple
 
@@ -33,18 +34,34 @@ from . import geometry, losses
 from .checkpoints import (
     NETWORK_NAMES,
     build_seeded,
+    complete_folder,
     load_network_state,
+    load_torch_file,
     rng_state,
     save_networks,
     set_rng_state,
 )
+from .datasets.splits import DatasetError
 from .distributed import convert_to_global_batchnorm
-from .errors import NonFiniteError
-from .options import resolve_device, save_options
+from .errors import CheckpointNotFoundError, EndoUFMError, NonFiniteError, atomic_write, disk_error
+from .options import load_options, resolve_device, save_options
 
 
 class NonFiniteLossError(NonFiniteError):
     """A loss term became NaN or infinite; the message names the step and the terms."""
+
+
+class RunFolderError(EndoUFMError):
+    """The run folder holds another run (rerun without --resume), or --resume changes what trains."""
+
+
+RESUME_MAY_CHANGE = frozenset({
+    "resume", "overwrite", "debug", "config", "num_epochs", "max_steps", "log_frequency", "save_frequency",
+    "num_workers", "num_threads", "device", "data_path", "mask_dir", "log_dir", "model_name",
+    "load_weights_folder", "skip_nonfinite", "checkpoint_sam", "optimized",
+})
+"""Options a ``--resume`` may change (where the data is, how long to train, how often to log or save, exact-math
+execution switches); any other option that differs from the run's ``opts.json`` is refused."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -247,6 +264,7 @@ class Trainer:
         self.run_dir = os.path.join(opts.log_dir, opts.model_name)
         self.models_dir = os.path.join(self.run_dir, "models")
         self.is_main = self.rank == 0
+        self._prepare_run_folder()
 
         self.nets = build_seeded(opts, NETWORK_NAMES)
         if opts.load_weights_folder:
@@ -285,6 +303,7 @@ class Trainer:
             raise ValueError(f"the training split has {len(datasets['train'])} samples, fewer than "
                              f"--batch_size {opts.batch_size}")
         self.epoch, self.step, self.start_batch = 0, 0, 0
+        self.skipped = 0  # steps skipped with --skip_nonfinite (counted in self.step, not trained)
         self.best = None
         self.train_loader: Optional[DataLoader] = None
         self.val_loader: Optional[DataLoader] = None
@@ -294,8 +313,8 @@ class Trainer:
         if self.is_main:
             os.makedirs(self.models_dir, exist_ok=True)
             save_options(opts, self.run_dir)
-            if not opts.resume and os.path.exists(os.path.join(self.run_dir, "losses.jsonl")):
-                os.remove(os.path.join(self.run_dir, "losses.jsonl"))  # a fresh run starts a fresh log
+            if opts.resume:
+                self._trim_losses_log()
             from torch.utils.tensorboard import SummaryWriter
 
             self.writer = SummaryWriter(self.run_dir)
@@ -319,22 +338,26 @@ class Trainer:
         done = False
         for epoch in range(self.epoch, opts.num_epochs):
             self.epoch = epoch
-            done = self.run_epoch()
+            done = self._stop_on_data_error(self.run_epoch)
             if done:
                 break
             self.epoch = epoch + 1
             self.scheduler.step()
             self.start_batch = 0
-            val = self.validate()
+            val = self._stop_on_data_error(self.validate)
             if self.is_main:
                 is_best = self._select(epoch, val)
                 if (epoch + 1) % opts.save_frequency == 0 or is_best:  # the selected epoch is always kept
                     self.save_checkpoint(os.path.join(self.models_dir, f"weights_{epoch}"))
+                if is_best:  # the record after the checkpoint it names
+                    self._write_best()
                 self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
         if done and self.is_main:
             self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
         if self.is_main:
-            print(f"training finished: {self.step} steps in {time.time() - start:.1f} s; run folder {self.run_dir}")
+            skipped = f" ({self.skipped} more skipped: non-finite loss)" if self.skipped else ""
+            print(f"training finished: {self.step - self.skipped} optimiser steps{skipped} in "
+                  f"{time.time() - start:.1f} s; run folder {self.run_dir}")
         if self.writer is not None:
             self.writer.close()
         return self.history
@@ -357,33 +380,47 @@ class Trainer:
             for net in self.nets.values():
                 net.set_step(self.step)
             inputs = move_to(inputs, self.device)
+            buffers = self._snapshot_buffers()  # the forward pass updates BatchNorm statistics
             with torch.autocast(self.device.type, dtype=torch.bfloat16,
                                 enabled=opts.amp and self.device.type == "cuda"):
                 outputs, total, terms = self.step_model(inputs)
             bad = [k for k, v in terms.items() if not torch.isfinite(v.detach()).all()]
             if not torch.isfinite(total.detach()):
                 bad = bad or ["total"]
-            if bad:
-                msg = f"non-finite loss at step {self.step} (epoch {self.epoch}) in {', '.join(bad)}"
+            self.optimizer.zero_grad(set_to_none=True)
+            if not bad:
+                total.backward()
+                if not self._gradients_finite():
+                    bad = ["gradients"]
+            if bad:  # the step leaves every parameter and buffer as it was before it
+                self._restore_buffers(buffers)
+                self.optimizer.zero_grad(set_to_none=True)
+                where = f"step {self.step + 1} (epoch {self.epoch})"  # 1-based, as losses.jsonl
+                msg = (f"non-finite gradients at {where}" if bad == ["gradients"]
+                       else f"non-finite loss at {where} in {', '.join(bad)}")
                 if opts.skip_nonfinite:
                     if self.is_main:
-                        print(msg + ": step skipped (--skip_nonfinite)")
-                    self.optimizer.zero_grad(set_to_none=True)
+                        print(msg + ": step skipped (--skip_nonfinite), weights unchanged")
                     self.step += 1
+                    self.start_batch += 1
+                    self.skipped += 1
                     continue
                 if self.is_main:
                     self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
-                raise NonFiniteLossError(msg + f"; the last good weights are in {self.models_dir}/weights_last")
-            self.optimizer.zero_grad(set_to_none=True)
-            total.backward()
+                raise NonFiniteLossError(msg + f"; the weights before this step are in {self.models_dir}/weights_last "
+                                         "(--skip_nonfinite skips such steps)")
             self.optimizer.step()
             self.step += 1
             self.start_batch += 1
             record = self._reduce_terms(dict(terms, total=total.detach()))
             self.history.append(record)
             if self.is_main:
-                with open(os.path.join(self.run_dir, "losses.jsonl"), "a") as f:
-                    f.write(json.dumps(dict(record, step=self.step, epoch=self.epoch)) + "\n")
+                log_path = os.path.join(self.run_dir, "losses.jsonl")
+                try:
+                    with open(log_path, "a") as f:
+                        f.write(json.dumps(dict(record, step=self.step, epoch=self.epoch)) + "\n")
+                except OSError as exc:
+                    raise disk_error(log_path, exc) from exc
             bar.set_postfix(loss=f"{record['total']:.4f}", step=self.step)
             if self.is_main and (self.step % opts.log_frequency == 0 or self.step == 1):
                 self.log("train", record, inputs, outputs)
@@ -411,17 +448,21 @@ class Trainer:
                                          world_size=self.world_size, drop_last=False)
             self.val_loader = self._loader(dataset, sampler, 1)
         sums: Dict[str, float] = {}
-        count = 0
+        count = nonfinite = 0
         protocol = self._val_depth_protocol(dataset)
         for inputs in self.val_loader:
             inputs = move_to(inputs, self.device)
             outputs, total, terms = process_batch(self.nets, inputs, opts)
             terms = {k: float(v) for k, v in dict(terms, total=total).items()}
+            if not self._outputs_finite(outputs, terms):  # never averaged, and the epoch cannot be selected
+                nonfinite += 1
+                continue
             if protocol is not None:
                 terms.update(self._val_depth_metrics(dataset, inputs, outputs, protocol))
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
+        sums["nonfinite_batches"] = float(nonfinite)
         if self.distributed:  # ranks may hold different numbers of val samples (even none)
             gathered: List[Any] = [None] * self.world_size
             dist.all_gather_object(gathered, (sums, count))
@@ -431,6 +472,10 @@ class Trainer:
                     sums[k] = sums.get(k, 0.0) + v
                 count += n
         result = {k: v / max(count, 1) for k, v in sums.items()}
+        result["nonfinite_batches"] = sums["nonfinite_batches"]
+        if result["nonfinite_batches"] and self.is_main:
+            print(f"WARNING: epoch {self.epoch - 1}: {int(result['nonfinite_batches'])} val batch(es) gave "
+                  "non-finite outputs: left out of the means, and this epoch cannot be selected as best")
         if self.is_main:
             self.log("val", result)
             print(f"epoch {self.epoch - 1} val: " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(result.items())))
@@ -469,15 +514,19 @@ class Trainer:
         if val is None:
             return False
         key = "depth/abs_rel" if "depth/abs_rel" in val else "total"
+        if key not in val or not math.isfinite(val[key]) or val.get("nonfinite_batches", 0):
+            return False  # a value from non-finite outputs is never selected
         if self.best is None or val[key] < self.best["value"]:
             self.best = {"epoch": epoch, "weights": f"weights_{epoch}", "criterion": f"val {key}",
                          "value": val[key]}
-            tmp = os.path.join(self.models_dir, "best.json.tmp")
-            with open(tmp, "w") as f:
-                json.dump(self.best, f, indent=2)
-            os.replace(tmp, os.path.join(self.models_dir, "best.json"))
             return True
         return False
+
+    def _write_best(self) -> None:
+        """``models/best.json`` (atomically), written after the checkpoint it names."""
+        with atomic_write(os.path.join(self.models_dir, "best.json")) as tmp:
+            with open(tmp, "w") as f:
+                json.dump(self.best, f, indent=2)
 
     # ---------------------------------------------------------------------------------------------
 
@@ -505,25 +554,133 @@ class Trainer:
     def training_state(self) -> Dict[str, Any]:
         return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                 "epoch": self.epoch, "step": self.step, "start_batch": self.start_batch, "best": self.best,
-                "rng": rng_state()}
+                "skipped": self.skipped, "rng": rng_state()}
 
     def save_checkpoint(self, folder: str) -> None:
         save_networks(folder, self.nets, self.opts, trainable_only=self.opts.save_trainable_only,
                       training_state=self.training_state())
 
     def _resume(self, which: str) -> None:
-        folder = os.path.join(self.models_dir, "weights_last") if which == "last" else which
+        requested = os.path.join(self.models_dir, "weights_last") if which == "last" else which
+        folder = complete_folder(requested)
+        if folder is None:
+            raise CheckpointNotFoundError(f"--resume: {os.path.join(requested, 'training_state.pth')} not found "
+                                          "(a training checkpoint has models/weights_last/training_state.pth)")
+        if folder != requested and self.is_main:
+            print(f"--resume: {requested} is missing (a save was killed between its two renames); resuming from "
+                  f"the previous complete checkpoint {folder}")
+        self._check_resume_options(folder)
         state_path = os.path.join(folder, "training_state.pth")
-        if not os.path.isfile(state_path):
-            raise FileNotFoundError(f"--resume: {state_path} not found (a training checkpoint has "
-                                    "models/weights_last/training_state.pth)")
         for name, net in self.nets.items():
             load_network_state(net, os.path.join(folder, f"{name}.pth"))
-        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        state = load_torch_file(state_path, weights_only=False)  # our own file: RNG states are not tensors
+        milestones = self.scheduler.milestones
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        self.scheduler.milestones = milestones  # those of this run's options (--num_epochs may grow)
         self.epoch, self.step, self.start_batch = state["epoch"], state["step"], state["start_batch"]
         self.best = state.get("best")
+        self.skipped = state.get("skipped", 0)
         set_rng_state(state["rng"])
         if self.is_main:
             print(f"resumed from {folder}: epoch {self.epoch}, step {self.step}")
+
+    # --------------------------------------------------------------------------------------- reliability
+
+    def _prepare_run_folder(self) -> None:
+        """A new run (no ``--resume``) refuses a run folder that holds a run, unless ``--overwrite``, which
+        deletes that folder first (only if it looks like a run folder: it has ``opts.json``)."""
+        opts = self.opts
+        if opts.resume:
+            return
+        markers = [n for n in ("opts.json", "losses.jsonl", "models") if os.path.exists(os.path.join(self.run_dir, n))]
+        if markers and not getattr(opts, "overwrite", False):
+            raise RunFolderError(f"run folder {self.run_dir} already holds a run ({', '.join(markers)}): continue "
+                                 "it with --resume, start another with a new --model_name, or pass --overwrite to "
+                                 "delete it first")
+        if markers:
+            if not os.path.isfile(os.path.join(self.run_dir, "opts.json")):
+                raise RunFolderError(f"--overwrite: {self.run_dir} has no opts.json, so it does not look like an "
+                                     "EndoUFM run folder: not deleted (give another --model_name)")
+            if self.is_main:
+                shutil.rmtree(self.run_dir)
+                print(f"--overwrite: deleted the previous run in {self.run_dir}")
+        if self.distributed:
+            dist.barrier()  # no rank writes into the folder before every rank has checked it
+
+    def _check_resume_options(self, folder: str) -> None:
+        """Refuse a ``--resume`` whose options differ from the run's (``folder/opts.json``) in anything but
+        ``RESUME_MAY_CHANGE``: the restored optimiser and scheduler would silently train with the old values."""
+        stored = vars(load_options(folder))
+        now = vars(self.opts)
+
+        def norm(v: Any) -> Any:
+            return [norm(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+        changed = sorted(k for k in stored if k in now and k not in RESUME_MAY_CHANGE
+                         and norm(stored[k]) != norm(now[k]))
+        if changed:
+            diffs = "; ".join(f"--{k} {stored[k]} (run) vs {now[k]} (now)" for k in changed[:8])
+            raise RunFolderError(f"--resume: options differ from the run's {os.path.join(folder, 'opts.json')}: "
+                                 f"{diffs}. Resume with the run's values, or start a new run (another "
+                                 f"--model_name, --load_weights_folder {folder} to start from its weights). A resume "
+                                 f"may change only: {', '.join(sorted(RESUME_MAY_CHANGE - {'resume'}))}")
+
+    def _trim_losses_log(self) -> None:
+        """Cut ``losses.jsonl`` back to the resumed step (the steps redone are logged again; a line cut by a
+        kill is dropped)."""
+        path = os.path.join(self.run_dir, "losses.jsonl")
+        if not os.path.isfile(path):
+            return
+        kept = []
+        with open(path) as f:
+            for line in f:
+                try:
+                    record = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(record, dict) and record.get("step", 0) <= self.step:
+                    kept.append(line if line.endswith("\n") else line + "\n")
+        with atomic_write(path) as tmp:
+            with open(tmp, "w") as f:
+                f.writelines(kept)
+
+    def _snapshot_buffers(self) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+        """(buffer, copy) of every buffer of every network (BatchNorm statistics: ~10k numbers at paper size)."""
+        return [(b, b.detach().clone()) for net in self.nets.values() for b in net.buffers()]
+
+    @staticmethod
+    def _restore_buffers(snapshot: List[Tuple[torch.Tensor, torch.Tensor]]) -> None:
+        with torch.no_grad():
+            for buffer, saved in snapshot:
+                buffer.copy_(saved)
+
+    def _gradients_finite(self) -> bool:
+        grads = [p.grad for p in self.params if p.grad is not None]
+        if not grads:
+            return True
+        return bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all())
+
+    @staticmethod
+    def _outputs_finite(outputs: Dict[Any, Any], terms: Dict[str, float]) -> bool:
+        """Losses, disparities and poses of a val batch all finite."""
+        if not all(math.isfinite(v) for v in terms.values()):
+            return False
+        tensors = [v for k, v in outputs.items() if isinstance(k, tuple) and k[0] == "disp"]
+        tensors += list(outputs.get("poses", {}).values())
+        return all(bool(torch.isfinite(t).all()) for t in tensors)
+
+    def _stop_on_data_error(self, fn):
+        """Run ``fn``; a file that fails to decode mid-run stops training with its name, after ``weights_last``
+        is saved (the state after the last completed step: ``--resume`` continues from it)."""
+        try:
+            return fn()
+        except DatasetError as exc:
+            text = str(exc)
+            if "DatasetError: " in text:  # re-raised from a DataLoader worker, with the worker's traceback
+                text = text.rsplit("DatasetError: ", 1)[1].strip()
+            saved = ""
+            if self.is_main:
+                self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
+                saved = f"; weights_last saved after step {self.step}: fix the file, then continue with --resume"
+            raise DatasetError(text + saved) from None

@@ -132,7 +132,7 @@ def test_nonfinite_loss_stops_with_step_and_term(tiny_opts, synthetic, tmp_path,
         return value * float("nan") if calls["n"] > 8 else value  # 8 calls = one step (4 scales x 2 sources)
 
     monkeypatch.setattr(losses, "reflectance_alignment_loss", poisoned)
-    with pytest.raises(NonFiniteLossError, match=r"step 1 .*L_a"):
+    with pytest.raises(NonFiniteLossError, match=r"step 2 .*L_a"):  # 1-based, as losses.jsonl
         Trainer(opts).train()
     assert os.path.isfile(os.path.join(opts.log_dir, opts.model_name, "models", "weights_last", "depth.pth"))
 
