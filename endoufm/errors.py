@@ -59,7 +59,8 @@ class atomic_write:
     def __init__(self, path: str) -> None:
         self.path = path
         folder = os.path.dirname(os.path.abspath(path))
-        self.tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp-{os.getpid()}")
+        stem, ext = os.path.splitext(os.path.basename(path))  # the extension kept: cv2 / numpy go by it
+        self.tmp = os.path.join(folder, f".{stem}.tmp-{os.getpid()}{ext}")
 
     def __enter__(self) -> str:
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)

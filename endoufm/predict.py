@@ -30,7 +30,7 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from .errors import EndoUFMError
+from .errors import EndoUFMError, atomic_write
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "CAMERA_PRESETS", "PredictError", "add_predict_options",
            "iterate_frames", "resolve_intrinsics", "Predictor", "run_predict"]
@@ -274,7 +274,8 @@ def run_predict(opts: argparse.Namespace) -> List[str]:
             depth *= np.float32(opts.scale)
         shown = image if opts.output_size == "input" else pred["image"]
         base = os.path.join(out_dir, stem)
-        np.save(base + "_depth.npy", depth)
+        with atomic_write(base + "_depth.npy") as tmp:
+            np.save(tmp, depth)
         written.append(base + "_depth.npy")
         written.append(viz.save_png(base + "_disp.png", viz.colorize_disparity(disp, cmap=opts.cmap)))
         if opts.decompose:

@@ -126,11 +126,14 @@ def save_png(path: str, rgb: np.ndarray) -> str:
 
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
+    from .errors import atomic_write
+
     img = np.asarray(rgb)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(path, img):
-        raise OSError(f"could not write {path}")
+    with atomic_write(path) as tmp:
+        if not cv2.imwrite(tmp, img):
+            raise OSError(f"could not write {path}")
     return path
 
 
@@ -224,8 +227,9 @@ def write_ply(path: str, points: np.ndarray, colors: Optional[np.ndarray] = None
         "ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", "comment written by endoufm",
         f"element vertex {pts.shape[0]}", "property float x", "property float y", "property float z",
         "property uchar red", "property uchar green", "property uchar blue", "end_header"]) + "\n"
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "wb") as f:
+    from .errors import atomic_write
+
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
         f.write(header.encode("ascii"))
         if binary:
             rec = np.empty(pts.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),

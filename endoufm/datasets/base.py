@@ -193,6 +193,18 @@ class MonoDataset(Dataset):
                                f"{self.expected_depth_note()}")
         return self.read_depth(path, line)
 
+    def source_size(self, index: int) -> Tuple[int, int]:
+        """``(height, width)`` of line ``index``'s target frame after any column crop (what the network input is
+        resized from), read from the file's header."""
+        line = self.lines[index]
+        path = self.frame_path(line, 0)
+        try:
+            width, height = image_header(path)
+        except HeaderProblem as exc:
+            raise DatasetError(f"{line.where()} ('{line.text()}'): {path}: {exc}") from None
+        cols = self.crop_columns(line, width)
+        return height, (width if cols is None else cols[1] - cols[0])
+
     def K_normalised(self, line: SplitLine) -> np.ndarray:
         key = self.intrinsics_key(line)
         if key not in self._K_cache:

@@ -33,7 +33,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ..errors import EndoUFMError
+from ..errors import EndoUFMError, atomic_write, disk_error
 
 __all__ = [
     "METRIC_NAMES",
@@ -231,6 +231,11 @@ def evaluate_frame(pred_disp: np.ndarray, gt_depth: np.ndarray, protocol: EvalPr
         raise DepthEvalError(f"{where}: expected a 2-D GT depth map, got shape {gt.shape}")
     if not np.all(np.isfinite(pred_disp)):
         raise DepthEvalError(f"{where}: the predicted disparity has non-finite values")
+    if alignment != "lstsq" and np.any(pred_disp <= 0):
+        n = int(np.count_nonzero(pred_disp <= 0))
+        raise DepthEvalError(f"{where}: the predicted disparity has {n} non-positive value(s) (min "
+                             f"{float(pred_disp.min()):.4g}): disparities must be > 0 (an all-zero or "
+                             "wrongly-signed prediction?)")
     if protocol.gt_rescale_max:
         finite = gt[np.isfinite(gt)]
         top = float(finite.max()) if finite.size else 0.0
@@ -323,19 +328,20 @@ class DepthEvaluation:
         return out
 
     def write_json(self, path: str) -> None:
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        summary = {k: _json_number(v) if k != "num_images" else v for k, v in self.summary().items()}
-        with open(path, "w") as f:
+        """The summary, written atomically; non-finite metrics are an error (never NaN or null in the file)."""
+        raw = self.summary()
+        bad = [k for k in METRIC_NAMES if raw.get(k) is None or not math.isfinite(raw[k])]
+        if bad:
+            raise DepthEvalError(f"refusing to write {path}: non-finite metrics {bad}")
+        summary = {k: _json_number(v) if k != "num_images" else v for k, v in raw.items()}
+        with atomic_write(path) as tmp, open(tmp, "w") as f:
             json.dump(summary, f, indent=2)
             f.write("\n")
 
     def write_csv(self, path: str) -> None:
         """One row per frame: index, name, status, num_valid, ratio, scale, shift, the eight metrics."""
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
         columns = ["index", "name", "status", "num_valid", "ratio", "scale", "shift", *METRIC_NAMES]
-        with open(path, "w", newline="") as f:
+        with atomic_write(path) as tmp, open(tmp, "w", newline="") as f:
             writer = csv.writer(f)
             writer.writerow(columns)
             for fr in self.frames:
@@ -348,16 +354,21 @@ class DepthEvaluation:
 class DepthEvaluator:
     """Accumulates frames one by one (GT is never held whole) and produces a ``DepthEvaluation``."""
 
-    def __init__(self, protocol: EvalProtocol, alignment: str = "median") -> None:
+    def __init__(self, protocol: EvalProtocol, alignment: str = "median", min_valid_pixels: int = 0) -> None:
         if alignment not in ALIGNMENTS:
             raise DepthEvalError(f"alignment must be one of {ALIGNMENTS}, got {alignment!r}")
         self.protocol = protocol
         self.alignment = alignment
+        self.min_valid_pixels = int(min_valid_pixels)
         self.frames: List[FrameEvaluation] = []
 
     def add(self, pred_disp: np.ndarray, gt_depth: np.ndarray, index: int, name: str = "",
             keep_maps: bool = False) -> FrameEvaluation:
+        """Evaluate one frame; one with fewer than ``min_valid_pixels`` valid GT pixels gets status
+        ``few_valid_gt`` and no metrics (reported, left out of the means)."""
         result = evaluate_frame(pred_disp, gt_depth, self.protocol, self.alignment, index, name, keep_maps)
+        if result.status == "ok" and result.num_valid < self.min_valid_pixels:
+            result = dataclasses.replace(result, status="few_valid_gt", metrics=None)
         light = dataclasses.replace(result, pred_depth=None, abs_rel_map=None, gt_depth=None)
         self.frames.append(light)
         return result
@@ -365,8 +376,9 @@ class DepthEvaluator:
     def finish(self) -> DepthEvaluation:
         ev = DepthEvaluation(list(self.frames), self.protocol, self.alignment)
         if not ev.evaluated:
+            few = f" (or at least --min_valid_pixels {self.min_valid_pixels})" if self.min_valid_pixels > 1 else ""
             raise DepthEvalError(
-                f"no frame has valid GT in ({self.protocol.min_depth}, {self.protocol.max_depth}) "
+                f"no frame has valid GT{few} in ({self.protocol.min_depth}, {self.protocol.max_depth}) "
                 f"({len(self.frames)} frames): check --gt_depths, --eval_min_depth / --eval_max_depth and the GT units")
         return ev
 
@@ -404,8 +416,10 @@ def add_evaluate_depth_options(parser) -> None:
                    help="precomputed disparities (.npy N×h×w, or .npz key 'data') in split order; no model and no "
                         "images are needed")
     g.add_argument("--save_pred_disps", type=str, nargs="?", const="", default=None, metavar="FILE",
-                   help="save the evaluated disparities (N×h×w float32 .npy, the network's scaled disparities); "
-                        "without a value: <load_weights_folder>/pred_disps_<split>.npy")
+                   help="save the evaluated disparities (N×h×w float32 .npy, the network's scaled disparities; "
+                        "written to a temporary file, renamed when complete); without a value: "
+                        "<folder of load_weights_folder>/predictions/<weights name>_pred_disps_<split>.npy "
+                        "(outside the weights folder, which a later save replaces)")
     g.add_argument("--output_json", type=str, default=None,
                    help="write the summary JSON here and the per-image CSV beside it (<name>_per_image.csv)")
     g.add_argument("--visualize_dir", type=str, default=None,
@@ -425,8 +439,58 @@ def add_evaluate_depth_options(parser) -> None:
     g.add_argument("--on_missing_gt", type=str, default="report", choices=["report", "error"],
                    help="a frame without valid GT in the range: list it and leave it out of the means, or stop")
     g.add_argument("--allow_aspect_change", action="store_true",
-                   help="accept --ext_disp_to_eval maps whose aspect ratio differs from the GT's (stretched)")
+                   help="accept predictions (--ext_disp_to_eval maps, or the frames the model sees) whose aspect "
+                        "ratio differs from the GT's (stretched)")
+    g.add_argument("--min_valid_pixels", type=int, default=10,
+                   help="a frame with fewer valid GT pixels (in the depth range) is reported and left out of the "
+                        "means, like a frame without GT (--on_missing_gt); 1 = every frame with any valid pixel, "
+                        "as the authors' code")
     g.add_argument("--batch_size", type=int, default=8, help="images per forward pass")
+
+
+class _NpyWriter:
+    """An ``.npy`` of known shape written frame by frame to a temporary file, renamed into place by
+    ``close()`` (an error or a kill leaves any earlier file of that name as it was)."""
+
+    def __init__(self, path: str, shape: Tuple[int, ...]) -> None:
+        self.path, self.shape, self.count = path, tuple(int(s) for s in shape), 0
+        self._atomic = atomic_write(path)
+        self.tmp = self._atomic.__enter__()
+        self._file = open(self.tmp, "wb")
+        try:
+            np.lib.format.write_array_header_1_0(self._file, {"descr": np.lib.format.dtype_to_descr(
+                np.dtype(np.float32)), "fortran_order": False, "shape": self.shape})
+        except OSError as exc:
+            self._abort(exc)
+
+    def discard(self) -> None:
+        """Remove the temporary file (an earlier file at ``path`` stays as it was)."""
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        if os.path.exists(self.tmp):
+            os.remove(self.tmp)
+
+    def _abort(self, exc: BaseException) -> None:
+        self.discard()
+        raise disk_error(self.path, exc) from exc
+
+    def write(self, frame: np.ndarray) -> None:
+        try:
+            self._file.write(np.ascontiguousarray(frame, dtype=np.float32).tobytes())
+        except OSError as exc:
+            self._abort(exc)
+        self.count += 1
+
+    def close(self) -> None:
+        if self.count != self.shape[0]:
+            raise DepthEvalError(f"{self.path}: {self.count} frames written, {self.shape[0]} expected")
+        try:
+            self._file.close()
+        except OSError as exc:
+            self._abort(exc)
+        self._atomic.__exit__(None, None, None)
 
 
 class _NpyFrames:
@@ -494,12 +558,13 @@ def _csv_path(json_path: str) -> str:
     return stem + "_per_image.csv"
 
 
-def _check_aspect(pred_shape, gt_shape, index: int, name: str, pred_file: str, gt_file: str) -> None:
+def _check_aspect(pred_shape, gt_shape, index: int, name: str, pred_file: str, gt_file: str,
+                  what: str = "disparity") -> None:
     ar_pred = pred_shape[1] / pred_shape[0]
     ar_gt = gt_shape[1] / gt_shape[0]
     if abs(ar_pred / ar_gt - 1.0) > 0.01:
         raise DepthEvalError(
-            f"frame {index} ({name}): disparity {pred_shape[0]}×{pred_shape[1]} from {pred_file} does not have "
+            f"frame {index} ({name}): {what} {pred_shape[0]}×{pred_shape[1]} from {pred_file} does not have "
             f"the aspect ratio of the GT {gt_shape[0]}×{gt_shape[1]} from {gt_file} (transposed, or another "
             f"split?); pass --allow_aspect_change if the stretch is intended")
 
@@ -648,47 +713,66 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
             save_path = cli.save_pred_disps
         elif cli.load_weights_folder:
             tag = os.path.splitext(os.path.basename(split_file))[0] if split_file else "all"
-            save_path = os.path.join(cli.load_weights_folder, f"pred_disps_{tag}.npy")
+            weights = os.path.abspath(cli.load_weights_folder.rstrip("/"))
+            save_path = os.path.join(os.path.dirname(weights), "predictions",
+                                     f"{os.path.basename(weights)}_pred_disps_{tag}.npy")
         else:
             raise DepthEvalError("--save_pred_disps needs a file name here (no --load_weights_folder)")
     saved = None
 
-    evaluator = DepthEvaluator(protocol, alignment)
+    evaluator = DepthEvaluator(protocol, alignment, getattr(cli, "min_valid_pixels", 0))
     count = 0
-    for i, (disp, image) in enumerate(_predictions(cli, opts, dataset, device)):
-        if i >= num_gt:
-            raise DepthEvalError(f"more predictions than the {num_gt} GT frames of {gt_name}")
-        gt = gt_frame(i)
-        if gt.ndim != 2:
-            raise DepthEvalError(f"{gt_name}, frame {i} ({names[i]}): expected an h×w depth map, got {gt.shape}")
-        if cli.ext_disp_to_eval and not cli.allow_aspect_change:
-            _check_aspect(disp.shape, gt.shape, i, names[i], cli.ext_disp_to_eval, gt_name)
-        if save_path is not None:
-            if saved is None:
-                os.makedirs(os.path.dirname(os.path.abspath(save_path)), exist_ok=True)
-                saved = np.lib.format.open_memmap(save_path, mode="w+", dtype=np.float32,
-                                                  shape=(num_gt,) + disp.shape)
-            saved[i] = disp
-        show = cli.visualize_dir is not None and i % cli.visualize_every == 0
-        if image is None and show and dataset is not None:
-            image = dataset[i][("color", 0, 0)]
-        result = evaluator.add(disp, gt, i, names[i], keep_maps=show)
-        if show:
-            _visualize(cli.visualize_dir, i, result, image)
-        count += 1
-    if count != num_gt:
-        raise DepthEvalError(f"{count} predictions for the {num_gt} GT frames of {gt_name}")
+    try:
+        for i, (disp, image) in enumerate(_predictions(cli, opts, dataset, device)):
+            if i >= num_gt:
+                raise DepthEvalError(f"more predictions than the {num_gt} GT frames of {gt_name}")
+            gt = gt_frame(i)
+            if gt.ndim != 2:
+                raise DepthEvalError(f"{gt_name}, frame {i} ({names[i]}): expected an h×w depth map, got {gt.shape}")
+            if cli.ext_disp_to_eval and not cli.allow_aspect_change:
+                _check_aspect(disp.shape, gt.shape, i, names[i], cli.ext_disp_to_eval, gt_name)
+            elif dataset is not None and not cli.allow_aspect_change:  # the frame the network saw, before resizing
+                _check_aspect(dataset.source_size(i), gt.shape, i, names[i], dataset.frame_path(dataset.lines[i], 0),
+                              gt_name, what="frame")
+            if save_path is not None:
+                if saved is None:
+                    saved = _NpyWriter(save_path, (num_gt,) + disp.shape)
+                saved.write(disp)
+            show = cli.visualize_dir is not None and i % cli.visualize_every == 0
+            if image is None and show and dataset is not None:
+                image = dataset[i][("color", 0, 0)]
+            result = evaluator.add(disp, gt, i, names[i], keep_maps=show)
+            if show:
+                _visualize(cli.visualize_dir, i, result, image)
+            count += 1
+        if count != num_gt:
+            raise DepthEvalError(f"{count} predictions for the {num_gt} GT frames of {gt_name}")
+    except BaseException:
+        if saved is not None:  # an earlier file at save_path stays as it was
+            saved.discard()
+        raise
     if saved is not None:
-        saved.flush()
-        del saved
+        saved.close()
         print(f"-> saved disparities ({num_gt} frames) to {save_path}")
 
     evaluation = evaluator.finish()
     missing = evaluation.frames_without_gt
     if missing:
-        listing = "; ".join(f"{f.index} ({f.name})" for f in missing[:20]) + (" ..." if len(missing) > 20 else "")
-        message = (f"{len(missing)} of {num_gt} frames have no valid GT in ({protocol.min_depth}, "
-                   f"{protocol.max_depth}) in {gt_name}: {listing}")
+        def listing(frames: List[FrameEvaluation], pixels: bool = False) -> str:
+            return "; ".join(f"{f.index} ({f.name}{f', {f.num_valid} px' if pixels else ''})" for f in frames[:20]) \
+                + (" ..." if len(frames) > 20 else "")
+
+        none = [f for f in missing if f.status == "no_valid_gt"]
+        few = [f for f in missing if f.status == "few_valid_gt"]
+        parts = []
+        if none:
+            parts.append(f"{len(none)} of {num_gt} frames have no valid GT in ({protocol.min_depth}, "
+                         f"{protocol.max_depth}) in {gt_name}: {listing(none)}")
+        if few:
+            parts.append(f"{len(few)} of {num_gt} frames have fewer than --min_valid_pixels "
+                         f"{evaluator.min_valid_pixels} valid GT pixels in ({protocol.min_depth}, "
+                         f"{protocol.max_depth}) in {gt_name}: {listing(few, True)}")
+        message = "; ".join(parts)
         if cli.on_missing_gt == "error":
             raise DepthEvalError(message)
         print(f"WARNING: {message} (left out of the means, listed in the CSV)")

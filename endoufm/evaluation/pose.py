@@ -26,7 +26,7 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from ..errors import EndoUFMError
+from ..errors import EndoUFMError, atomic_write
 
 __all__ = [
     "POSE_SUMMARY_KEYS",
@@ -83,10 +83,10 @@ def load_relative_poses(path: str, key: str = "data") -> np.ndarray:
 def save_relative_poses(path: str, poses: np.ndarray) -> str:
     """Write ``N×4×4`` poses as ``.npz`` under the key ``data`` (the GT files' format)."""
     poses = _check_poses(poses, "save_relative_poses")
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    np.savez(path, data=poses.astype(np.float32))
-    return path if path.endswith(".npz") else path + ".npz"
+    path = path if path.endswith(".npz") else path + ".npz"
+    with atomic_write(path) as tmp:
+        np.savez(tmp, data=poses.astype(np.float32))
+    return path
 
 
 def accumulate_snippet(relative: np.ndarray) -> np.ndarray:
@@ -192,9 +192,12 @@ class PoseEvaluation:
     alignment: Tuple[float, np.ndarray, np.ndarray]
 
     def write_json(self, path: str) -> None:
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(path, "w") as f:
-            json.dump(self.metrics.as_dict(), f, indent=2)
+        metrics = self.metrics.as_dict()
+        bad = [k for k in ("ate_mean", "ate_std", "re_mean", "re_std") if metrics.get(k) is None]
+        if bad:
+            raise PoseEvalError(f"refusing to write {path}: non-finite metrics {bad} (non-finite poses?)")
+        with atomic_write(path) as tmp, open(tmp, "w") as f:
+            json.dump(metrics, f, indent=2)
             f.write("\n")
 
 
