@@ -271,19 +271,29 @@ def generate_label_maps(frames: Sequence[str], data_path: str, mask_dir: str, ge
     of ``degrade_label_map`` (``{}`` for its defaults) or ``None``; each frame's random stream is seeded
     from ``seed`` and the frame's relative path (so a resumed run gives the same maps).
     ``source_mask_dir``: read existing maps from there instead of running the generator (degrade a finished
-    set). Frames whose map exists are skipped unless ``overwrite``.
+    set). Frames whose map exists and is a readable, complete label map (header check, no full decode) are
+    skipped unless ``overwrite``; a broken one (empty, truncated, not a label map) is made again (``redone``).
     """
     from tqdm import tqdm
 
     if generator is None and source_mask_dir is None:
         raise MaskError("generate_label_maps needs a SAM generator or a source_mask_dir")
-    counts = {"written": 0, "skipped": 0, "max_label": 0}
+    from .image_headers import HeaderProblem, label_map_header
+
+    counts = {"written": 0, "skipped": 0, "redone": 0, "max_label": 0}
     unique = list(dict.fromkeys(os.path.abspath(f) for f in frames))
     for frame in tqdm(unique, desc="label maps", unit="frame", disable=not progress):
         stem = mask_stem(mask_dir, data_path, frame)
-        if not overwrite and find_label_map(stem) is not None:
-            counts["skipped"] += 1
-            continue
+        existing = None if overwrite else find_label_map(stem)
+        if existing is not None:
+            try:  # an existing map counts only if it is a readable, complete label map
+                label_map_header(existing)
+                counts["skipped"] += 1
+                continue
+            except HeaderProblem as exc:
+                counts["redone"] += 1
+                if progress:
+                    tqdm.write(f"redoing broken label map {existing}: {exc}")
         if source_mask_dir is not None:
             source = find_label_map(mask_stem(source_mask_dir, data_path, frame))
             if source is None:

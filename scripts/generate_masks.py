@@ -4,7 +4,8 @@
 Runs segment-anything's ``SamAutomaticMaskGenerator`` (no prompts) on a MedSAM (``medsam_vit_b.pth``) or SAM
 checkpoint (loaded strictly), flattens each frame's masks (larger masks first, smaller ones win where they
 overlap; label 0 = no mask; labels 1..K) and writes ``<mask_dir>/<frame path relative to data_path>.png``
-(16-bit; ``.npy`` above 65535 labels). Resumable: frames whose map exists are skipped. ``--degrade`` writes
+(16-bit; ``.npy`` above 65535 labels). Resumable: frames whose map exists and reads as a complete label map are
+skipped (broken ones are made again). ``--degrade`` writes
 degraded maps (random dilation/erosion + block noise, seeded per frame) for the robustness study, from SAM
 or, with ``--source_mask_dir``, from maps made earlier.
 
@@ -111,7 +112,8 @@ def main(argv: Optional[Sequence[str]] = None, generator: Any = None) -> int:
     except MaskError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print(f"-> {counts['written']} maps written, {counts['skipped']} already there; largest label "
+    redone = f" (of them {counts['redone']} broken maps redone)" if counts.get("redone") else ""
+    print(f"-> {counts['written']} maps written{redone}, {counts['skipped']} already there; largest label "
           f"{counts['max_label']}")
     return 0
 

@@ -141,7 +141,7 @@ def test_generation_loop_writes_resumes_and_degrades(tmp_path):
     mask_dir = str(tmp_path / "masks")
     gen = FakeGenerator()
     counts = generate_label_maps(frames + frames[:1], data, mask_dir, gen, progress=False)
-    assert counts == {"written": 3, "skipped": 0, "max_label": 2} and gen.calls == 3
+    assert counts == {"written": 3, "skipped": 0, "redone": 0, "max_label": 2} and gen.calls == 3
     labels = load_label_map(os.path.join(mask_dir, "seq", "001.png"))
     assert labels.shape == (16, 24) and labels[0, 0] == 2 and labels[0, 20] == 1 and labels[12, 20] == 0
     os.remove(os.path.join(mask_dir, "seq", "002.png"))
