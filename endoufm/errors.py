@@ -44,8 +44,8 @@ def disk_error(path: str, exc: BaseException) -> EndoUFMError:
     """An ``EndoUFMError`` naming ``path`` for a failed write: ``DiskFullError`` when the cause is a full disk
     (ENOSPC, EFBIG of a file-size limit, a quota, or torch's ``unexpected pos`` of a short write)."""
     text = str(exc)
-    full = (isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS) or "unexpected pos" in text \
-        or "No space left" in text or "File too large" in text
+    full = (isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS) or any(
+        s in text for s in ("unexpected pos", "No space left", "File too large", "file write failed"))
     if full:
         return DiskFullError(f"could not write {path}: the disk is full (or the file-size limit was reached); "
                              "free space and rerun (earlier files were left as they were)")

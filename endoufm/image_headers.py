@@ -36,6 +36,19 @@ def _tail_problem(path: str, fmt: str) -> None:
         raise HeaderProblem("truncated JPEG (no end-of-image marker)")
 
 
+def _decode_fallback(path: str):
+    """A file PIL does not know (e.g. a multi-channel float TIFF): decoded once with OpenCV, as the loader would."""
+    import cv2
+
+    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise HeaderProblem("not an image file (unrecognised content)")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise HeaderProblem(f"a floating-point or unusual image ({image.dtype}): frames must be 8- or 16-bit")
+    mode = "L" if image.ndim == 2 else "RGB"
+    return "OpenCV", mode, (image.shape[1], image.shape[0])
+
+
 def _open(path: str):
     from PIL import Image, UnidentifiedImageError
 
@@ -47,7 +60,7 @@ def _open(path: str):
         with Image.open(path) as im:
             fmt, mode, size = im.format, im.mode, im.size
     except UnidentifiedImageError:
-        raise HeaderProblem("not an image file (unrecognised content)") from None
+        return _decode_fallback(path)
     except (OSError, SyntaxError, ValueError) as exc:
         raise HeaderProblem(f"unreadable image header ({exc})") from None
     _tail_problem(path, fmt)
@@ -58,7 +71,7 @@ def image_header(path: str) -> Tuple[int, int]:
     """``(width, height)`` of a frame from its header; ``HeaderProblem`` if it is missing, empty, truncated,
     not an image, or a float image (frames are 8- or 16-bit)."""
     fmt, mode, size = _open(path)
-    if mode not in _FRAME_MODES:
+    if mode not in _FRAME_MODES or fmt == "TIFF" and mode in ("I", "F"):
         raise HeaderProblem(f"a {fmt} image of mode {mode} (floating-point or unusual pixels): frames must be "
                             f"8- or 16-bit images")
     ext = os.path.splitext(path)[1].lower()

@@ -20,7 +20,7 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 
 import yaml
 
-from .errors import EndoUFMError
+from .errors import EndoUFMError, disk_error
 
 __all__ = [
     "GROUPS",
@@ -386,8 +386,6 @@ def save_options(opts: argparse.Namespace, folder: str, name: str = "opts.json")
     except OSError as exc:
         if os.path.exists(tmp):
             os.remove(tmp)
-        from .errors import disk_error
-
         raise disk_error(path, exc) from exc
     os.replace(tmp, path)
     return path
