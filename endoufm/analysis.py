@@ -34,6 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .errors import InputNotFoundError
+
 __all__ = [
     "MODES",
     "DEFAULT_SCALES",
@@ -217,10 +219,10 @@ def load_frames(folder: str, height: int, width: int, max_frames: Optional[int] 
     """Every ``every``-th image of ``folder`` (sorted by name; at most ``max_frames``), RGB in [0, 1], resized
     to height×width (cv2 INTER_AREA): (N×3×H×W float32, file names)."""
     if not os.path.isdir(folder):
-        raise FileNotFoundError(f"frames folder not found: {folder}")
+        raise InputNotFoundError(f"frames folder not found: {folder}")
     names = sorted(n for n in os.listdir(folder) if n.lower().endswith(IMAGE_EXTS))
     if not names:
-        raise FileNotFoundError(f"no images ({', '.join(IMAGE_EXTS)}) in {folder}")
+        raise InputNotFoundError(f"no images ({', '.join(IMAGE_EXTS)}) in {folder}")
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
     names = names[::every]

@@ -37,6 +37,8 @@ def run_cli(main: Callable[..., Any], argv: Optional[Sequence[str]] = None) -> N
         if debug:
             raise
         message = str(exc).strip() or type(exc).__name__
+        if "Original Traceback" in message:  # re-raised from a DataLoader worker: keep the worker's message
+            message = message.rsplit(f"{type(exc).__name__}: ", 1)[-1].strip()
         print(f"error: {message}", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:

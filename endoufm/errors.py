@@ -13,7 +13,7 @@ from __future__ import annotations
 import errno
 import os
 
-__all__ = ["EndoUFMError", "CheckpointError", "CheckpointNotFoundError", "DiskFullError", "NonFiniteError", "atomic_write",
+__all__ = ["EndoUFMError", "CheckpointError", "CheckpointNotFoundError", "InputNotFoundError", "DiskFullError", "NonFiniteError", "atomic_write",
            "disk_error"]
 
 
@@ -27,6 +27,10 @@ class CheckpointError(EndoUFMError, RuntimeError):
 
 class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
     """A checkpoint file or weights folder does not exist."""
+
+
+class InputNotFoundError(EndoUFMError, FileNotFoundError):
+    """An input file or folder named by an option does not exist."""
 
 
 class DiskFullError(EndoUFMError, OSError):

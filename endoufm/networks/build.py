@@ -12,6 +12,9 @@ from typing import Dict
 
 from torch import nn
 
+from ..errors import EndoUFMError
+from ..options import OptionsError
+
 
 def freeze_for_training(net: nn.Module) -> nn.Module:
     """``requires_grad=False`` everywhere, then ``True`` exactly on ``net.trainable_parameters()``."""
@@ -143,4 +146,12 @@ def build_networks(opts: argparse.Namespace, names=("depth", "decomposition", "p
                    ) -> Dict[str, nn.Module]:
     builders = {"depth": build_depth_net, "decomposition": build_decomposition_net,
                 "pose": build_pose_net, "adjust": build_adjust_net}
-    return {name: builders[name](opts) for name in names}
+    nets = {}
+    for name in names:
+        try:
+            nets[name] = builders[name](opts)
+        except ValueError as exc:  # a network's constructor refusing an option value: a user error
+            if isinstance(exc, EndoUFMError):
+                raise
+            raise OptionsError(f"the options do not build the {name} network: {exc}") from exc
+    return nets

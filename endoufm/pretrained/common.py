@@ -8,7 +8,7 @@ from typing import Dict, Iterable, Mapping, Optional
 import torch
 from torch import nn
 
-from ..errors import CheckpointError
+from ..errors import CheckpointError, CheckpointNotFoundError
 
 
 class CheckpointKeyError(CheckpointError):
@@ -27,7 +27,7 @@ def load_checkpoint_file(path: str) -> Dict[str, torch.Tensor]:
     Accepts a bare state dict or one wrapped under ``"model"``/``"state_dict"`` (common release formats).
     """
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+        raise CheckpointNotFoundError(f"checkpoint not found: {path}")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - re-raised with the file name (never torch's weights_only advice)
