@@ -427,7 +427,7 @@ SEED_PATTERN = re.compile(r"^(?P<name>.+?)_seed(?P<seed>\d+)$")
 # options that do not change what a run computes (grouping by opts.json ignores them)
 BOOKKEEPING_OPTIONS = frozenset({
     "seed", "model_name", "log_dir", "data_path", "num_workers", "device", "num_threads", "config", "resume",
-    "log_frequency", "save_frequency", "skip_nonfinite", "load_weights_folder",
+    "log_frequency", "save_frequency", "skip_nonfinite", "load_weights_folder", "overwrite", "debug",
 })
 PATH_OPTIONS = frozenset({"depth_anything_ckpt", "medsam_ckpt", "pose_ckpt", "mask_dir"})
 

@@ -74,21 +74,23 @@ def main(argv=None) -> dict:
               "--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4"]
     model = "tiny"
     models = os.path.join(runs, model, "models")
-    # the untrained weights: the same seeded initialisation the Trainer starts from
+    # the untrained weights: the same seeded initialisation the Trainer starts from (outside the run folder,
+    # which a rerun of the demo replaces)
     from endoufm.checkpoints import NETWORK_NAMES, build_seeded, save_networks
     from endoufm.options import parse_options
 
     opts = parse_options(common + ["--log_dir", runs, "--model_name", model])
-    save_networks(os.path.join(models, "weights_init"), build_seeded(opts, NETWORK_NAMES), opts)
+    weights = {"weights_init": os.path.join(out, "weights_init"), "weights_last": os.path.join(models, "weights_last")}
+    save_networks(weights["weights_init"], build_seeded(opts, NETWORK_NAMES), opts)
 
     epochs = 1000  # --max_steps ends the run
     run([py, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps", str(args.steps),
-         "--num_epochs", str(epochs), "--scheduler_step_size", str(epochs)])
+         "--num_epochs", str(epochs), "--scheduler_step_size", str(epochs), "--overwrite"])  # a rerun starts afresh
 
     results = {}
     for name in ("weights_init", "weights_last"):
         js = os.path.join(out, f"depth_{name}.json")
-        run([py, "evaluate_depth.py", "--load_weights_folder", os.path.join(models, name), "--output_json", js,
+        run([py, "evaluate_depth.py", "--load_weights_folder", weights[name], "--output_json", js,
              "--visualize_dir", os.path.join(out, f"vis_{name}")], quiet=name == "weights_init")
         results[name] = json.load(open(js))
     pose_js = os.path.join(out, "pose_weights_last.json")
