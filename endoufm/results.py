@@ -33,7 +33,7 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from .errors import EndoUFMError
+from .errors import EndoUFMError, atomic_write
 
 __all__ = [
     "Column",
@@ -1042,7 +1042,7 @@ def main(argv: Optional[Sequence[str]] = None) -> str:
         return folder
     if args.write_experiments_doc:
         text = render_experiments_doc()
-        with open(args.write_experiments_doc, "w") as f:
+        with atomic_write(args.write_experiments_doc) as tmp, open(tmp, "w") as f:
             f.write(text)
         print(f"wrote {args.write_experiments_doc}")
         return text
@@ -1072,6 +1072,6 @@ def main(argv: Optional[Sequence[str]] = None) -> str:
     text = "\n".join(parts)
     print(text)
     if args.output:
-        with open(args.output, "w") as f:
+        with atomic_write(args.output) as tmp, open(tmp, "w") as f:
             f.write(text)
     return text

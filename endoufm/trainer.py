@@ -44,7 +44,7 @@ from .checkpoints import (
 from .datasets.splits import DatasetError
 from .distributed import convert_to_global_batchnorm
 from .errors import CheckpointNotFoundError, EndoUFMError, NonFiniteError, atomic_write, disk_error
-from .options import load_options, resolve_device, save_options
+from .options import OptionsError, load_options, resolve_device, save_options
 
 
 class NonFiniteLossError(NonFiniteError):
@@ -81,7 +81,7 @@ class GlobalBatchSampler(Sampler):
     def __init__(self, num_samples: int, global_batch: int, seed: int, shuffle: bool = True,
                  rank: int = 0, world_size: int = 1, drop_last: bool = True):
         if global_batch % world_size:
-            raise ValueError(f"--batch_size {global_batch} is not divisible by the {world_size} processes")
+            raise OptionsError(f"--batch_size {global_batch} is not divisible by the {world_size} processes")
         self.n, self.batch, self.seed, self.shuffle = num_samples, global_batch, seed, shuffle
         self.rank, self.world, self.drop_last = rank, world_size, drop_last
         self.epoch, self.start_batch = 0, 0
@@ -300,7 +300,7 @@ class Trainer:
         self.sampler = GlobalBatchSampler(len(datasets["train"]), opts.batch_size, opts.seed, shuffle=True,
                                           rank=self.rank, world_size=self.world_size)
         if self.sampler.num_batches() == 0:
-            raise ValueError(f"the training split has {len(datasets['train'])} samples, fewer than "
+            raise DatasetError(f"the training split has {len(datasets['train'])} samples, fewer than "
                              f"--batch_size {opts.batch_size}")
         self.epoch, self.step, self.start_batch = 0, 0, 0
         self.skipped = 0  # steps skipped with --skip_nonfinite (counted in self.step, not trained)
@@ -594,19 +594,20 @@ class Trainer:
         if opts.resume:
             return
         markers = [n for n in ("opts.json", "losses.jsonl", "models") if os.path.exists(os.path.join(self.run_dir, n))]
+        if self.distributed:
+            dist.barrier()  # every rank has looked before anything is deleted or written: they all decide alike
         if markers and not getattr(opts, "overwrite", False):
             raise RunFolderError(f"run folder {self.run_dir} already holds a run ({', '.join(markers)}): continue "
                                  "it with --resume, start another with a new --model_name, or pass --overwrite to "
                                  "delete it first")
-        if markers:
-            if not os.path.isfile(os.path.join(self.run_dir, "opts.json")):
-                raise RunFolderError(f"--overwrite: {self.run_dir} has no opts.json, so it does not look like an "
-                                     "EndoUFM run folder: not deleted (give another --model_name)")
-            if self.is_main:
-                shutil.rmtree(self.run_dir)
-                print(f"--overwrite: deleted the previous run in {self.run_dir}")
+        if markers and "opts.json" not in markers:
+            raise RunFolderError(f"--overwrite: {self.run_dir} has no opts.json, so it does not look like an "
+                                 "EndoUFM run folder: not deleted (give another --model_name)")
+        if markers and self.is_main:
+            shutil.rmtree(self.run_dir)
+            print(f"--overwrite: deleted the previous run in {self.run_dir}")
         if self.distributed:
-            dist.barrier()  # no rank writes into the folder before every rank has checked it
+            dist.barrier()  # no rank writes into the folder before it is cleared
 
     def _check_resume_options(self, folder: str) -> None:
         """Refuse a ``--resume`` whose options differ from the run's (``folder/opts.json``) in anything but
