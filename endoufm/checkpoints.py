@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .errors import CheckpointError, CheckpointNotFoundError, NonFiniteError, disk_error
+from .errors import CheckpointError, CheckpointNotFoundError, EndoUFMError, NonFiniteError, disk_error
 from .options import load_options, save_options
 from .pretrained.common import CheckpointKeyError, load_strict
 
@@ -126,6 +126,8 @@ def save_networks(folder: str, nets: Dict[str, nn.Module], opts: argparse.Namesp
             if training_state is not None:
                 path = os.path.join(tmp, "training_state.pth")
                 torch.save(training_state, path)
+        except EndoUFMError:
+            raise
         except (OSError, RuntimeError) as exc:
             raise disk_error(os.path.join(folder, os.path.basename(path)), exc) from exc
     return folder

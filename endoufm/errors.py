@@ -47,6 +47,8 @@ _FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.ENOSPC
 def disk_error(path: str, exc: BaseException) -> EndoUFMError:
     """An ``EndoUFMError`` naming ``path`` for a failed write: ``DiskFullError`` when the cause is a full disk
     (ENOSPC, EFBIG of a file-size limit, a quota, or torch's ``unexpected pos`` of a short write)."""
+    if isinstance(exc, EndoUFMError):  # already names its file
+        return exc
     text = str(exc)
     full = (isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS) or any(
         s in text for s in ("unexpected pos", "No space left", "File too large", "file write failed"))

@@ -301,7 +301,7 @@ class Trainer:
                                           rank=self.rank, world_size=self.world_size)
         if self.sampler.num_batches() == 0:
             raise DatasetError(f"the training split has {len(datasets['train'])} samples, fewer than "
-                             f"--batch_size {opts.batch_size}")
+                               f"--batch_size {opts.batch_size}")
         self.epoch, self.step, self.start_batch = 0, 0, 0
         self.skipped = 0  # steps skipped with --skip_nonfinite (counted in self.step, not trained)
         self.best = None
