@@ -30,7 +30,7 @@ def _tail_problem(path: str, fmt: str) -> None:
     with open(path, "rb") as f:
         f.seek(max(0, size - 1024))
         tail = f.read()
-    if fmt == "PNG" and b"IEND" not in tail[-16:]:
+    if fmt == "PNG" and b"IEND" not in tail:
         raise HeaderProblem("truncated PNG (no IEND chunk at its end)")
     if fmt == "JPEG" and b"\xff\xd9" not in tail:
         raise HeaderProblem("truncated JPEG (no end-of-image marker)")
