@@ -33,6 +33,8 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
+from .errors import EndoUFMError, atomic_write
+
 __all__ = [
     "Column",
     "Row",
@@ -60,7 +62,7 @@ __all__ = [
 ]
 
 
-class ResultsError(ValueError):
+class ResultsError(EndoUFMError, ValueError):
     """A result file or run folder is not what the collection expects (the message names it)."""
 
 
@@ -429,7 +431,7 @@ SEED_PATTERN = re.compile(r"^(?P<name>.+?)_seed(?P<seed>\d+)$")
 # options that do not change what a run computes (grouping by opts.json ignores them)
 BOOKKEEPING_OPTIONS = frozenset({
     "seed", "model_name", "log_dir", "data_path", "num_workers", "device", "num_threads", "config", "resume",
-    "log_frequency", "save_frequency", "skip_nonfinite", "load_weights_folder",
+    "log_frequency", "save_frequency", "skip_nonfinite", "load_weights_folder", "overwrite", "debug",
 })
 PATH_OPTIONS = frozenset({"depth_anything_ckpt", "medsam_ckpt", "pose_ckpt", "mask_dir"})
 
@@ -1052,7 +1054,7 @@ def main(argv: Optional[Sequence[str]] = None) -> str:
         return folder
     if args.write_experiments_doc:
         text = render_experiments_doc()
-        with open(args.write_experiments_doc, "w") as f:
+        with atomic_write(args.write_experiments_doc) as tmp, open(tmp, "w") as f:
             f.write(text)
         print(f"wrote {args.write_experiments_doc}")
         return text
@@ -1082,6 +1084,6 @@ def main(argv: Optional[Sequence[str]] = None) -> str:
     text = "\n".join(parts)
     print(text)
     if args.output:
-        with open(args.output, "w") as f:
+        with atomic_write(args.output) as tmp, open(tmp, "w") as f:
             f.write(text)
     return text

@@ -2,6 +2,7 @@
 
 import json
 import os
+import socket
 import subprocess
 import sys
 
@@ -133,7 +134,7 @@ def test_nonfinite_loss_stops_with_step_and_term(tiny_opts, synthetic, tmp_path,
         return value * float("nan") if calls["n"] > 8 else value  # 8 calls = one step (4 scales x 2 sources)
 
     monkeypatch.setattr(losses, "reflectance_alignment_loss", poisoned)
-    with pytest.raises(NonFiniteLossError, match=r"step 1 .*L_a"):
+    with pytest.raises(NonFiniteLossError, match=r"step 2 .*L_a"):  # 1-based, as losses.jsonl
         Trainer(opts).train()
     assert os.path.isfile(os.path.join(opts.log_dir, opts.model_name, "models", "weights_last", "depth.pth"))
 
@@ -157,8 +158,11 @@ def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
     train = os.path.join(ROOT, "train.py")
     subprocess.run([sys.executable, train, *args, "--model_name", "one"], check=True, env=env, cwd=ROOT,
                    capture_output=True)
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
-                    "29533", train, *args, "--model_name", "two"], check=True, env=env, cwd=ROOT,
+    with socket.socket() as sock:  # a free port: a fixed one collides with another run of this test
+        sock.bind(("127.0.0.1", 0))
+        port = str(sock.getsockname()[1])
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr",
+                    "127.0.0.1", "--master_port", port, train, *args, "--model_name", "two"], check=True, env=env, cwd=ROOT,
                    capture_output=True)
     def losses(name):
         with open(os.path.join(opts.log_dir, name, "losses.jsonl")) as f:
@@ -271,6 +275,6 @@ def test_online_mask_perturbation_reaches_l_mes_seeded_by_seed_and_step(tiny_opt
         assert torch.equal(labels, perturb_label_maps(stripes, mask_perturbation_rng(opts.seed, step)))
     assert any(not torch.equal(labels, stripes) for labels in seen)
 
-    opts.lambda_mes = 0.0
+    opts.lambda_mes, opts.model_name = 0.0, "t_no_mes"
     with pytest.raises(ValueError, match="mask_perturbation"):
         Trainer(opts)
