@@ -6,12 +6,11 @@
 """
 
 from endoufm.evaluation.depth import add_evaluate_depth_options, run_depth_evaluation
-from endoufm.options import parse_options
+from endoufm.options import EVAL_DEPTH_GROUPS, parse_options
 
 
 def main(argv=None):
-    opts = parse_options(argv, groups=("general", "data", "depth", "eval"), description=__doc__,
-                         extra=add_evaluate_depth_options)
+    opts = parse_options(argv, groups=EVAL_DEPTH_GROUPS, description=__doc__, extra=add_evaluate_depth_options)
     return run_depth_evaluation(opts)
 
 

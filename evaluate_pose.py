@@ -5,11 +5,11 @@
 """
 
 from endoufm.evaluation.pose import add_evaluate_pose_options, run_pose_evaluation
-from endoufm.options import parse_options
+from endoufm.options import EVAL_POSE_GROUPS, parse_options
 
 
 def main(argv=None):
-    opts = parse_options(argv, groups=("general", "data"), description=__doc__, extra=add_evaluate_pose_options)
+    opts = parse_options(argv, groups=EVAL_POSE_GROUPS, description=__doc__, extra=add_evaluate_pose_options)
     return run_pose_evaluation(opts)
 
 

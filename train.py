@@ -5,11 +5,12 @@ Multi-GPU: ``torchrun --nproc_per_node N train.py ...`` (DDP; --batch_size is th
 """
 
 from endoufm.options import parse_options
-from endoufm.trainer import Trainer
 
 
 def main(argv=None):
     opts = parse_options(argv, description=__doc__)
+    from endoufm.trainer import Trainer  # after parsing: --help does not load torch
+
     Trainer(opts).train()
 
 

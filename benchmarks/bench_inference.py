@@ -39,24 +39,15 @@ import json
 import os
 import sys
 import time
+from typing import TYPE_CHECKING
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-import torch  # noqa: E402
+if TYPE_CHECKING:
+    import torch
 
-from endoufm.benchmarking import (  # noqa: E402
-    PlainDepthAnything,
-    Timer,
-    count_flops,
-    load_status,
-    machine_info,
-    median,
-    perturb_zero_init_,
-    ratio,
-    step_flops,
-)
 from endoufm.options import TRAIN_GROUPS, build_parser, load_config_file, resolve_device  # noqa: E402
 
 
@@ -74,7 +65,7 @@ def add_inference_options(p: argparse.ArgumentParser) -> None:
 
 def parse(argv=None) -> argparse.Namespace:
     """The training options (all networks) plus this script's; ``--batch_size`` defaults to 1 here."""
-    parser = build_parser(TRAIN_GROUPS, description=__doc__.split("\n\n")[0], extra=add_inference_options)
+    parser = build_parser(TRAIN_GROUPS, description="\n\n".join(__doc__.split("\n\n")[:2]), extra=add_inference_options)
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--config", type=str, action="append", default=None)
     known, _ = pre.parse_known_args(argv)
@@ -96,6 +87,9 @@ def parse(argv=None) -> argparse.Namespace:
 def build_variants(opts: argparse.Namespace, device: torch.device):
     """{name: (module, call)}: the depth-network variants on ``device`` in eval mode; ``call(module, x)``
     runs one (the same call counts its FLOPs on a meta-device copy of the module)."""
+    import torch
+
+    from endoufm.benchmarking import PlainDepthAnything, perturb_zero_init_
     from endoufm.checkpoints import build_seeded
     from endoufm.networks.adapters import merge_adapters
 
@@ -134,6 +128,11 @@ def build_variants(opts: argparse.Namespace, device: torch.device):
 
 def main(argv=None) -> dict:
     opts = parse(argv)
+    # after parsing: --help does not load torch
+    import torch
+
+    from endoufm.benchmarking import Timer, count_flops, load_status, machine_info, median, ratio, step_flops
+
     if opts.num_threads > 0:
         torch.set_num_threads(opts.num_threads)
     torch.set_flush_denormal(True)

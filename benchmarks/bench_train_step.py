@@ -32,16 +32,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.benchmarking import (  # noqa: E402
-    compare_step_results,
-    interleaved_timing_child,
-    load_status,
-    machine_info,
-    median,
-    ratio,
-    run_in_child,
-    train_steps_child,
-)
 from endoufm.options import TRAIN_GROUPS, parse_options, resolve_device  # noqa: E402
 
 
@@ -70,7 +60,18 @@ def add_bench_options(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv=None) -> dict:
-    opts = parse_options(argv, TRAIN_GROUPS, description=__doc__.split("\n\n")[0], extra=add_bench_options)
+    opts = parse_options(argv, TRAIN_GROUPS, description="\n\n".join(__doc__.split("\n\n")[:2]), extra=add_bench_options)
+    from endoufm.benchmarking import (  # after parsing: --help does not load torch
+        compare_step_results,
+        interleaved_timing_child,
+        load_status,
+        machine_info,
+        median,
+        ratio,
+        run_in_child,
+        train_steps_child,
+    )
+
     if opts.steps < 1 or opts.warmup < 0 or opts.repeats < 1:
         raise SystemExit("bench_train_step: --steps and --repeats must be >= 1, --warmup >= 0")
     device = resolve_device(opts)

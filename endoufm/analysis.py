@@ -26,13 +26,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
-import torch
-import torch.nn.functional as F
-from torch import nn
+
+# torch is imported inside the functions, so that ``scripts/scale_robustness.py --help`` does not load it
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
 
 __all__ = [
     "MODES",
@@ -62,6 +64,8 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 def cosine_distance(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     """1 − cos(a, b) along the last dimension (broadcasting); in [0, 2]."""
+    import torch.nn.functional as F
+
     return 1.0 - F.cosine_similarity(a, b, dim=-1, eps=eps)
 
 
@@ -87,6 +91,8 @@ def feature_drift(reference: torch.Tensor, variants: torch.Tensor,
 
 def mean_pairwise_distance(features: torch.Tensor, center: Optional[torch.Tensor] = None) -> float:
     """Mean cosine distance between different rows of N×D ``features`` (N ≥ 2)."""
+    import torch.nn.functional as F
+
     if features.dim() != 2 or features.shape[0] < 2:
         raise ValueError(f"mean_pairwise_distance needs N×D features with N ≥ 2, got {tuple(features.shape)}")
     if center is not None:
@@ -106,6 +112,8 @@ def summarize_drift(reference: torch.Tensor, variants: Mapping[str, torch.Tensor
     "relative_drift", "modes": {mode: {"scales", "drift_mean", "drift_std", "mean", "relative"}}}``:
     per-scale mean / std over frames, the mode's mean over scales, and drift / inter-frame distance.
     """
+    import torch
+
     ref = reference.double()
     mean_vec = ref.mean(dim=0) if center else None
     inter = mean_pairwise_distance(ref, mean_vec) if ref.shape[0] >= 2 else float("nan")
@@ -143,6 +151,8 @@ def summarize_drift(reference: torch.Tensor, variants: Mapping[str, torch.Tensor
 
 def scale_variant(images: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
     """A rescaled variant of B×3×H×W ``images`` at the same size (see the module docstring)."""
+    import torch.nn.functional as F
+
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if not 0.0 < scale <= 1.0:
@@ -169,6 +179,9 @@ def pooled_encoder_features(depth_net: nn.Module, images: torch.Tensor, level: s
     network's own preprocessing, adapters and Res-DSC apply). Returns B×dim (``level="last"``) or B×4·dim
     (``"all"``), float32 on the CPU.
     """
+    import torch
+    from torch import nn
+
     if level not in ("last", "all"):
         raise ValueError(f"level must be 'last' or 'all', got {level!r}")
     head = getattr(depth_net, "depth_head", None)
@@ -203,6 +216,8 @@ def compute_features(depth_net: nn.Module, images: torch.Tensor, scales: Sequenc
                      modes: Sequence[str] = MODES, level: str = "last", batch_size: int = 8
                      ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """Features of the frames (N×D) and of their variants ({mode: N×len(scales)×D})."""
+    import torch
+
     reference = pooled_encoder_features(depth_net, images, level, batch_size)
     variants = {}
     for mode in modes:
@@ -216,6 +231,8 @@ def load_frames(folder: str, height: int, width: int, max_frames: Optional[int] 
                 every: int = 1) -> Tuple[torch.Tensor, List[str]]:
     """Every ``every``-th image of ``folder`` (sorted by name; at most ``max_frames``), RGB in [0, 1], resized
     to height×width (cv2 INTER_AREA): (N×3×H×W float32, file names)."""
+    import torch
+
     if not os.path.isdir(folder):
         raise FileNotFoundError(f"frames folder not found: {folder}")
     names = sorted(n for n in os.listdir(folder) if n.lower().endswith(IMAGE_EXTS))
@@ -294,9 +311,9 @@ def plot_embedding(entries: Sequence[Tuple[str, torch.Tensor, Mapping[str, torch
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        description="Encoder-feature drift of depth checkpoints under resizing and centre cropping.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from .options import new_parser
+
+    p = new_parser("Encoder-feature drift of depth checkpoints under resizing and centre cropping.")
     p.add_argument("--weights", type=str, nargs="+", required=True,
                    help="weights_N folders (opts.json + depth.pth), e.g. a LoRA and an RVLoRA run")
     p.add_argument("--labels", type=str, nargs="+", default=None, help="one label per weights folder")
@@ -305,23 +322,28 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--every", type=int, default=1,
                    help="take every N-th image of the folder (consecutive video frames are nearly identical)")
     p.add_argument("--scales", type=float, nargs="+", default=list(DEFAULT_SCALES), help="scales in (0, 1]")
-    p.add_argument("--modes", type=str, nargs="+", default=list(MODES), choices=list(MODES))
+    p.add_argument("--modes", type=str, nargs="+", default=list(MODES), choices=list(MODES),
+                   help="variants: resize (shrink and enlarge back) and/or crop (centre crop, enlarged)")
     p.add_argument("--level", type=str, default="last", choices=["last", "all"],
                    help="pool the last tapped block, or the four tapped blocks concatenated")
     p.add_argument("--center", action="store_true", help="subtract the mean original feature before cosines")
     p.add_argument("--height", type=int, default=None, help="input height (default: the checkpoint's --height)")
     p.add_argument("--width", type=int, default=None, help="input width (default: the checkpoint's --width)")
-    p.add_argument("--batch_size", type=int, default=8)
+    p.add_argument("--batch_size", type=int, default=8, help="frames per forward pass")
     p.add_argument("--device", type=str, default="auto", help="'auto', 'cpu', 'cuda' or 'cuda:N'")
     p.add_argument("--output_json", type=str, default=None, help="write the drift statistics here")
     p.add_argument("--plot", type=str, default=None, metavar="FILE.png", help="2-D PCA embedding plot")
-    return p
+    from .options import unify_booleans
+
+    return unify_booleans(p)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
+    args = build_arg_parser().parse_args(argv)
+    import torch
+
     from .checkpoints import load_networks
 
-    args = build_arg_parser().parse_args(argv)
     labels = args.labels or [os.path.basename(os.path.dirname(os.path.dirname(os.path.normpath(w)))) or w
                              for w in args.weights]
     if len(labels) != len(args.weights):

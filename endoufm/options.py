@@ -16,13 +16,20 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 
 import yaml
 
 __all__ = [
     "GROUPS",
+    "TRAIN_GROUPS",
+    "EVAL_DEPTH_GROUPS",
+    "EVAL_POSE_GROUPS",
+    "HelpFormatter",
     "build_parser",
+    "new_parser",
+    "unify_booleans",
     "parse_options",
     "options_from_dict",
     "save_options",
@@ -75,18 +82,11 @@ def add_data_options(p: argparse.ArgumentParser) -> None:
                    help="SCARED frame layout: a preset (af, iid, endoufm, endodac) or a path template with "
                         "{folder}, {frame} (split frame number), {frame0} (frame-1), {side}, {ext}, e.g. "
                         "'{folder}/image_02/data/{frame:010d}{ext}'")
-    g.add_argument("--split", type=str, default="endovis",
-                   help="training split: a name under splits/ or a folder holding train_files.txt and val_files.txt")
     g.add_argument("--eval_split", type=str, default="endovis",
                    help="evaluation split: a name under splits/, a folder holding test_files.txt, or a split file")
     g.add_argument("--img_ext", type=str, default=".png", help="image file extension of the frames")
     g.add_argument("--height", type=int, default=256, help="input height (multiple of 16)")
     g.add_argument("--width", type=int, default=320, help="input width (multiple of 16)")
-    g.add_argument("--frame_ids", type=int, nargs="+", default=[0, -1, 1],
-                   help="frames of a sample, target first (ref: 0 -1 1)")
-    g.add_argument("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="output scales used in the loss")
-    g.add_argument("--mask_dir", type=str, default=None,
-                   help="folder of SAM label maps (scripts/generate_masks.py); default <data_path>/sam_masks")
     g.add_argument("--num_workers", type=int, default=4, help="data-loading worker processes")
     g.add_argument("--hamlyn_crop", type=str, default="auto",
                    help="Hamlyn column crop: 'auto' (180:590 for sequences > 13, as EndoDAC), 'none' or 'x0:x1'")
@@ -98,38 +98,56 @@ def add_data_options(p: argparse.ArgumentParser) -> None:
                    help="EndoNeRF: exclude tool pixels (masks/) from the evaluation (the authors keep them)")
 
 
-def add_depth_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("depth network")
+def add_training_data_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("training data")
+    g.add_argument("--split", type=str, default="endovis",
+                   help="training split: a name under splits/ or a folder holding train_files.txt and val_files.txt")
+    g.add_argument("--frame_ids", type=int, nargs="+", default=[0, -1, 1],
+                   help="frames of a sample, target first (ref: 0 -1 1)")
+    g.add_argument("--mask_dir", type=str, default=None,
+                   help="folder of SAM label maps (scripts/generate_masks.py); default: <data_path>/sam_masks")
+
+
+def add_backbone_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("Depth Anything backbone")
     g.add_argument("--depth_encoder", type=str, default="vitb", choices=["vits", "vitb", "vitl", "tiny"],
                    help="DINOv2 ViT size of the Depth Anything depth network ('tiny' = test-size model)")
     g.add_argument("--depth_anything_version", type=str, default="v1", choices=["v1", "v2"],
                    help="v1 taps the last 4 blocks, v2 the blocks its checkpoints expect (2,5,8,11 for S/B)")
     g.add_argument("--depth_anything_ckpt", type=str, default=None,
                    help="official Depth Anything V1/V2 checkpoint (.pth); none = random weights")
+
+
+def add_depth_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("depth network")
     g.add_argument("--depth_adapter", type=str, default="rvlora",
                    choices=["rvlora", "lora", "vera", "dvlora", "none"], help="adapter of the depth ViT")
     g.add_argument("--adapter_rank", type=int, default=4, help="adapter rank r (depth ViT)")
     g.add_argument("--adapter_alpha", type=float, default=4.0,
                    help="adapter scale numerator: s = alpha / r (ref RVLoRA: 4 -> s = 1; ref LoRA: 1)")
-    g.add_argument("--adapter_init", type=str, default="kaiming_uniform",
-                   choices=["kaiming_uniform", "kaiming_normal", "uniform"],
-                   help="initialisation of the a/b (u/v) vectors of RVLoRA / DV-LoRA")
     g.add_argument("--adapter_targets", type=str, default="mlp", choices=["mlp", "attn", "attn_mlp"],
                    help="linear layers adapted in every ViT block: mlp (fc1, fc2), attn (qkv) or both")
-    g.add_argument("--dvlora_warmup_steps", type=int, default=20000,
-                   help="DV-LoRA: steps training A,B before they freeze and u,v train (ref: 20000)")
     g.add_argument("--res_dsc_blocks", type=int, nargs="*", default=[2, 5, 8, 11],
                    help="0-based ViT blocks followed by a Res-DSC module (none: empty list)")
     g.add_argument("--depth_imagenet_normalize", type=_bool, default=False,
                    help="normalise the depth net's input with ImageNet mean/std as Depth Anything was trained "
                         "(ref: false, [0,1] input)")
+    g.add_argument("--min_depth", type=float, default=0.1, help="disparity-to-depth minimum depth")
+    g.add_argument("--max_depth", type=float, default=150.0, help="disparity-to-depth maximum depth")
+
+
+def add_finetuning_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("what trains (adapter initialisation, fine-tuning)")
+    g.add_argument("--adapter_init", type=str, default="kaiming_uniform",
+                   choices=["kaiming_uniform", "kaiming_normal", "uniform"],
+                   help="initialisation of the a/b (u/v) vectors of RVLoRA / DV-LoRA")
+    g.add_argument("--dvlora_warmup_steps", type=int, default=20000,
+                   help="DV-LoRA: steps training A,B before they freeze and u,v train (ref: 20000)")
     g.add_argument("--train_dpt", type=_bool, default=False,
                    help="train the DPT reassemble/fusion layers (ref: false, frozen)")
     g.add_argument("--train_depth_encoder", type=_bool, default=False,
                    help="train every weight of the depth ViT as well (full fine-tuning; ref: false, frozen "
                         "except the adapters' own tensors)")
-    g.add_argument("--min_depth", type=float, default=0.1, help="disparity-to-depth minimum depth")
-    g.add_argument("--max_depth", type=float, default=150.0, help="disparity-to-depth maximum depth")
 
 
 def add_decomposition_options(p: argparse.ArgumentParser) -> None:
@@ -165,6 +183,7 @@ def add_pose_options(p: argparse.ArgumentParser) -> None:
 
 def add_loss_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("losses")
+    g.add_argument("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="output scales used in the loss")
     g.add_argument("--lambda_ms", type=float, default=1.0, help="weight of L_ms (image synthesis)")
     g.add_argument("--lambda_a", type=float, default=0.2, help="weight of L_a (reflectance alignment)")
     g.add_argument("--lambda_ds", type=float, default=0.2, help="weight of L_ds (decomposition reconstruction)")
@@ -223,7 +242,10 @@ def add_eval_options(p: argparse.ArgumentParser) -> None:
 GROUPS: Dict[str, Callable[[argparse.ArgumentParser], None]] = {
     "general": add_general_options,
     "data": add_data_options,
+    "train_data": add_training_data_options,
+    "backbone": add_backbone_options,
     "depth": add_depth_options,
+    "finetuning": add_finetuning_options,
     "decomposition": add_decomposition_options,
     "pose": add_pose_options,
     "loss": add_loss_options,
@@ -231,8 +253,13 @@ GROUPS: Dict[str, Callable[[argparse.ArgumentParser], None]] = {
     "eval": add_eval_options,
 }
 
-MODEL_GROUPS = ("depth", "decomposition", "pose")
-TRAIN_GROUPS = ("general", "data", "depth", "decomposition", "pose", "loss", "training")
+# the groups each entry point shows (its --help lists exactly these, plus its own script group)
+MODEL_GROUPS = ("backbone", "depth", "finetuning", "decomposition", "pose")
+TRAIN_GROUPS = ("general", "data", "train_data", "backbone", "depth", "finetuning", "decomposition", "pose", "loss",
+                "training")
+EVAL_DEPTH_GROUPS = ("general", "data", "backbone", "eval")  # backbone: the zero-shot baseline's model
+EVAL_POSE_GROUPS = ("general", "data")
+MASK_GROUPS = ("general", "data", "train_data")  # scripts/generate_masks.py: the frames of the training split
 
 
 # --------------------------------------------------------------------------------------------------
@@ -240,11 +267,69 @@ TRAIN_GROUPS = ("general", "data", "depth", "decomposition", "pose", "loss", "tr
 # --------------------------------------------------------------------------------------------------
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """``--help`` of every EndoUFM command: the description as written (usage examples one per line) and
+    ``(default: X)`` after an option's help, except where the help already states its default, the option is
+    required, or there is no default (``None``). Booleans and lists print as they are typed
+    (``true``/``false``, ``0 -1 1``)."""
+
+    def _format_usage(self, usage, actions, groups, prefix) -> str:
+        # the required options and positionals only, then "[options]": the groups below list the others
+        if usage is not None:
+            return super()._format_usage(usage, actions, groups, prefix)
+        shown = [a for a in actions if a.required or not a.option_strings]
+        text = super()._format_usage(None, shown, [], prefix).rstrip("\n")
+        return text + " [options]\n\n"
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (action.required or default is None or default is argparse.SUPPRESS or not action.option_strings
+                or _STATES_DEFAULT.search(text)):
+            return text
+        if isinstance(default, bool):
+            shown = "true" if default else "false"
+        elif isinstance(default, (list, tuple)):
+            if not default:
+                return text
+            shown = " ".join(str(v) for v in default)
+        else:
+            shown = str(default)
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+
+BOOL_METAVAR = "true|false"
+# a help text that already says what the default is ("default: ...", "(default per dataset ...", "%(default)s")
+_STATES_DEFAULT = re.compile(r"default\s*[:=]|\(default|%\(default\)|default per|default \(", re.IGNORECASE)
+
+
+def unify_booleans(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """One boolean style everywhere: every ``type=_bool`` option and every ``store_true`` flag accepts both
+    ``--x`` (= true) and ``--x true|false`` (also yes/no, 1/0, on/off), so a config's ``x: true`` and a bare
+    flag both work. Applied by ``build_parser`` to every group and script option; scripts with a plain
+    argparse parser call it themselves. Returns ``parser``."""
+    for action in parser._actions:
+        if isinstance(action, argparse._StoreTrueAction):
+            # a store_true flag becomes the same optional-value boolean (its default stays False)
+            action.__class__ = argparse._StoreAction
+            action.type = _bool
+        if action.type is _bool and action.option_strings:
+            action.nargs = "?"
+            action.const = True
+            action.metavar = BOOL_METAVAR
+    return parser
+
+
+def new_parser(description: Optional[str] = None) -> argparse.ArgumentParser:
+    """An empty parser with EndoUFM's help layout (``HelpFormatter``); call ``unify_booleans`` after adding
+    the options (``build_parser`` does both)."""
+    return argparse.ArgumentParser(description=description, formatter_class=HelpFormatter)
+
+
 def build_parser(groups: Iterable[str] = TRAIN_GROUPS, description: Optional[str] = None,
                  extra: Optional[Callable[[argparse.ArgumentParser], None]] = None) -> argparse.ArgumentParser:
     """An argparse parser holding the named option groups (and ``extra`` options of one script)."""
-    p = argparse.ArgumentParser(description=description,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = new_parser(description)
     groups = list(groups)
     if "general" not in groups:
         groups.insert(0, "general")
@@ -252,7 +337,7 @@ def build_parser(groups: Iterable[str] = TRAIN_GROUPS, description: Optional[str
         GROUPS[name](p)
     if extra is not None:
         extra(p)
-    return p
+    return unify_booleans(p)
 
 
 def _actions(parser: argparse.ArgumentParser) -> Dict[str, argparse.Action]:
@@ -389,6 +474,14 @@ def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> 
     if unknown:
         raise OptionsError(f"{path}: options unknown to this version of EndoUFM: {unknown}")
     return options_from_dict(values, groups)
+
+
+def apply_num_threads(opts: argparse.Namespace) -> None:
+    """``--num_threads N`` (N > 0): torch's intra-op CPU threads for this process."""
+    if int(getattr(opts, "num_threads", 0) or 0) > 0:
+        import torch
+
+        torch.set_num_threads(int(opts.num_threads))
 
 
 def resolve_device(opts: argparse.Namespace):

@@ -244,7 +244,7 @@ def run_predict(opts: argparse.Namespace) -> List[str]:
     from tqdm import tqdm
 
     from . import viz
-    from .options import resolve_device
+    from .options import apply_num_threads, resolve_device
 
     if opts.ply:
         resolve_intrinsics(opts.intrinsics, opts.intrinsics_normalized, opts.camera, (1, 1), (1, 1))  # fail early
@@ -257,6 +257,7 @@ def run_predict(opts: argparse.Namespace) -> List[str]:
     count, frames = iterate_frames(opts.input, opts.video_stride, opts.max_frames)
     out_dir = opts.output_dir or (os.path.splitext(os.path.abspath(opts.input.rstrip("/\\")))[0] + "_endoufm")
     os.makedirs(out_dir, exist_ok=True)
+    apply_num_threads(opts)
     predictor = Predictor(opts.load_weights_folder, decompose=opts.decompose, device=resolve_device(opts))
     written: List[str] = []
     bar = tqdm(frames, total=count or None, desc="predict", unit="frame", disable=count == 1)

@@ -1005,10 +1005,19 @@ def render_experiments_doc() -> str:
 # ==================================================================================================
 
 
+_CLI_DESCRIPTION = """Collect evaluation JSONs from run folders into the paper's tables (Markdown / LaTeX).
+
+    python scripts/collect_results.py --runs_dir runs --table all             # every paper table
+    python scripts/collect_results.py --runs_dir runs --table ablation --format latex
+    python scripts/collect_results.py --run runs/lora_seed314 --stem depth_servct
+    python scripts/collect_results.py --best_weights runs/endoufm_scared_seed314   # the val-selected weights_N
+"""
+
+
 def build_arg_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        description="Collect evaluation JSONs from run folders into the paper's tables (Markdown / LaTeX).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from .options import new_parser
+
+    p = new_parser(_CLI_DESCRIPTION)
     p.add_argument("--runs_dir", type=str, action="append", default=[],
                    help="folder of run folders (a --log_dir); reads <runs_dir>/<run>/eval/*.json (repeatable)")
     p.add_argument("--run", type=str, action="append", default=[],
@@ -1029,7 +1038,9 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--write_experiments_doc", type=str, default=None, metavar="FILE",
                    help="render docs/experiments.md from the registry and exit")
     p.add_argument("--list", action="store_true", help="list the paper tables and experiments and exit")
-    return p
+    from .options import unify_booleans
+
+    return unify_booleans(p)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> str:

@@ -22,10 +22,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from torch import nn  # noqa: E402
-
-from endoufm.networks.build import build_networks  # noqa: E402
-from endoufm.options import GROUPS, parse_options  # noqa: E402
+from endoufm.options import TRAIN_GROUPS, parse_options  # noqa: E402
 
 NETWORKS = ("depth", "decomposition", "pose", "adjust")
 
@@ -37,7 +34,7 @@ def _extra(p: argparse.ArgumentParser) -> None:
                    help="networks to build and count")
 
 
-def count(net: nn.Module) -> Dict[str, int]:
+def count(net) -> Dict[str, int]:
     """{"total": every parameter once, "trainable": those with requires_grad}."""
     params = list(net.parameters())
     return {"total": sum(p.numel() for p in params),
@@ -62,7 +59,9 @@ def format_table(counts: Dict[str, Dict[str, int]], depth_parts: Optional[Dict[s
 
 
 def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, int]]:
-    opts = parse_options(argv, groups=GROUPS.keys(), description=__doc__.split("\n\n")[0], extra=_extra)
+    opts = parse_options(argv, groups=TRAIN_GROUPS, description=__doc__, extra=_extra)
+    from endoufm.networks.build import build_networks  # after parsing: --help does not load torch
+
     names = [n for n in NETWORKS if n in opts.networks]
     nets = build_networks(opts, names=tuple(names))
     counts = {name: count(nets[name]) for name in names}

@@ -20,7 +20,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.datasets import DatasetError, build_dataset, export_gt_depths  # noqa: E402
 from endoufm.options import OptionsError, parse_options  # noqa: E402
 
 
@@ -35,6 +34,12 @@ def _extra(p) -> None:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         opts = parse_options(argv, groups=("data",), description=__doc__, extra=_extra)
+    except OptionsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    from endoufm.datasets import DatasetError, build_dataset, export_gt_depths  # after parsing (fast --help)
+
+    try:
         dataset = build_dataset(opts, "test", is_train=False, frame_ids=[0], check_depth=True)
     except (DatasetError, OptionsError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -13,7 +13,6 @@ frame-f camera points into frame f+1 (REFERENCE §7; the published ``gt_poses_se
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from typing import Optional, Sequence
@@ -22,8 +21,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.datasets.scared import SCAREDDataset, export_gt_poses  # noqa: E402
-from endoufm.datasets.splits import DatasetError, read_split_file, split_file_path  # noqa: E402
+from endoufm.options import new_parser, unify_booleans  # noqa: E402
 
 
 def pose_split_name(split_file: str) -> str:
@@ -32,14 +30,17 @@ def pose_split_name(split_file: str) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = new_parser(__doc__)
     p.add_argument("--data_path", required=True, help="SCARED folder holding datasetN/keyframeM/data/frame_data")
     p.add_argument("--eval_split", nargs="+", default=["sequence1", "sequence2"],
                    help="pose split(s): sequence1, sequence2 or split files")
     p.add_argument("--layout", default="af", help="frame layout (decides where frame_data is looked for first)")
     p.add_argument("--output_dir", default=None, help="folder of the outputs (default: beside each split file)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    args = p.parse_args(argv)
+    args = unify_booleans(p).parse_args(argv)
+    from endoufm.datasets.scared import SCAREDDataset, export_gt_poses  # after parsing (fast --help)
+    from endoufm.datasets.splits import DatasetError, read_split_file, split_file_path
+
     for value in args.eval_split:
         try:
             split_file = split_file_path(value, "test")

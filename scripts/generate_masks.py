@@ -23,15 +23,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.datasets import DatasetError, dataset_from_lines, split_lines  # noqa: E402
-from endoufm.masks import (  # noqa: E402
-    MaskError,
-    SLICMaskGenerator,
-    build_sam_generator,
-    frames_of_lines,
-    generate_label_maps,
-)
-from endoufm.options import OptionsError, parse_options, resolve_device  # noqa: E402
+from endoufm.options import MASK_GROUPS, OptionsError, parse_options, resolve_device  # noqa: E402
 
 
 def _extra(p) -> None:
@@ -65,10 +57,20 @@ def _extra(p) -> None:
 def main(argv: Optional[Sequence[str]] = None, generator: Any = None) -> int:
     """``generator``: an object with ``generate(rgb)`` used instead of SAM (tests)."""
     try:
-        opts = parse_options(argv, groups=("data",), description=__doc__, extra=_extra)
+        opts = parse_options(argv, groups=MASK_GROUPS, description=__doc__, extra=_extra)
     except OptionsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    # after parsing: --help does not load torch
+    from endoufm.datasets import DatasetError, dataset_from_lines, split_lines
+    from endoufm.masks import (
+        MaskError,
+        SLICMaskGenerator,
+        build_sam_generator,
+        frames_of_lines,
+        generate_label_maps,
+    )
+
     if opts.data_path is None:
         print("error: give --data_path", file=sys.stderr)
         return 1

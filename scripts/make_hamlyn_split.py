@@ -12,7 +12,6 @@ training). Defaults: test = sequences 1, 4, 11, 17, 26 (one per intrinsics group
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 import sys
@@ -22,13 +21,17 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.datasets.hamlyn import find_sequences, sequence_number, sequence_root  # noqa: E402
-from endoufm.datasets.splits import SPLITS_ROOT, DatasetError, write_split_file  # noqa: E402
+from endoufm.options import new_parser, unify_booleans  # noqa: E402
+
+# the repository's splits/ folder (endoufm.datasets.splits.SPLITS_ROOT, without importing the datasets here)
+SPLITS_ROOT = os.path.join(ROOT, "splits")
 
 _FRAME = re.compile(r"^(\d+)\.(jpg|png)$")
 
 
 def sequence_frames(data_path: str, folder: str) -> Tuple[List[int], set]:
+    from endoufm.datasets.hamlyn import sequence_root
+
     root = sequence_root(data_path, folder)
     frames = sorted(int(m.group(1)) for m in map(_FRAME.match, os.listdir(os.path.join(root, "image01"))) if m)
     depth_dir = os.path.join(root, "depth01")
@@ -41,6 +44,9 @@ def sequence_frames(data_path: str, folder: str) -> Tuple[List[int], set]:
 def make_split(data_path: str, test: Sequence[int], val: Sequence[int], exclude: Sequence[int] = (),
                frame_ids: Sequence[int] = (0, -1, 1), step: int = 1, test_step: int = 1
                ) -> Dict[str, List[Tuple[str, int, str]]]:
+    from endoufm.datasets.hamlyn import find_sequences, sequence_number
+    from endoufm.datasets.splits import DatasetError
+
     sequences = find_sequences(data_path)
     if not sequences:
         raise DatasetError(f"no Hamlyn sequences (rectifiedXX/image01) under {data_path}")
@@ -62,7 +68,7 @@ def make_split(data_path: str, test: Sequence[int], val: Sequence[int], exclude:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = new_parser(__doc__)
     p.add_argument("--data_path", required=True, help="Hamlyn rectified folder (rectifiedXX/...)")
     p.add_argument("--out", default=os.path.join(SPLITS_ROOT, "hamlyn"),
                    help="output folder of train_files.txt, val_files.txt, test_files.txt")
@@ -74,7 +80,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--step", type=int, default=1, help="keep every N-th train/val frame")
     p.add_argument("--test_step", type=int, default=1, help="keep every N-th test frame")
     p.add_argument("--overwrite", action="store_true", help="replace existing split files")
-    args = p.parse_args(argv)
+    args = unify_booleans(p).parse_args(argv)
+    from endoufm.datasets.hamlyn import find_sequences  # after parsing (fast --help)
+    from endoufm.datasets.splits import DatasetError, write_split_file
+
     overlap = set(args.test_sequences) & set(args.val_sequences)
     if overlap:
         p.error(f"sequences {sorted(overlap)} are both test and val")

@@ -10,7 +10,6 @@ with ``--eval_split demo_data/splits/test_files_sequence1.txt``). See endoufm/da
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from typing import Optional, Sequence
@@ -19,11 +18,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.datasets.synthetic import make_synthetic_dataset  # noqa: E402
+from endoufm.options import new_parser, unify_booleans  # noqa: E402
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = new_parser(__doc__)
     p.add_argument("--out", required=True, help="output folder (becomes --data_path)")
     p.add_argument("--num_sequences", type=int, default=4, help="sequences; the last one is the test sequence")
     p.add_argument("--frames", type=int, default=100, help="frames per sequence")
@@ -34,9 +33,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--scene_points", choices=["test", "all"], default="test",
                    help="write scene_points TIFFs for the test frames only or for every frame")
     p.add_argument("--no_export", action="store_true", help="skip gt_depths.npz / gt_poses_sequence1.npz")
-    args = p.parse_args(argv)
+    args = unify_booleans(p).parse_args(argv)
     if args.num_sequences < 1 or args.frames < 4:
         p.error("need --num_sequences >= 1 and --frames >= 4")
+    from endoufm.datasets.synthetic import make_synthetic_dataset  # after parsing (fast --help)
+
     print(f"rendering {args.num_sequences}×{args.frames} frames of {args.width}×{args.height} into {args.out}",
           flush=True)
     result = make_synthetic_dataset(args.out, args.num_sequences, args.frames, height=args.height,

@@ -20,7 +20,6 @@ sequences frames f, f+1 and their frame_data) is checked to resolve; the exit co
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 import shutil
@@ -34,8 +33,17 @@ if ROOT not in sys.path:
 
 import cv2  # noqa: E402
 
-from endoufm.datasets.scared import SCAREDDataset  # noqa: E402
-from endoufm.datasets.splits import SPLITS_ROOT, DatasetError, read_split_file, resolve_split_folder  # noqa: E402
+from endoufm.options import new_parser, unify_booleans  # noqa: E402
+
+# the repository's splits/ folder (endoufm.datasets.splits.SPLITS_ROOT; the datasets, which load torch, are
+# imported only when used, so that --help is fast)
+SPLITS_ROOT = os.path.join(ROOT, "splits")
+
+
+def _dataset_error(message: str) -> Exception:
+    from endoufm.datasets.splits import DatasetError
+
+    return DatasetError(message)
 
 _DATASET = re.compile(r"^dataset_?(\d+)$")
 _KEYFRAME = re.compile(r"^keyframe_?(\d+)$")
@@ -62,7 +70,7 @@ def find_keyframes(release: str, max_depth: int = 4) -> List[Tuple[int, int, str
     seen: Dict[Tuple[int, int], str] = {}
     for ds, kf, folder in found:
         if (ds, kf) in seen:
-            raise DatasetError(f"keyframe {ds}/{kf} found twice: {seen[(ds, kf)]} and {folder}")
+            raise _dataset_error(f"keyframe {ds}/{kf} found twice: {seen[(ds, kf)]} and {folder}")
         seen[(ds, kf)] = folder
     return sorted(found)
 
@@ -78,7 +86,7 @@ def extract_video(video: str, out_dir: str, overwrite: bool, progress: bool = Fa
     os.makedirs(out_dir, exist_ok=True)
     cap = cv2.VideoCapture(video)
     if not cap.isOpened():
-        raise DatasetError(f"cannot open video {video} (OpenCV without FFMPEG support?)")
+        raise _dataset_error(f"cannot open video {video} (OpenCV without FFMPEG support?)")
     count = 0
     try:
         while True:
@@ -99,7 +107,7 @@ def extract_video(video: str, out_dir: str, overwrite: bool, progress: bool = Fa
     finally:
         cap.release()
     if count == 0:
-        raise DatasetError(f"{video}: no frame could be decoded")
+        raise _dataset_error(f"{video}: no frame could be decoded")
     return count
 
 
@@ -124,7 +132,7 @@ def extract_members(archive: str, out_dir: str, kind: str, overwrite: bool) -> i
                     shutil.copyfileobj(src, dst, 16 << 20)
                 os.replace(tmp, target)
     except tarfile.TarError as exc:
-        raise DatasetError(f"{archive}: not a readable tar archive ({exc})") from None
+        raise _dataset_error(f"{archive}: not a readable tar archive ({exc})") from None
     return count
 
 
@@ -166,6 +174,9 @@ def prepare_keyframe(src: str, dst: str, overwrite: bool, progress: bool) -> Dic
 
 def check_split(out: str, split: str, img_ext: str = ".png") -> List[str]:
     """Check that every line of the split's files resolves in ``out``; returns the problem reports."""
+    from endoufm.datasets.scared import SCAREDDataset
+    from endoufm.datasets.splits import DatasetError, read_split_file, resolve_split_folder
+
     folder = resolve_split_folder(split)
     reports = []
     for name in sorted(os.listdir(folder)):
@@ -194,7 +205,7 @@ def check_split(out: str, split: str, img_ext: str = ".png") -> List[str]:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = new_parser(__doc__)
     p.add_argument("--release", required=True, help="folder of the official SCARED release (dataset_N/...)")
     p.add_argument("--out", required=True, help="output folder (the --data_path for training)")
     p.add_argument("--split", default="endovis",
@@ -203,8 +214,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--datasets", type=int, nargs="*", default=None, help="only these dataset numbers")
     p.add_argument("--overwrite", action="store_true", help="rewrite files that exist")
     p.add_argument("--check_only", action="store_true", help="only run the final split check on --out")
-    p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
+    p.add_argument("--quiet", action="store_true", help="no per-keyframe report and progress bars")
+    args = unify_booleans(p).parse_args(argv)
 
     if not args.check_only:
         keyframes = find_keyframes(args.release)

@@ -385,7 +385,8 @@ def format_depth_table(summary: Dict[str, Optional[float]]) -> str:
 # --------------------------------------------------------------------------------------------------
 
 # data options that, left unset on the command line, take the checkpoint's stored value
-_DATA_KEYS = ("data_path", "dataset", "layout", "img_ext", "height", "width", "eval_split", "num_workers")
+_DATA_KEYS = ("data_path", "dataset", "layout", "img_ext", "height", "width", "eval_split", "num_workers",
+              "hamlyn_crop", "hamlyn_intrinsics", "endonerf_depth_scaling", "endonerf_mask_tools")
 
 
 def add_evaluate_depth_options(parser) -> None:
@@ -477,7 +478,6 @@ def _stored_options(cli, weights_folder: Optional[str]):
             setattr(opts, key, value)
         elif getattr(opts, key, None) is None:
             setattr(opts, key, getattr(defaults, key))
-    opts.mask_dir = cli.mask_dir
     if cli.baseline:
         for key in ("depth_encoder", "depth_anything_version", "depth_anything_ckpt"):
             setattr(opts, key, getattr(cli, key))
@@ -570,7 +570,7 @@ def _predictions(cli, opts, dataset, device):
 def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
     """``evaluate_depth.py``: predictions (model, baseline or file) vs GT, frame by frame (REFERENCE §8)."""
     from ..datasets.splits import read_split_file, split_file_path
-    from ..options import resolve_device
+    from ..options import apply_num_threads, resolve_device
 
     modes = [m for m, on in (("--load_weights_folder", cli.load_weights_folder),
                              ("--ext_disp_to_eval", cli.ext_disp_to_eval), ("--baseline", cli.baseline)) if on]
@@ -581,6 +581,7 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
         raise DepthEvalError(f"--visualize_every must be >= 1, got {cli.visualize_every}")
     opts = _stored_options(cli, cli.load_weights_folder)
     device = resolve_device(opts)
+    apply_num_threads(cli)
     alignment = "none" if cli.disable_median_scaling else (cli.baseline_alignment if cli.baseline else "median")
     protocol = eval_protocol(opts.dataset, cli.eval_min_depth, cli.eval_max_depth, cli.gt_rescale_max)
     if protocol.gt_rescale_max and alignment == "none":

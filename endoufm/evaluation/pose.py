@@ -246,14 +246,18 @@ def format_pose_table(metrics: PoseMetrics, track_length: int = 5) -> str:
 # --------------------------------------------------------------------------------------------------
 
 
+# data options that, left unset on the command line, take the checkpoint's stored value
+_POSE_DATA_KEYS = ("eval_split", "data_path", "dataset", "layout", "img_ext", "height", "width", "num_workers",
+                   "hamlyn_crop", "hamlyn_intrinsics", "endonerf_depth_scaling", "endonerf_mask_tools")
+
+
 def add_evaluate_pose_options(parser) -> None:
     """The options of ``evaluate_pose.py`` beyond the general and data groups (``parse_options(extra=...)``).
 
     Data options left unset (``--data_path``, ``--dataset``, ``--layout``, ``--img_ext``, ``--height``,
     ``--width``, ``--num_workers``) take the checkpoint's stored values.
     """
-    parser.set_defaults(eval_split=None, data_path=None, dataset=None, layout=None, img_ext=None,
-                        height=None, width=None, num_workers=None)
+    parser.set_defaults(**{k: None for k in _POSE_DATA_KEYS})
     g = parser.add_argument_group("evaluate_pose")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder with opts.json and pose.pth (the model path)")
@@ -326,7 +330,9 @@ def _model_dataset_options(cli, stored):
     import copy
 
     opts = copy.copy(stored)
-    for key in ("data_path", "dataset", "layout", "img_ext", "height", "width", "num_workers"):
+    for key in _POSE_DATA_KEYS:
+        if key == "eval_split":
+            continue
         value = getattr(cli, key, None)
         if value is not None:
             setattr(opts, key, value)
@@ -355,9 +361,10 @@ def run_pose_evaluation(opts) -> Dict[str, Optional[float]]:
             raise PoseEvalError("the model path needs --eval_split sequence1|sequence2|<split file> (the frames)")
         from ..checkpoints import load_networks
         from ..datasets import build_dataset
-        from ..options import resolve_device
+        from ..options import apply_num_threads, resolve_device
 
         device = resolve_device(opts)
+        apply_num_threads(opts)
         stored, nets = load_networks(opts.load_weights_folder, ("pose",), device=device)
         data_opts = _model_dataset_options(opts, stored)
         dataset = build_dataset(data_opts, "test", is_train=False, frame_ids=[0, 1])
