@@ -2,6 +2,11 @@
 
 Images are ``H×W×3`` uint8 RGB arrays (``save_png`` writes them with OpenCV, converting to BGR). Matplotlib is
 used with the Agg backend only (no display needed).
+
+Figures meant to be looked at (``depth_figure``, ``abs_rel_figure``, ``depth_montage``,
+``decomposition_figure``, ``plot_trajectories``) carry a title and, for every colour-mapped panel, a colour
+bar with units: depth in mm (near = bright, ``magma_r``), Abs Rel on the paper's fixed 0–0.2 scale
+(``jet``, larger errors saturate), pixels without GT grey. ``save_figure`` writes one atomically.
 """
 
 from __future__ import annotations
@@ -19,6 +24,14 @@ __all__ = [
     "error_map",
     "decomposition_panel",
     "save_png",
+    "ABS_REL_MAX",
+    "depth_display_range",
+    "depth_figure",
+    "abs_rel_figure",
+    "depth_montage",
+    "disparity_figure",
+    "decomposition_figure",
+    "save_figure",
     "plot_trajectories",
     "intrinsics_matrix",
     "depth_to_points",
@@ -134,6 +147,155 @@ def save_png(path: str, rgb: np.ndarray) -> str:
     return path
 
 
+# --------------------------------------------------------------------------------------------------
+# figures with colour bars
+# --------------------------------------------------------------------------------------------------
+
+ABS_REL_MAX = 0.2
+"""Upper end of the Abs Rel colour scale (the paper's figures): the same error has the same colour in every
+picture, errors above it saturate."""
+
+DEPTH_CMAP = "magma_r"   # depth: near (small) bright, far dark, as the disparity pictures
+ERROR_CMAP = "jet"
+NO_GT_COLOR = "0.55"     # grey: pixels without valid GT
+
+
+def _new_figure(ncols: int, aspect: float, panel_width: float = 3.6, extra_height: float = 0.7):
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(panel_width * ncols, panel_width * aspect + extra_height), dpi=100)
+
+
+def _panel(fig, ax, data: np.ndarray, title: str, cmap: Optional[str] = None, vmin: Optional[float] = None,
+           vmax: Optional[float] = None, label: Optional[str] = None, extend: str = "neither") -> None:
+    """One panel: an RGB image (``cmap`` None) or an ``H×W`` map (NaN = grey) with a colour bar ``label``."""
+    from matplotlib import colormaps
+
+    ax.set_title(title, fontsize=9)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if cmap is None:
+        ax.imshow(to_uint8_image(data), interpolation="nearest")
+        return
+    colors = colormaps[cmap].with_extremes(bad=NO_GT_COLOR)
+    values = np.ma.masked_invalid(np.asarray(data, dtype=np.float64))
+    im = ax.imshow(values, cmap=colors, vmin=vmin, vmax=vmax, interpolation="nearest")
+    bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend=extend)
+    bar.set_label(label or "", fontsize=8)
+    bar.ax.tick_params(labelsize=7)
+
+
+def depth_display_range(gt_depth: np.ndarray, low: float = 2.0, high: float = 98.0) -> Tuple[float, float]:
+    """``(vmin, vmax)`` of the depth colour bar: the ``low``–``high`` percentiles of the valid (finite, > 0)
+    GT depths, shared by the prediction and the GT pictures of a frame."""
+    d = np.asarray(gt_depth, dtype=np.float64)
+    v = d[np.isfinite(d) & (d > 0)]
+    if v.size == 0:
+        return 0.0, 1.0
+    lo, hi = float(np.percentile(v, low)), float(np.percentile(v, high))
+    return (lo, hi) if hi > lo else (lo, lo + 1e-6)
+
+
+def _valid_depth(depth: np.ndarray) -> np.ndarray:
+    d = np.asarray(depth, dtype=np.float64)
+    return np.where(np.isfinite(d) & (d > 0), d, np.nan)
+
+
+def depth_figure(depth: np.ndarray, title: str, vmin: float, vmax: float, units: str = "mm"):
+    """A depth map (``H×W``, ``units``; ≤ 0 / NaN grey) with a colour bar ``depth (units)``; returns the
+    matplotlib Figure (``save_figure`` writes it)."""
+    d = _valid_depth(depth)
+    fig = _new_figure(1, d.shape[0] / d.shape[1])
+    _panel(fig, fig.add_subplot(1, 1, 1), d, title, DEPTH_CMAP, vmin, vmax, f"depth ({units})", "both")
+    fig.tight_layout()
+    return fig
+
+
+def abs_rel_figure(abs_rel: np.ndarray, title: str, vmax: float = ABS_REL_MAX):
+    """A per-pixel Abs Rel map ``|pred − gt| / gt`` (``H×W``, NaN = no GT, grey) on the fixed 0–``vmax``
+    scale with its colour bar; returns the Figure."""
+    e = np.asarray(abs_rel, dtype=np.float64)
+    fig = _new_figure(1, e.shape[0] / e.shape[1])
+    _panel(fig, fig.add_subplot(1, 1, 1), e, title, ERROR_CMAP, 0.0, vmax,
+           f"Abs Rel |pred − GT| / GT (0–{vmax:g}, no GT grey)", "max")
+    fig.tight_layout()
+    return fig
+
+
+def depth_montage(image: Optional[np.ndarray], pred_depth: np.ndarray, gt_depth: np.ndarray,
+                  abs_rel: np.ndarray, title: str, units: str = "mm", vmax: float = ABS_REL_MAX,
+                  depth_range: Optional[Tuple[float, float]] = None):
+    """The paper's view of one frame: ``input | predicted depth | GT depth | Abs Rel`` in one row, the two
+    depth panels on one colour scale (``depth_range``, default from the GT), Abs Rel on 0–``vmax``. Each map
+    has its colour bar. ``image`` (``H×W×3`` / ``3×H×W``, [0, 1] or uint8; resized to the GT size) may be None
+    (no input panel). Returns the Figure."""
+    import cv2
+
+    gt = _valid_depth(gt_depth)
+    h, w = gt.shape
+    lo, hi = depth_range if depth_range is not None else depth_display_range(gt)
+    panels = []
+    if image is not None:
+        img = to_uint8_image(image)
+        if img.shape[:2] != (h, w):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+        panels.append((img, "input", None, None, None, None, "neither"))
+    panels += [(_valid_depth(pred_depth), "predicted depth", DEPTH_CMAP, lo, hi, f"depth ({units})", "both"),
+               (gt, "GT depth", DEPTH_CMAP, lo, hi, f"depth ({units})", "both"),
+               (np.asarray(abs_rel, dtype=np.float64), f"Abs Rel (0–{vmax:g})", ERROR_CMAP, 0.0, vmax,
+                "|pred − GT| / GT", "max")]
+    fig = _new_figure(len(panels), h / w, extra_height=0.9)
+    for k, (data, name, cmap, a, b, label, extend) in enumerate(panels):
+        _panel(fig, fig.add_subplot(1, len(panels), k + 1), data, name, cmap, a, b, label, extend)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def disparity_figure(depth: np.ndarray, title: str, units: str, percentile: float = 95.0):
+    """A predicted depth map without GT: colour bar ``depth (units)`` over the depths of the
+    ``100 − percentile`` … ``percentile`` range (near bright). Returns the Figure."""
+    d = _valid_depth(depth)
+    v = d[np.isfinite(d)]
+    lo, hi = (float(np.percentile(v, 100 - percentile)), float(np.percentile(v, percentile))) if v.size else (0, 1)
+    return depth_figure(d, title, lo, hi if hi > lo else lo + 1e-6, units)
+
+
+def decomposition_figure(image: np.ndarray, reflectance: np.ndarray, shading: np.ndarray, title: str = ""):
+    """``input | reflectance R | shading S | R·S`` with titles; S (one channel, 0–1) with a colour bar.
+    Inputs ``H×W×3`` / ``3×H×W`` in [0, 1] (S ``H×W``, ``1×H×W`` or ``H×W×1``). Returns the Figure."""
+    img = to_uint8_image(image)
+    refl = to_uint8_image(reflectance).astype(np.float64) / 255.0
+    shad = np.asarray(shading.detach().cpu().numpy() if hasattr(shading, "detach") else shading, np.float64)
+    shad = np.squeeze(shad)
+    if shad.ndim == 3:  # a 3-channel shading: its mean
+        shad = shad.mean(axis=0 if shad.shape[0] == 3 else -1)
+    if not (img.shape[:2] == refl.shape[:2] == shad.shape):
+        raise ValueError(f"decomposition_figure: sizes differ: image {img.shape}, R {refl.shape}, S {shad.shape}")
+    fig = _new_figure(4, img.shape[0] / img.shape[1], extra_height=0.9)
+    _panel(fig, fig.add_subplot(1, 4, 1), img, "input")
+    _panel(fig, fig.add_subplot(1, 4, 2), refl, "reflectance R (RGB, 0–1)")
+    _panel(fig, fig.add_subplot(1, 4, 3), shad, "shading S", "gray", 0.0, 1.0, "S (0–1)")
+    _panel(fig, fig.add_subplot(1, 4, 4), np.clip(refl * shad[..., None], 0.0, 1.0), "reconstruction R·S")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig, path: str, dpi: int = 100) -> str:
+    """Write a matplotlib Figure as PNG atomically (temporary file, then rename); creates the folder."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp")
+    fig.savefig(tmp, dpi=dpi, format="png")
+    os.replace(tmp, path)
+    return path
+
+
 def plot_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, path: str, title: str = "",
                       units: str = "mm") -> str:
     """Plot the GT and (aligned) predicted camera centres ``N×3``: a 3-D view and the x–z, x–y projections."""
@@ -165,9 +327,7 @@ def plot_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, path: str, title
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path)
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float, width: int, height: int,

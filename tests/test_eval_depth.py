@@ -199,9 +199,17 @@ def test_ext_disp_motorcycle_end_to_end(tmp_path, motorcycle_depth):
     saved = json.load(open(out))
     assert list(saved) == list(D.SUMMARY_KEYS)
     assert saved["ratio_median"] == pytest.approx(np.median([0.37, ratio]), rel=1e-5)
-    for suffix in ("_depth.png", "_gt.png", "_abs_rel.png"):
-        img = cv2.imread(str(vis / f"00001{suffix}"))
-        assert img is not None and img.shape[:2] == gt.shape
+    for suffix in ("_depth.png", "_gt.png", "_abs_rel.png", "_montage.png"):
+        assert cv2.imread(str(vis / f"00001{suffix}")) is not None
+    # the raw arrays at GT size: the aligned prediction and its Abs Rel map |pred − gt| / gt (NaN without GT)
+    pred_depth, abs_rel = np.load(vis / "00001_depth.npy"), np.load(vis / "00001_abs_rel.npy")
+    assert pred_depth.shape == abs_rel.shape == gt.shape
+    in_range = (gt > 1) & (gt < 10000)
+    np.testing.assert_allclose(abs_rel[in_range], np.abs(pred_depth - gt)[in_range] / gt[in_range], rtol=1e-5)
+    assert np.isnan(abs_rel[~in_range]).all()
+    np.testing.assert_array_equal(np.load(vis / "00001_gt.npy"), gt)
+    summary_md = (vis / "summary.md").read_text()
+    assert "| abs_rel |" in summary_md and "00001_montage.png" in summary_md
     # the no-GT frame must be an error when asked
     with pytest.raises(D.DepthEvalError, match=r"1 of 3 frames have no valid GT .*2 \(scene1/keyframe1 3 l\)"):
         evaluate_depth.main(["--ext_disp_to_eval", str(disps), "--eval_split", split, "--eval_min_depth", "1",

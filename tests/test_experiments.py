@@ -10,7 +10,15 @@ import pytest
 
 from endoufm.networks.adapters import find_adapters
 from endoufm.networks.build import build_networks
-from endoufm.options import GROUPS, build_parser, parse_options
+from endoufm.options import (
+    EVAL_DEPTH_GROUPS,
+    EVAL_POSE_GROUPS,
+    GROUPS,
+    MASK_GROUPS,
+    TRAIN_GROUPS,
+    build_parser,
+    parse_options,
+)
 from endoufm.results import (
     ALL_CKPTS,
     EVALUATIONS,
@@ -167,11 +175,11 @@ def test_evaluation_commands_parse_with_the_scripts_options(name):
     from endoufm.evaluation.pose import add_evaluate_pose_options
 
     parsers = {
-        "evaluate_depth.py": build_parser(("general", "data", "depth", "eval"), extra=add_evaluate_depth_options),
-        "evaluate_pose.py": build_parser(("general", "data"), extra=add_evaluate_pose_options),
+        "evaluate_depth.py": build_parser(EVAL_DEPTH_GROUPS, extra=add_evaluate_depth_options),
+        "evaluate_pose.py": build_parser(EVAL_POSE_GROUPS, extra=add_evaluate_pose_options),
     }
     count_params = _load_script(os.path.join(ROOT, "scripts", "count_params.py"))
-    parsers["scripts/count_params.py"] = build_parser(GROUPS.keys(), extra=count_params._extra)
+    parsers["scripts/count_params.py"] = build_parser(TRAIN_GROUPS, extra=count_params._extra)
     cmds = evaluation_commands(EXPERIMENTS[name])
     assert cmds
     for cmd in cmds:
@@ -197,7 +205,7 @@ def test_prepare_commands_parse_with_the_scripts_options(exp):
     import shlex
 
     generate_masks = _load_script(os.path.join(ROOT, "scripts", "generate_masks.py"))
-    parser = build_parser(("data",), extra=generate_masks._extra)
+    parser = build_parser(MASK_GROUPS, extra=generate_masks._extra)
     for line in exp.prepare:
         cmd = _substitute(shlex.split(line))
         assert cmd[:2] == ["python", "scripts/generate_masks.py"]

@@ -50,6 +50,7 @@ __all__ = [
     "DepthEvaluation",
     "DepthEvaluator",
     "format_depth_table",
+    "write_visualization_summary",
 ]
 
 METRIC_NAMES: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "abs_diff")
@@ -408,7 +409,9 @@ def add_evaluate_depth_options(parser) -> None:
     g.add_argument("--output_json", type=str, default=None,
                    help="write the summary JSON here and the per-image CSV beside it (<name>_per_image.csv)")
     g.add_argument("--visualize_dir", type=str, default=None,
-                   help="write per image: input, predicted depth, GT depth, Abs Rel error map (0–0.2)")
+                   help="write per image a montage (input | predicted depth | GT | Abs Rel), the single "
+                        "pictures with colour bars (depth in mm, Abs Rel on 0–0.2), the raw .npy arrays, and "
+                        "summary.md (metrics and the best / median / worst frames)")
     g.add_argument("--visualize_every", type=int, default=1, help="visualise every N-th image")
     g.add_argument("--baseline", type=str, default=None, choices=["depth_anything"],
                    help="zero-shot baseline: a plain Depth Anything checkpoint (--depth_anything_ckpt, "
@@ -502,26 +505,81 @@ def _check_aspect(pred_shape, gt_shape, index: int, name: str, pred_file: str, g
             f"split?); pass --allow_aspect_change if the stretch is intended")
 
 
-def _visualize(folder: str, index: int, result: FrameEvaluation, image: Optional[np.ndarray]) -> None:
+def _depth_units(protocol: EvalProtocol) -> str:
+    """Units of the pictures' depth colour bars: the GT's (mm), or rescaled units where GT is rescaled."""
+    return f"GT rescaled to max {protocol.gt_rescale_max:g}" if protocol.gt_rescale_max else "mm"
+
+
+def _visualize(folder: str, index: int, result: FrameEvaluation, image: Optional[np.ndarray],
+               protocol: EvalProtocol, alignment: str) -> Optional[str]:
+    """The pictures and raw arrays of one frame (docs/evaluation.md); returns the montage's path (None for a
+    frame without valid GT)."""
     from .. import viz
 
     stem = os.path.join(folder, f"{index:05d}")
+    os.makedirs(folder, exist_ok=True)
+    img = None
     gt = result.gt_depth
-    valid = np.isfinite(gt) & (gt > 0)
-    if result.pred_depth is not None:
-        # one inverse-depth range (from the GT) for the prediction and the GT pictures
-        inv_gt = 1.0 / gt[np.isfinite(result.abs_rel_map)]
-        lo, hi = float(inv_gt.min()), float(np.percentile(inv_gt, 95))
-        viz.save_png(stem + "_depth.png", viz.colorize(1.0 / result.pred_depth, "magma", lo, hi))
-        with np.errstate(divide="ignore"):
-            viz.save_png(stem + "_gt.png", viz.colorize(np.where(valid, 1.0 / np.where(valid, gt, 1), np.nan),
-                                                        "magma", lo, hi))
-        viz.save_png(stem + "_abs_rel.png", viz.error_map(result.abs_rel_map, vmax=0.2))
     if image is not None:
         img = viz.to_uint8_image(image)
         if img.shape[:2] != gt.shape:
             img = cv2.resize(img, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
         viz.save_png(stem + "_input.png", img)
+    np.save(stem + "_gt.npy", gt.astype(np.float32))
+    if result.pred_depth is None:
+        return None
+    np.save(stem + "_depth.npy", result.pred_depth.astype(np.float32))
+    np.save(stem + "_abs_rel.npy", result.abs_rel_map.astype(np.float32))
+    units = _depth_units(protocol)
+    lo, hi = viz.depth_display_range(np.where(np.isfinite(result.abs_rel_map), gt, 0))  # the evaluated GT
+    label = f"frame {index}" + (f" ({result.name})" if result.name else "")
+    scaled = {"median": f", median-scaled ×{result.scale:.3g}", "lstsq": ", scale-and-shift aligned",
+              "none": ""}[alignment]
+    viz.save_figure(viz.depth_figure(result.pred_depth, f"{label}: predicted depth{scaled}", lo, hi, units),
+                    stem + "_depth.png")
+    viz.save_figure(viz.depth_figure(gt, f"{label}: GT depth", lo, hi, units), stem + "_gt.png")
+    viz.save_figure(viz.abs_rel_figure(result.abs_rel_map, f"{label}: Abs Rel {result.metrics.abs_rel:.4f}"),
+                    stem + "_abs_rel.png")
+    return viz.save_figure(viz.depth_montage(img, result.pred_depth, gt, result.abs_rel_map,
+                                             f"{label}: Abs Rel {result.metrics.abs_rel:.4f}{scaled}",
+                                             units, depth_range=(lo, hi)), stem + "_montage.png")
+
+
+def write_visualization_summary(folder: str, summary: Dict[str, Optional[float]], montages: Dict[int, str],
+                                frames: Sequence[FrameEvaluation], context: str, max_frames: int = 3) -> str:
+    """``<folder>/summary.md``: what was evaluated, the metrics table and the montages of the best, median and
+    worst visualised frames (by Abs Rel), so the run can be judged without opening every file."""
+    by_error = sorted((f for f in frames if f.index in montages and f.metrics is not None),
+                      key=lambda f: f.metrics.abs_rel)
+    picks: List[Tuple[str, FrameEvaluation]] = []
+    if by_error:
+        candidates = [("best", by_error[0]), ("median", by_error[len(by_error) // 2]), ("worst", by_error[-1])]
+        seen = set()
+        for tag, fr in candidates[:max_frames]:
+            if fr.index not in seen:
+                seen.add(fr.index)
+                picks.append((tag, fr))
+    lines = ["# Depth evaluation", "", context, "", "| " + " | ".join(METRIC_NAMES) + " |",
+             "|" + "---|" * len(METRIC_NAMES), "| " + " | ".join(f"{summary[n]:.4f}" for n in METRIC_NAMES) + " |",
+             "", f"{summary['num_images']} images; Abs Rel, Sq Rel, RMSE, RMSE log and abs diff in GT units (mm) "
+             "after alignment; δ thresholds as fractions."]
+    if summary.get("ratio_median") is not None:
+        lines.append(f"Median-scaling ratios: median {summary['ratio_median']:.3f}, relative std "
+                     f"{summary['ratio_std']:.3f}.")
+    lines += ["", "Each montage: input | predicted depth | GT depth (one colour scale, mm, near = bright) | "
+              "Abs Rel per pixel on the fixed 0–0.2 scale (grey: no GT).", ""]
+    for tag, fr in picks:
+        rel = os.path.relpath(montages[fr.index], folder)
+        lines += [f"## {tag} frame: {fr.index} ({fr.name}), Abs Rel {fr.metrics.abs_rel:.4f}", "", f"![{tag}]({rel})", ""]
+    lines += ["Per frame in this folder: `NNNNN_montage.png`, `NNNNN_depth.png`, `NNNNN_gt.png`, `NNNNN_abs_rel.png`, "
+              "`NNNNN_input.png`, and the raw arrays `NNNNN_depth.npy` (aligned prediction), `NNNNN_gt.npy`, "
+              "`NNNNN_abs_rel.npy` (float32, GT size, NaN = no GT)."]
+    path = os.path.join(folder, "summary.md")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+    return path
 
 
 def _predictions(cli, opts, dataset, device):
@@ -653,6 +711,7 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
     saved = None
 
     evaluator = DepthEvaluator(protocol, alignment)
+    montages: Dict[int, str] = {}
     count = 0
     for i, (disp, image) in enumerate(_predictions(cli, opts, dataset, device)):
         if i >= num_gt:
@@ -673,7 +732,9 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
             image = dataset[i][("color", 0, 0)]
         result = evaluator.add(disp, gt, i, names[i], keep_maps=show)
         if show:
-            _visualize(cli.visualize_dir, i, result, image)
+            montage = _visualize(cli.visualize_dir, i, result, image, protocol, alignment)
+            if montage is not None:
+                montages[i] = montage
         count += 1
     if count != num_gt:
         raise DepthEvalError(f"{count} predictions for the {num_gt} GT frames of {gt_name}")
@@ -692,11 +753,18 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
             raise DepthEvalError(message)
         print(f"WARNING: {message} (left out of the means, listed in the CSV)")
     summary = evaluation.summary()
-    print(f"-> {opts.dataset}, split {split_file}, range ({protocol.min_depth}, {protocol.max_depth}), "
-          f"alignment {alignment}")
+    context = (f"{opts.dataset}, split {split_file}, range ({protocol.min_depth}, {protocol.max_depth}), "
+               f"alignment {alignment}")
+    print(f"-> {context}")
     print(format_depth_table(summary))
     if cli.output_json:
         evaluation.write_json(cli.output_json)
         evaluation.write_csv(_csv_path(cli.output_json))
         print(f"-> wrote {cli.output_json} and {_csv_path(cli.output_json)}")
+    if cli.visualize_dir is not None:
+        source = cli.load_weights_folder or cli.ext_disp_to_eval or f"baseline {cli.baseline}"
+        md = write_visualization_summary(cli.visualize_dir, summary, montages, evaluation.frames,
+                                         f"{source}: {context}.")
+        print(f"-> pictures in {cli.visualize_dir}: open {md} first (metrics and the best / median / worst "
+              f"frames); then NNNNN_montage.png per frame (input | depth | GT | Abs Rel), raw arrays in NNNNN_*.npy")
     return summary
