@@ -9,9 +9,10 @@ For each frame ``<stem>`` (a file's name without extension; ``frame_NNNNNN`` for
   ``ratio_median`` of ``evaluate_depth.py`` on the same camera, giving mm). ``H×W`` is the input's size
   (the disparity is resized as the evaluation does, cv2 bilinear) or, with ``--output_size model``, the
   network's input size.
-- ``<stem>_disp.png``: the disparity colour-mapped (magma, min–95th percentile).
-- with ``--decompose``: ``<stem>_reflectance.png``, ``<stem>_shading.png`` and ``<stem>_decomposition.png``
-  (input | R | S | R·S), at the output size.
+- ``<stem>_disp.png``: a figure of the depth with its colour bar (near = bright, ``magma_r``, 5th–95th
+  percentile; in mm with ``--scale``, else "network units") and a title.
+- with ``--decompose``: ``<stem>_reflectance.png``, ``<stem>_shading.png`` (the arrays as 8-bit images, at the
+  output size) and ``<stem>_decomposition.png``, a figure input | R | S (with its 0–1 colour bar) | R·S.
 - with ``--ply``: ``<stem>.ply``, the back-projected depth coloured by the input (binary little-endian PLY,
   ``x y z red green blue``, depth units), for NeRF / Gaussian-splatting initialisation. Intrinsics:
   ``--intrinsics fx fy cx cy`` in pixels of the input image, or fractions of its width/height with
@@ -78,7 +79,8 @@ def add_predict_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ply_ascii", action="store_true", help="ASCII instead of binary little-endian PLY")
     g.add_argument("--video_stride", type=int, default=1, help="process every N-th frame of a video")
     g.add_argument("--max_frames", type=int, default=0, help="stop after this many frames (0: all)")
-    g.add_argument("--cmap", type=str, default="magma", help="matplotlib colour map of the disparity PNG")
+    g.add_argument("--cmap", type=str, default="magma_r",
+                   help="matplotlib colour map of the depth figure (<stem>_disp.png; magma_r: near bright)")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -275,7 +277,9 @@ def run_predict(opts: argparse.Namespace) -> List[str]:
         base = os.path.join(out_dir, stem)
         np.save(base + "_depth.npy", depth)
         written.append(base + "_depth.npy")
-        written.append(viz.save_png(base + "_disp.png", viz.colorize_disparity(disp, cmap=opts.cmap)))
+        units = "mm" if opts.scale is not None else "network units, relative"
+        written.append(viz.save_figure(viz.disparity_figure(depth, f"{stem}: predicted depth", units, cmap=opts.cmap),
+                                       base + "_disp.png"))
         if opts.decompose:
             R, S = pred["reflectance"], pred["shading"]
             if R.shape[:2] != size:
@@ -283,7 +287,8 @@ def run_predict(opts: argparse.Namespace) -> List[str]:
                 S = cv2.resize(S, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
             written.append(viz.save_png(base + "_reflectance.png", viz.to_uint8_image(R)))
             written.append(viz.save_png(base + "_shading.png", viz.to_uint8_image(S)))
-            written.append(viz.save_png(base + "_decomposition.png", viz.decomposition_panel(shown, R, S)))
+            written.append(viz.save_figure(viz.decomposition_figure(shown, R, S, f"{stem}: decomposition"),
+                                           base + "_decomposition.png"))
         if opts.ply:
             K = resolve_intrinsics(opts.intrinsics, opts.intrinsics_normalized, opts.camera, (in_h, in_w), size)
             points, colors = viz.depth_to_points(depth, K, shown, stride=opts.ply_stride)

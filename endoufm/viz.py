@@ -204,12 +204,13 @@ def _valid_depth(depth: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d) & (d > 0), d, np.nan)
 
 
-def depth_figure(depth: np.ndarray, title: str, vmin: float, vmax: float, units: str = "mm"):
+def depth_figure(depth: np.ndarray, title: str, vmin: float, vmax: float, units: str = "mm",
+                 cmap: str = DEPTH_CMAP):
     """A depth map (``H×W``, ``units``; ≤ 0 / NaN grey) with a colour bar ``depth (units)``; returns the
     matplotlib Figure (``save_figure`` writes it)."""
     d = _valid_depth(depth)
     fig = _new_figure(1, d.shape[0] / d.shape[1])
-    _panel(fig, fig.add_subplot(1, 1, 1), d, title, DEPTH_CMAP, vmin, vmax, f"depth ({units})", "both")
+    _panel(fig, fig.add_subplot(1, 1, 1), d, title, cmap, vmin, vmax, f"depth ({units})", "both")
     fig.tight_layout()
     return fig
 
@@ -255,13 +256,14 @@ def depth_montage(image: Optional[np.ndarray], pred_depth: np.ndarray, gt_depth:
     return fig
 
 
-def disparity_figure(depth: np.ndarray, title: str, units: str, percentile: float = 95.0):
+def disparity_figure(depth: np.ndarray, title: str, units: str, percentile: float = 95.0,
+                     cmap: str = DEPTH_CMAP):
     """A predicted depth map without GT: colour bar ``depth (units)`` over the depths of the
-    ``100 − percentile`` … ``percentile`` range (near bright). Returns the Figure."""
+    ``100 − percentile`` … ``percentile`` range (near bright with ``magma_r``). Returns the Figure."""
     d = _valid_depth(depth)
     v = d[np.isfinite(d)]
     lo, hi = (float(np.percentile(v, 100 - percentile)), float(np.percentile(v, percentile))) if v.size else (0, 1)
-    return depth_figure(d, title, lo, hi if hi > lo else lo + 1e-6, units)
+    return depth_figure(d, title, lo, hi if hi > lo else lo + 1e-6, units, cmap)
 
 
 def decomposition_figure(image: np.ndarray, reflectance: np.ndarray, shading: np.ndarray, title: str = ""):

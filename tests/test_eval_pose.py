@@ -1,5 +1,6 @@
 import json
 import os
+import re
 
 import cv2
 import numpy as np
@@ -196,3 +197,16 @@ def test_model_path_end_to_end(tmp_path, tiny_opts):
         np.savez(tmp_path / "gt_poses_sequence9.npz", data=np.concatenate([gt, gt[:1]]))
         evaluate_pose.main(["--load_weights_folder", weights, "--data_path", str(tmp_path / "data"),
                             "--eval_split", str(split)])
+
+
+def test_printed_pose_results_carry_units(capsys):
+    """ATE and the trajectory RMSE are in the GT's units (mm for SCARED), RE in radians: the printout says so."""
+    evaluate_pose.main(["--pred_poses_file", os.path.join(REF_PRED, "pred_poses_sequence1.npz"),
+                        "--eval_split", "sequence1"])
+    lines = capsys.readouterr().out.splitlines()
+    ate = next(ln for ln in lines if "ATE" in ln)
+    re_line = next(ln for ln in lines if ln.strip().startswith("RE"))
+    rmse = next(ln for ln in lines if "trajectory RMSE" in ln)
+    assert re.search(r"\d \S* ?± \d\S* mm\b", ate), ate
+    assert re.search(r"\d rad\b", re_line) and "°" in re_line, re_line
+    assert re.search(r"\d mm$", rmse), rmse

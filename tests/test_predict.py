@@ -52,8 +52,11 @@ def test_image_to_depth_png_decomposition_and_ply(tmp_path, tiny_weights):
     np.testing.assert_allclose(depth, 1 / cv2.resize(disp, (125, 100), interpolation=cv2.INTER_LINEAR),
                                rtol=1e-5)
     assert 0.1 <= depth.min() and depth.max() <= 150
-    assert cv2.imread(str(out / "frame_disp.png")).shape == (100, 125, 3)
-    assert cv2.imread(str(out / "frame_decomposition.png")).shape == (100, 500, 3)
+    # figures (title, colour bar), not raw images: larger than the 100×125 input
+    for name in ("frame_disp.png", "frame_decomposition.png"):
+        fig = cv2.imread(str(out / name))
+        assert fig is not None and fig.shape[0] > 100 and fig.shape[1] > 125
+    assert cv2.imread(str(out / "frame_shading.png")).shape == (100, 125, 3)  # the array itself
     pts, cols = viz.read_ply(str(out / "frame.ply"))
     assert pts.shape == (100 * 125, 3)
     np.testing.assert_allclose(np.sort(pts[:, 2]), np.sort(depth.ravel()), rtol=1e-5)

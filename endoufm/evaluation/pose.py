@@ -42,6 +42,7 @@ __all__ = [
     "PoseEvaluation",
     "evaluate_relative_poses",
     "format_pose_table",
+    "POSE_UNITS",
 ]
 
 POSE_SUMMARY_KEYS = ("ate_mean", "ate_std", "re_mean", "re_std", "num_snippets", "direction_cosine_median",
@@ -231,13 +232,22 @@ def evaluate_relative_poses(gt: np.ndarray, pred: np.ndarray, track_length: int 
     return PoseEvaluation(metrics, ates_a, res_a, cos, gt_c, aligned, (s, R, t))
 
 
-def format_pose_table(metrics: PoseMetrics, track_length: int = 5) -> str:
+POSE_UNITS = "mm"
+"""Units of the GT translations and so of ATE and the trajectory RMSE (SCARED's poses and the exported
+``gt_poses_*.npz`` are in mm; the prediction is scaled to the GT before either is measured)."""
+
+
+def format_pose_table(metrics: PoseMetrics, track_length: int = 5, units: str = POSE_UNITS) -> str:
+    """The printed pose results, each with its unit: ATE and trajectory RMSE in ``units`` (the GT's), RE in
+    radians (and degrees), the direction cosine unitless."""
     return "\n".join([
-        f"   ATE ({track_length}-frame snippets): {metrics.ate_mean:.4f} ± {metrics.ate_std:.4f}   "
+        f"   ATE ({track_length}-frame snippets): {metrics.ate_mean:.4f} ± {metrics.ate_std:.4f} {units}   "
         f"({metrics.num_snippets} snippets)",
-        f"   RE  (radians):          {metrics.re_mean:.4f} ± {metrics.re_std:.4f}",
-        f"   trajectory RMSE (Sim(3)-aligned): {metrics.trajectory_rmse:.4f}",
-        f"   median translation-direction cosine: {metrics.direction_cosine_median:.4f}",
+        f"   RE:                     {metrics.re_mean:.4f} ± {metrics.re_std:.4f} rad "
+        f"({math.degrees(metrics.re_mean):.3f}° ± {math.degrees(metrics.re_std):.3f}°)",
+        f"   trajectory RMSE (Sim(3)-aligned): {metrics.trajectory_rmse:.4f} {units}",
+        f"   median translation-direction cosine: {metrics.direction_cosine_median:.4f} (unitless, 1 = same "
+        "direction)",
     ])
 
 
@@ -390,6 +400,7 @@ def run_pose_evaluation(opts) -> Dict[str, Optional[float]]:
         from ..viz import plot_trajectories
 
         plot_trajectories(result.gt_centres, result.pred_centres_aligned, opts.plot,
-                          title=f"{os.path.basename(gt_file)}: trajectory RMSE {result.metrics.trajectory_rmse:.3f}")
+                          title=f"{os.path.basename(gt_file)}: trajectory RMSE {result.metrics.trajectory_rmse:.3f} "
+                                f"{POSE_UNITS} (prediction Sim(3)-aligned)", units=POSE_UNITS)
         print(f"-> wrote {opts.plot}")
     return result.metrics.as_dict()
