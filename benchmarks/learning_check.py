@@ -13,7 +13,6 @@ benchmark, not a unit test.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -24,14 +23,16 @@ sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from endoufm.options import new_parser, unify_booleans
+
+    p = new_parser(__doc__)
     p.add_argument("--steps", type=int, default=450, help="training steps")
     p.add_argument("--max_ratio", type=float, default=0.8,
                    help="pass when trained AbsRel <= max_ratio x untrained AbsRel")
     p.add_argument("--out", default="demo", help="demo folder (data and run)")
     p.add_argument("--fresh", action="store_true", help="re-render the data and retrain from scratch")
     p.add_argument("--output_json", default=None, help="write the numbers and the verdict here")
-    args = p.parse_args(argv)
+    args = unify_booleans(p).parse_args(argv)
 
     import demo
 

@@ -134,6 +134,10 @@ def add_depth_options(p: argparse.ArgumentParser) -> None:
                         "(ref: false, [0,1] input)")
     g.add_argument("--min_depth", type=float, default=0.1, help="disparity-to-depth minimum depth")
     g.add_argument("--max_depth", type=float, default=150.0, help="disparity-to-depth maximum depth")
+    g.add_argument("--disp_head_padding", type=str, default="zeros", choices=["zeros", "reflect"],
+                   help="padding of the disparity heads' 3x3 convs: zeros (ref, as Depth Anything's output convs) "
+                        "or reflect (monodepth2's decoder; no 1-3 px line along the image border, "
+                        "docs/training.md)")
 
 
 def add_finetuning_options(p: argparse.ArgumentParser) -> None:

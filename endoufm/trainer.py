@@ -192,6 +192,18 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
         return losses.total_loss(per_scale, l_ds, l_mes, opts)
 
 
+def format_val_line(epoch: int, result: Dict[str, float]) -> str:
+    """The printed validation line: the loss totals and the depth metrics once each (per-scale loss terms
+    ``L_x/scaleK`` go to TensorBoard only); depth errors in the GT's units (mm)."""
+    names = sorted((k for k in result if "/scale" not in k and not k.startswith("depth/")),
+                   key=lambda k: (k != "total", k))
+    losses_part = ", ".join(f"{k} {result[k]:.4f}" for k in names)
+    depth = [(k.split("/", 1)[1], v) for k, v in result.items() if k.startswith("depth/")]
+    units = {"sq_rel": " mm", "rmse": " mm", "abs_diff": " mm"}
+    depth_part = ", ".join(f"{k} {v:.4f}{units.get(k, '')}" for k, v in depth)
+    return f"epoch {epoch} val: {losses_part}" + (f" | depth (median-scaled): {depth_part}" if depth_part else "")
+
+
 def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace
                   ) -> Tuple[Dict[Any, Any], torch.Tensor, Dict[str, torch.Tensor]]:
     """Forward all networks on one batch; returns (outputs, total loss, named loss terms)."""
@@ -432,7 +444,7 @@ class Trainer:
         result = {k: v / max(count, 1) for k, v in sums.items()}
         if self.is_main:
             self.log("val", result)
-            print(f"epoch {self.epoch - 1} val: " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(result.items())))
+            print(format_val_line(self.epoch - 1, result))
         self.set_train(True)
         return result
 

@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""The main job end to end on an embedded default, on 2 CPU cores in a few minutes:
+"""The main job end to end on an embedded default, on 2 CPU cores in about N min (MEASURED TIME: the lead
+fills in N from a quiet-machine run of ``python scripts/demo.py --fresh --num_threads 2``):
 
 1. render a small synthetic endoscopy dataset in SCARED's layout (``scripts/make_synthetic.py``), with its
    split files, depth GT (``gt_depths.npz``) and pose GT (``gt_poses_sequence1.npz``);
@@ -9,10 +10,12 @@
    with the whole depth network trainable (``--train_depth_encoder true --train_dpt true``) at lr 3e-4: the
    tiny ViT has random weights, so there are no pretrained features for the adapters alone to adapt (with
    the frozen random ViT the depth stays at the constant-depth level after 300 steps, docs/training.md);
-4. evaluate depth (``evaluate_depth.py``) of the untrained and the trained model, and pose
-   (``evaluate_pose.py``) of the trained one, and print the numbers.
+4. evaluate depth (``evaluate_depth.py``) of the untrained weights, of the epoch the validation split selected
+   (``models/best.json``) and of the last weights, and pose (``evaluate_pose.py``) of the selected weights;
+   print the numbers, each labelled with the weights it belongs to, and write ``<out>/summary.md`` (metrics
+   tables, montages of a few frames, the trajectory plot): open it first.
 
-    python scripts/demo.py [--steps 450] [--out demo] [--fresh]
+    python scripts/demo.py [--steps 450] [--out demo] [--fresh] [--num_threads 2]
 
 Every step is the same command a user runs; they are printed as they run.
 """
@@ -43,7 +46,9 @@ def run(cmd, quiet: bool = False) -> None:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from endoufm.options import new_parser, unify_booleans
+
+    p = new_parser(__doc__)
     p.add_argument("--out", default="demo", help="folder for the data and the run (under the repository)")
     p.add_argument("--steps", type=int, default=450, help="training steps")
     p.add_argument("--sequences", type=int, default=4, help="synthetic sequences (the last one is the test one)")
@@ -51,7 +56,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic data")
     p.add_argument("--fresh", action="store_true", help="delete an earlier demo folder first")
     p.add_argument("--summary_json", default=None, help="write the numbers to this JSON file")
-    return p.parse_args(argv)
+    p.add_argument("--num_threads", type=int, default=0,
+                   help="torch CPU threads of every step (train.py's --num_threads; 0 = torch's default)")
+    p.add_argument("--visualize_every", type=int, default=5,
+                   help="pictures of every N-th test frame (evaluate_depth.py --visualize_every)")
+    return unify_booleans(p).parse_args(argv)
 
 
 def main(argv=None) -> dict:
@@ -69,54 +78,124 @@ def main(argv=None) -> dict:
     run([py, "scripts/generate_masks.py", "--data_path", data, "--split", split, "--method", "slic",
          "--quiet"])
 
+    threads = ["--num_threads", str(args.num_threads)] if args.num_threads > 0 else []
     common = ["--config", "configs/tiny.yaml", "--data_path", data, "--split", split, "--eval_split", split,
               # random-weight tiny ViT: train it whole (the paper configs keep the pretrained ViT frozen)
-              "--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4"]
+              "--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4", *threads]
     model = "tiny"
-    models = os.path.join(runs, model, "models")
+    run_dir = os.path.join(runs, model)
+    models = os.path.join(run_dir, "models")
     # the untrained weights: the same seeded initialisation the Trainer starts from
     from endoufm.checkpoints import NETWORK_NAMES, build_seeded, save_networks
-    from endoufm.options import parse_options
+    from endoufm.options import apply_num_threads, parse_options
+    from endoufm.results import best_weights_folder
 
     opts = parse_options(common + ["--log_dir", runs, "--model_name", model])
+    apply_num_threads(opts)
     save_networks(os.path.join(models, "weights_init"), build_seeded(opts, NETWORK_NAMES), opts)
 
     epochs = 1000  # --max_steps ends the run
     run([py, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps", str(args.steps),
          "--num_epochs", str(epochs), "--scheduler_step_size", str(epochs)])
 
+    selected = os.path.basename(best_weights_folder(run_dir))  # models/best.json: the val split's choice
+    evaluated = ["weights_init", selected] + (["weights_last"] if selected != "weights_last" else [])
+    labels = {"weights_init": "untrained (seeded initialisation)",
+              selected: f"selected on val ({selected}, models/best.json)", "weights_last": "last (after all steps)"}
+    if selected == "weights_last":
+        labels[selected] = "selected on val = last (weights_last)"
     results = {}
-    for name in ("weights_init", "weights_last"):
+    for name in evaluated:
         js = os.path.join(out, f"depth_{name}.json")
         run([py, "evaluate_depth.py", "--load_weights_folder", os.path.join(models, name), "--output_json", js,
-             "--visualize_dir", os.path.join(out, f"vis_{name}")], quiet=name == "weights_init")
-        results[name] = json.load(open(js))
-    pose_js = os.path.join(out, "pose_weights_last.json")
-    run([py, "evaluate_pose.py", "--load_weights_folder", os.path.join(models, "weights_last"),
+             "--visualize_dir", os.path.join(out, f"vis_{name}"), "--visualize_every", str(args.visualize_every),
+             *threads], quiet=name == "weights_init")
+        with open(js) as f:
+            results[name] = json.load(f)
+    pose_js = os.path.join(out, f"pose_{selected}.json")
+    trajectory = os.path.join(out, "trajectory.png")
+    run([py, "evaluate_pose.py", "--load_weights_folder", os.path.join(models, selected),
          "--eval_split", os.path.join(split, "test_files_sequence1.txt"),
          "--gt_poses_file", os.path.join(split, "gt_poses_sequence1.npz"), "--output_json", pose_js,
-         "--plot", os.path.join(out, "trajectory.png")])
-    pose = json.load(open(pose_js))
+         "--plot", trajectory, *threads])
+    with open(pose_js) as f:
+        pose = json.load(f)
     summary = {
         "steps": args.steps,
+        "selected_weights": selected,
         "abs_rel_untrained": results["weights_init"]["abs_rel"],
-        "abs_rel_trained": results["weights_last"]["abs_rel"],
+        "abs_rel_selected": results[selected]["abs_rel"],
+        "abs_rel_trained": results["weights_last"]["abs_rel"],   # the last weights (the learning check's number)
         "a1_untrained": results["weights_init"]["a1"],
+        "a1_selected": results[selected]["a1"],
         "a1_trained": results["weights_last"]["a1"],
+        "pose_weights": selected,
+        "ate_mean_mm": pose["ate_mean"],
         "ate_mean": pose["ate_mean"],
+        "trajectory_rmse_mm": pose["trajectory_rmse"],
         "direction_cosine_median": pose["direction_cosine_median"],
         "seconds": round(time.time() - start, 1),
     }
+    md = write_summary(out, evaluated, labels, results, pose, selected, trajectory, args.steps, summary["seconds"])
     print("\n== EndoUFM demo (synthetic data, configs/tiny.yaml) ==")
-    print(f"median-scaled AbsRel on the synthetic test split: untrained {summary['abs_rel_untrained']:.4f} -> "
-          f"trained {summary['abs_rel_trained']:.4f} after {args.steps} steps")
-    print(f"delta<1.25: {summary['a1_untrained']:.3f} -> {summary['a1_trained']:.3f}; pose ATE "
-          f"{summary['ate_mean']:.4f}, direction cosine {summary['direction_cosine_median']:.3f}")
-    print(f"outputs in {out} ({summary['seconds']} s)")
+    print(f"median-scaled AbsRel / delta<1.25 on the synthetic test split after {args.steps} steps:")
+    for name in evaluated:
+        print(f"  {labels[name]:48s} AbsRel {results[name]['abs_rel']:.4f}   delta<1.25 {results[name]['a1']:.3f}")
+    print(f"pose of the selected weights ({selected}): 5-frame ATE {pose['ate_mean']:.4f} mm, trajectory RMSE "
+          f"{pose['trajectory_rmse']:.3f} mm, direction cosine {summary['direction_cosine_median']:.3f}")
+    print(f"outputs in {out} ({summary['seconds']} s). Open {md} first (the tables, montages of the best / median "
+          f"/ worst test frames, the trajectory); then {os.path.join(out, 'vis_' + selected)}/summary.md and its "
+          f"NNNNN_montage.png per frame, and {trajectory}")
     if args.summary_json:
         with open(args.summary_json, "w") as f:
             json.dump(summary, f, indent=2)
     return summary
+
+
+def write_summary(out: str, evaluated, labels, results, pose, selected: str, trajectory: str, steps: int,
+                  seconds: float) -> str:
+    """``<out>/summary.md``: the depth table of every evaluated weights folder, the pose numbers (mm), the
+    montages of the selected weights' best / median / worst visualised frames and the trajectory plot."""
+    lines = ["# EndoUFM demo", "", f"Synthetic data, `configs/tiny.yaml`, {steps} training steps, {seconds} s.",
+             "", "## Depth (synthetic test split, median scaling; RMSE in mm)", "",
+             "| weights | Abs Rel | Sq Rel | RMSE | δ<1.25 | images |", "|---|---|---|---|---|---|"]
+    for name in evaluated:
+        r = results[name]
+        lines.append(f"| {labels[name]} | {r['abs_rel']:.4f} | {r['sq_rel']:.4f} | {r['rmse']:.3f} | {r['a1']:.3f} "
+                     f"| {r['num_images']} |")
+    lines += ["", f"## Pose ({selected}, test sequence)", "",
+              f"5-frame ATE {pose['ate_mean']:.4f} ± {pose['ate_std']:.4f} mm, RE {pose['re_mean']:.4f} rad, "
+              f"trajectory RMSE (Sim(3)-aligned) {pose['trajectory_rmse']:.3f} mm, median translation-direction "
+              f"cosine {pose['direction_cosine_median']:.3f}.", "",
+              f"![trajectory]({os.path.relpath(trajectory, out)})", "",
+              f"## Frames ({selected}): input | predicted depth | GT | Abs Rel (0–0.2)", ""]
+    vis = os.path.join(out, f"vis_{selected}")
+    picked = _picked_montages(vis)
+    for title, path in picked:
+        lines += [f"### {title}", "", f"![{title}]({os.path.relpath(path, out)})", ""]
+    lines += ["Every visualised frame: `vis_<weights>/NNNNN_montage.png` (and `vis_<weights>/summary.md`); the "
+              "untrained model's for comparison in `vis_weights_init/`."]
+    path = os.path.join(out, "summary.md")
+    with open(path + ".tmp", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    os.replace(path + ".tmp", path)
+    return path
+
+
+def _picked_montages(vis: str):
+    """(heading, montage path) of the frames ``evaluate_depth.py``'s summary.md shows (best / median / worst)."""
+    md = os.path.join(vis, "summary.md")
+    if not os.path.isfile(md):
+        return []
+    picked, heading = [], None
+    with open(md) as f:
+        for line in f:
+            if line.startswith("## "):
+                heading = line[3:].strip()
+            elif line.startswith("![") and heading:
+                picked.append((heading, os.path.join(vis, line.split("](", 1)[1].rstrip(")\n"))))
+                heading = None
+    return picked
 
 
 if __name__ == "__main__":

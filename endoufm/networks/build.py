@@ -69,7 +69,7 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
 
     net = DepthNet(encoder=encoder, version=opts.depth_anything_version, res_dsc_blocks=res_dsc_blocks,
                    train_dpt=bool(opts.train_dpt), imagenet_normalize=bool(opts.depth_imagenet_normalize),
-                   train_encoder=bool(opts.train_depth_encoder))
+                   train_encoder=bool(opts.train_depth_encoder), head_padding=opts.disp_head_padding)
     if opts.depth_anything_ckpt:
         from ..pretrained.depth_anything import load_depth_anything_checkpoint
 

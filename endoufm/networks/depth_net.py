@@ -92,12 +92,15 @@ class DepthNet(nn.Module):
             baseline adapters are compared with; default False: only the adapters' own tensors train).
         imagenet_normalize: normalise the input with ImageNet mean/std before the ViT (Depth Anything's own
             training did; the authors do not: default False).
+        head_padding: padding of the disparity heads' 3×3 convs, "zeros" (the authors') or "reflect"
+            (``DepthHead``; no border line).
         taps: explicit tapped blocks (overrides ``version``).
     """
 
     def __init__(self, encoder: str = "vitb", version: str = "v1", res_dsc_blocks: Sequence[int] = (2, 5, 8, 11),
                  train_dpt: bool = False, imagenet_normalize: bool = False, train_encoder: bool = False,
-                 taps: Optional[Sequence[int]] = None, res_dsc_bottleneck: Optional[int] = None) -> None:
+                 taps: Optional[Sequence[int]] = None, res_dsc_bottleneck: Optional[int] = None,
+                 head_padding: str = "zeros") -> None:
         super().__init__()
         if encoder not in VIT_PRESETS or encoder not in DPT_PRESETS:
             raise ValueError(f"depth_encoder must be one of {sorted(VIT_PRESETS)}, got {encoder!r}")
@@ -130,7 +133,7 @@ class DepthNet(nn.Module):
         self.encoder = DinoVisionTransformer(cfg)
         self.res_dsc = nn.ModuleDict({str(b): ResDSC(cfg.dim, bottleneck) for b in self.res_dsc_blocks})
         self.depth_head = DPTReassembleFusion(cfg.dim, features, out_channels)
-        self.disp_heads = nn.ModuleList(DepthHead(features) for _ in range(4))
+        self.disp_heads = nn.ModuleList(DepthHead(features, padding_mode=head_padding) for _ in range(4))
         self.register_buffer("_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["DPT_PRESETS", "ResidualConvUnit", "FeatureFusionBlock", "Scratch", "DPTReassembleFusion",
+__all__ = ["DPT_PRESETS", "HEAD_PADDINGS", "ResidualConvUnit", "FeatureFusionBlock", "Scratch", "DPTReassembleFusion",
            "DepthHead"]
 
 # encoder -> (features, out_channels)
@@ -120,14 +120,25 @@ class DPTReassembleFusion(nn.Module):
         return [path_1, path_2, path_3, path_4]
 
 
+HEAD_PADDINGS = ("zeros", "reflect")
+
+
 class DepthHead(nn.Module):
     """One disparity head (REFERENCE §2): Conv3×3(F→F/2) → bilinear ×2 (align_corners=True) →
-    Conv3×3(F/2→32) → ReLU → Conv1×1(32→1) → sigmoid. B×F×h×w → B×1×2h×2w in (0, 1)."""
+    Conv3×3(F/2→32) → ReLU → Conv1×1(32→1) → sigmoid. B×F×h×w → B×1×2h×2w in (0, 1).
 
-    def __init__(self, features: int, hidden: int = 32) -> None:
+    ``padding_mode`` of the two 3×3 convs: "zeros" (the authors' heads, as Depth Anything's output convs) or
+    "reflect" (monodepth2's decoder convs). Zero padding shows the convs a black frame around the map, which
+    untrained or briefly trained heads turn into a 1–3 px bright/dark line along the image border
+    (docs/training.md); "reflect" has none. The parameters are the same either way."""
+
+    def __init__(self, features: int, hidden: int = 32, padding_mode: str = "zeros") -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(features, features // 2, kernel_size=3, stride=1, padding=1)
-        self.conv2 = nn.Conv2d(features // 2, hidden, kernel_size=3, stride=1, padding=1)
+        if padding_mode not in HEAD_PADDINGS:
+            raise ValueError(f"DepthHead padding_mode must be one of {HEAD_PADDINGS}, got {padding_mode!r}")
+        self.conv1 = nn.Conv2d(features, features // 2, kernel_size=3, stride=1, padding=1,
+                               padding_mode=padding_mode)
+        self.conv2 = nn.Conv2d(features // 2, hidden, kernel_size=3, stride=1, padding=1, padding_mode=padding_mode)
         self.conv3 = nn.Conv2d(hidden, 1, kernel_size=1, stride=1, padding=0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
