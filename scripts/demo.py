@@ -9,7 +9,8 @@ fills in N from a quiet-machine run of ``python scripts/demo.py --fresh --num_th
 3. train the tiny configuration (``configs/tiny.yaml``: the paper's code paths at test size) with ``train.py``,
    with the whole depth network trainable (``--train_depth_encoder true --train_dpt true``) at lr 3e-4: the
    tiny ViT has random weights, so there are no pretrained features for the adapters alone to adapt (with
-   the frozen random ViT the depth stays at the constant-depth level after 300 steps, docs/training.md);
+   the frozen random ViT the depth stays at the constant-depth level after 300 steps, docs/training.md), and
+   with reflection-padded disparity heads (``--disp_head_padding reflect``: no line along the image border);
 4. evaluate depth (``evaluate_depth.py``) of the untrained weights, of the epoch the validation split selected
    (``models/best.json``) and of the last weights, and pose (``evaluate_pose.py``) of the selected weights;
    print the numbers, each labelled with the weights it belongs to, and write ``<out>/summary.md`` (metrics
@@ -81,7 +82,9 @@ def main(argv=None) -> dict:
     threads = ["--num_threads", str(args.num_threads)] if args.num_threads > 0 else []
     common = ["--config", "configs/tiny.yaml", "--data_path", data, "--split", split, "--eval_split", split,
               # random-weight tiny ViT: train it whole (the paper configs keep the pretrained ViT frozen)
-              "--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4", *threads]
+              "--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4",
+              # reflection-padded disparity heads: no 1-3 px line along the image border (docs/training.md)
+              "--disp_head_padding", "reflect", *threads]
     model = "tiny"
     run_dir = os.path.join(runs, model)
     models = os.path.join(run_dir, "models")
