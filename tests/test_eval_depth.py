@@ -351,8 +351,11 @@ def test_model_path_end_to_end(tmp_path, tiny_opts):
     again = evaluate_depth.main(["--ext_disp_to_eval", str(disps), "--eval_split", str(split)])
     for k in D.METRIC_NAMES:
         assert again[k] == pytest.approx(summary[k], rel=1e-6)
-    for suffix in ("_input.png", "_depth.png", "_gt.png", "_abs_rel.png"):
-        assert cv2.imread(str(vis / f"00002{suffix}")).shape[:2] == (64, 80)
+    assert cv2.imread(str(vis / "00002_input.png")).shape[:2] == (64, 80)  # the frame at the GT size
+    for suffix in ("_depth.png", "_gt.png", "_abs_rel.png", "_montage.png"):  # figures with colour bars
+        assert cv2.imread(str(vis / f"00002{suffix}")) is not None
+    for suffix in ("_depth.npy", "_gt.npy", "_abs_rel.npy"):                  # the raw arrays at the GT size
+        assert np.load(vis / f"00002{suffix}").shape == (64, 80)
     # a checkpoint of another architecture fails loudly, naming the file
     other = _tiny_weights(tmp_path / "weights_other", tiny_opts, res_dsc_blocks=[1])
     with open(os.path.join(other, "opts.json")) as f:

@@ -574,6 +574,7 @@ def write_visualization_summary(folder: str, summary: Dict[str, Optional[float]]
     lines += ["Per frame in this folder: `NNNNN_montage.png`, `NNNNN_depth.png`, `NNNNN_gt.png`, `NNNNN_abs_rel.png`, "
               "`NNNNN_input.png`, and the raw arrays `NNNNN_depth.npy` (aligned prediction), `NNNNN_gt.npy`, "
               "`NNNNN_abs_rel.npy` (float32, GT size, NaN = no GT)."]
+    os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, "summary.md")
     tmp = path + ".tmp"
     with open(tmp, "w") as f:

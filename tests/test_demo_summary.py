@@ -1,0 +1,46 @@
+"""scripts/demo.py's summary.md: every evaluated weights folder labelled, pose with units, the montages the
+depth evaluation picked, the trajectory plot."""
+
+import importlib.util
+import os
+
+import numpy as np
+
+from endoufm.evaluation.depth import FrameEvaluation, compute_depth_metrics, write_visualization_summary
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _demo():
+    spec = importlib.util.spec_from_file_location("demo", os.path.join(ROOT, "scripts", "demo.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_demo_summary_tables_montages_and_trajectory(tmp_path):
+    out = str(tmp_path)
+    vis = os.path.join(out, "vis_weights_3")
+    frames, montages = [], {}
+    for i, err in enumerate([0.3, 0.1, 0.2]):
+        gt = np.array([10.0, 20.0])
+        frames.append(FrameEvaluation(i, f"ds1/kf1 {i} l", "ok", 2, compute_depth_metrics(gt, gt * (1 + err))))
+        montages[i] = os.path.join(vis, f"{i:05d}_montage.png")
+    summary = {k: 0.1 for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "abs_diff")}
+    summary.update(num_images=3, ratio_median=None)
+    md = write_visualization_summary(vis, summary, montages, frames, "test")
+    text = open(md).read()
+    # best / median / worst by Abs Rel: frames 1, 2, 0
+    assert text.index("00001_montage.png") < text.index("00002_montage.png") < text.index("00000_montage.png")
+    demo = _demo()
+    depth = {name: dict(summary, abs_rel=v, a1=0.9) for name, v in
+             (("weights_init", 0.2), ("weights_3", 0.08), ("weights_last", 0.09))}
+    pose = {"ate_mean": 2.1, "ate_std": 0.5, "re_mean": 0.01, "trajectory_rmse": 1.5, "direction_cosine_median": 0.6}
+    labels = {"weights_init": "untrained", "weights_3": "selected on val (weights_3)", "weights_last": "last"}
+    path = demo.write_summary(out, list(depth), labels, depth, pose, "weights_3", os.path.join(out, "trajectory.png"),
+                              450, 12.0)
+    text = open(path).read()
+    for label, value in (("untrained", "0.2000"), ("selected on val (weights_3)", "0.0800"), ("last", "0.0900")):
+        assert f"| {label} | {value} |" in text
+    assert "2.1000 ± 0.5000 mm" in text and "1.500 mm" in text and "![trajectory](trajectory.png)" in text
+    assert "(vis_weights_3/00001_montage.png)" in text
