@@ -38,11 +38,14 @@ def _extra(p) -> None:
     g.add_argument("--model_type", type=str, default="vit_b", help="segment-anything model type of the checkpoint")
     g.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="run SAM on frames resized to H×W (maps stored at that size); default: native size")
-    g.add_argument("--points_per_side", type=int, default=32)
-    g.add_argument("--points_per_batch", type=int, default=64)
-    g.add_argument("--pred_iou_thresh", type=float, default=0.88)
-    g.add_argument("--stability_score_thresh", type=float, default=0.95)
-    g.add_argument("--min_mask_region_area", type=int, default=0)
+    g.add_argument("--points_per_side", type=int, default=32,
+                   help="SAM automatic generator: prompt points per image side")
+    g.add_argument("--points_per_batch", type=int, default=64, help="SAM: prompt points run together")
+    g.add_argument("--pred_iou_thresh", type=float, default=0.88, help="SAM: keep masks above this predicted IoU")
+    g.add_argument("--stability_score_thresh", type=float, default=0.95,
+                   help="SAM: keep masks above this stability score")
+    g.add_argument("--min_mask_region_area", type=int, default=0,
+                   help="SAM: remove holes and islands smaller than this area (px; 0 = off)")
     g.add_argument("--degrade", action="store_true", help="write degraded maps (robustness study)")
     g.add_argument("--degrade_morph_prob", type=float, default=1.0, help="share of regions dilated or eroded")
     g.add_argument("--degrade_max_radius", type=int, default=5, help="largest dilation/erosion radius (px)")

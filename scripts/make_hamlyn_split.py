@@ -72,8 +72,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--data_path", required=True, help="Hamlyn rectified folder (rectifiedXX/...)")
     p.add_argument("--out", default=os.path.join(SPLITS_ROOT, "hamlyn"),
                    help="output folder of train_files.txt, val_files.txt, test_files.txt")
-    p.add_argument("--test_sequences", type=int, nargs="+", default=[1, 4, 11, 17, 26])
-    p.add_argument("--val_sequences", type=int, nargs="*", default=[8, 20])
+    p.add_argument("--test_sequences", type=int, nargs="+", default=[1, 4, 11, 17, 26],
+                   help="sequence numbers whose frames with depth01 GT form the test split")
+    p.add_argument("--val_sequences", type=int, nargs="*", default=[8, 20],
+                   help="sequence numbers of the val split (none: an empty list)")
     p.add_argument("--exclude", type=int, nargs="*", default=[], help="sequences to leave out entirely")
     p.add_argument("--frame_ids", type=int, nargs="+", default=[0, -1, 1],
                    help="neighbours every train/val line needs")
