@@ -24,16 +24,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.datasets import DatasetError, dataset_from_lines, split_lines  # noqa: E402
-from endoufm.masks import (  # noqa: E402
-    MaskError,
-    SLICMaskGenerator,
-    build_sam_generator,
-    frames_of_lines,
-    generate_label_maps,
-    require_segment_anything,
-)
-from endoufm.options import OptionsError, parse_options, resolve_device  # noqa: E402
+from endoufm.options import MASK_GROUPS, OptionsError, parse_options, resolve_device  # noqa: E402
 
 
 def _extra(p) -> None:
@@ -48,11 +39,14 @@ def _extra(p) -> None:
     g.add_argument("--model_type", type=str, default="vit_b", help="segment-anything model type of the checkpoint")
     g.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="run SAM on frames resized to H×W (maps stored at that size); default: native size")
-    g.add_argument("--points_per_side", type=int, default=32)
-    g.add_argument("--points_per_batch", type=int, default=64)
-    g.add_argument("--pred_iou_thresh", type=float, default=0.88)
-    g.add_argument("--stability_score_thresh", type=float, default=0.95)
-    g.add_argument("--min_mask_region_area", type=int, default=0)
+    g.add_argument("--points_per_side", type=int, default=32,
+                   help="SAM automatic generator: prompt points per image side")
+    g.add_argument("--points_per_batch", type=int, default=64, help="SAM: prompt points run together")
+    g.add_argument("--pred_iou_thresh", type=float, default=0.88, help="SAM: keep masks above this predicted IoU")
+    g.add_argument("--stability_score_thresh", type=float, default=0.95,
+                   help="SAM: keep masks above this stability score")
+    g.add_argument("--min_mask_region_area", type=int, default=0,
+                   help="SAM: remove holes and islands smaller than this area (px; 0 = off)")
     g.add_argument("--degrade", action="store_true", help="write degraded maps (robustness study)")
     g.add_argument("--degrade_morph_prob", type=float, default=1.0, help="share of regions dilated or eroded")
     g.add_argument("--degrade_max_radius", type=int, default=5, help="largest dilation/erosion radius (px)")
@@ -67,10 +61,21 @@ def _extra(p) -> None:
 def main(argv: Optional[Sequence[str]] = None, generator: Any = None) -> int:
     """``generator``: an object with ``generate(rgb)`` used instead of SAM (tests)."""
     try:
-        opts = parse_options(argv, groups=("data",), description=__doc__, extra=_extra)
+        opts = parse_options(argv, groups=MASK_GROUPS, description=__doc__, extra=_extra)
     except OptionsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    # after parsing: --help does not load torch
+    from endoufm.datasets import DatasetError, dataset_from_lines, split_lines
+    from endoufm.masks import (
+        MaskError,
+        SLICMaskGenerator,
+        build_sam_generator,
+        frames_of_lines,
+        generate_label_maps,
+        require_segment_anything,
+    )
+
     if opts.data_path is None:
         print("error: give --data_path", file=sys.stderr)
         return 1

@@ -199,9 +199,17 @@ def test_ext_disp_motorcycle_end_to_end(tmp_path, motorcycle_depth):
     saved = json.load(open(out))
     assert list(saved) == list(D.SUMMARY_KEYS)
     assert saved["ratio_median"] == pytest.approx(np.median([0.37, ratio]), rel=1e-5)
-    for suffix in ("_depth.png", "_gt.png", "_abs_rel.png"):
-        img = cv2.imread(str(vis / f"00001{suffix}"))
-        assert img is not None and img.shape[:2] == gt.shape
+    for suffix in ("_depth.png", "_gt.png", "_abs_rel.png", "_montage.png"):
+        assert cv2.imread(str(vis / f"00001{suffix}")) is not None
+    # the raw arrays at GT size: the aligned prediction and its Abs Rel map |pred − gt| / gt (NaN without GT)
+    pred_depth, abs_rel = np.load(vis / "00001_depth.npy"), np.load(vis / "00001_abs_rel.npy")
+    assert pred_depth.shape == abs_rel.shape == gt.shape
+    in_range = (gt > 1) & (gt < 10000)
+    np.testing.assert_allclose(abs_rel[in_range], np.abs(pred_depth - gt)[in_range] / gt[in_range], rtol=1e-5)
+    assert np.isnan(abs_rel[~in_range]).all()
+    np.testing.assert_array_equal(np.load(vis / "00001_gt.npy"), gt)
+    summary_md = (vis / "summary.md").read_text()
+    assert "| abs_rel |" in summary_md and "00001_montage.png" in summary_md
     # the no-GT frame must be an error when asked
     with pytest.raises(D.DepthEvalError, match=r"1 of 3 frames have no valid GT .*2 \(scene1/keyframe1 3 l\)"):
         evaluate_depth.main(["--ext_disp_to_eval", str(disps), "--eval_split", split, "--eval_min_depth", "1",
@@ -343,8 +351,11 @@ def test_model_path_end_to_end(tmp_path, tiny_opts):
     again = evaluate_depth.main(["--ext_disp_to_eval", str(disps), "--eval_split", str(split)])
     for k in D.METRIC_NAMES:
         assert again[k] == pytest.approx(summary[k], rel=1e-6)
-    for suffix in ("_input.png", "_depth.png", "_gt.png", "_abs_rel.png"):
-        assert cv2.imread(str(vis / f"00002{suffix}")).shape[:2] == (64, 80)
+    assert cv2.imread(str(vis / "00002_input.png")).shape[:2] == (64, 80)  # the frame at the GT size
+    for suffix in ("_depth.png", "_gt.png", "_abs_rel.png", "_montage.png"):  # figures with colour bars
+        assert cv2.imread(str(vis / f"00002{suffix}")) is not None
+    for suffix in ("_depth.npy", "_gt.npy", "_abs_rel.npy"):                  # the raw arrays at the GT size
+        assert np.load(vis / f"00002{suffix}").shape == (64, 80)
     # a checkpoint of another architecture fails loudly, naming the file
     other = _tiny_weights(tmp_path / "weights_other", tiny_opts, res_dsc_blocks=[1])
     with open(os.path.join(other, "opts.json")) as f:

@@ -44,6 +44,7 @@ __all__ = [
     "PoseEvaluation",
     "evaluate_relative_poses",
     "format_pose_table",
+    "POSE_UNITS",
 ]
 
 POSE_SUMMARY_KEYS = ("ate_mean", "ate_std", "re_mean", "re_std", "num_snippets", "direction_cosine_median",
@@ -236,13 +237,22 @@ def evaluate_relative_poses(gt: np.ndarray, pred: np.ndarray, track_length: int 
     return PoseEvaluation(metrics, ates_a, res_a, cos, gt_c, aligned, (s, R, t))
 
 
-def format_pose_table(metrics: PoseMetrics, track_length: int = 5) -> str:
+POSE_UNITS = "mm"
+"""Units of the GT translations and so of ATE and the trajectory RMSE (SCARED's poses and the exported
+``gt_poses_*.npz`` are in mm; the prediction is scaled to the GT before either is measured)."""
+
+
+def format_pose_table(metrics: PoseMetrics, track_length: int = 5, units: str = POSE_UNITS) -> str:
+    """The printed pose results, each with its unit: ATE and trajectory RMSE in ``units`` (the GT's), RE in
+    radians (and degrees), the direction cosine unitless."""
     return "\n".join([
-        f"   ATE ({track_length}-frame snippets): {metrics.ate_mean:.4f} ± {metrics.ate_std:.4f}   "
+        f"   ATE ({track_length}-frame snippets): {metrics.ate_mean:.4f} ± {metrics.ate_std:.4f} {units}   "
         f"({metrics.num_snippets} snippets)",
-        f"   RE  (radians):          {metrics.re_mean:.4f} ± {metrics.re_std:.4f}",
-        f"   trajectory RMSE (Sim(3)-aligned): {metrics.trajectory_rmse:.4f}",
-        f"   median translation-direction cosine: {metrics.direction_cosine_median:.4f}",
+        f"   RE:                     {metrics.re_mean:.4f} ± {metrics.re_std:.4f} rad "
+        f"({math.degrees(metrics.re_mean):.3f}° ± {math.degrees(metrics.re_std):.3f}°)",
+        f"   trajectory RMSE (Sim(3)-aligned): {metrics.trajectory_rmse:.4f} {units}",
+        f"   median translation-direction cosine: {metrics.direction_cosine_median:.4f} (unitless, 1 = same "
+        "direction)",
     ])
 
 
@@ -251,14 +261,18 @@ def format_pose_table(metrics: PoseMetrics, track_length: int = 5) -> str:
 # --------------------------------------------------------------------------------------------------
 
 
+# data options that, left unset on the command line, take the checkpoint's stored value
+_POSE_DATA_KEYS = ("eval_split", "data_path", "dataset", "layout", "img_ext", "height", "width", "num_workers",
+                   "hamlyn_crop", "hamlyn_intrinsics", "endonerf_depth_scaling", "endonerf_mask_tools")
+
+
 def add_evaluate_pose_options(parser) -> None:
     """The options of ``evaluate_pose.py`` beyond the general and data groups (``parse_options(extra=...)``).
 
     Data options left unset (``--data_path``, ``--dataset``, ``--layout``, ``--img_ext``, ``--height``,
     ``--width``, ``--num_workers``) take the checkpoint's stored values.
     """
-    parser.set_defaults(eval_split=None, data_path=None, dataset=None, layout=None, img_ext=None,
-                        height=None, width=None, num_workers=None)
+    parser.set_defaults(**{k: None for k in _POSE_DATA_KEYS})
     g = parser.add_argument_group("evaluate_pose")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder with opts.json and pose.pth (the model path)")
@@ -331,7 +345,9 @@ def _model_dataset_options(cli, stored):
     import copy
 
     opts = copy.copy(stored)
-    for key in ("data_path", "dataset", "layout", "img_ext", "height", "width", "num_workers"):
+    for key in _POSE_DATA_KEYS:
+        if key == "eval_split":
+            continue
         value = getattr(cli, key, None)
         if value is not None:
             setattr(opts, key, value)
@@ -360,9 +376,10 @@ def run_pose_evaluation(opts) -> Dict[str, Optional[float]]:
             raise PoseEvalError("the model path needs --eval_split sequence1|sequence2|<split file> (the frames)")
         from ..checkpoints import load_networks
         from ..datasets import build_dataset
-        from ..options import resolve_device
+        from ..options import apply_num_threads, resolve_device
 
         device = resolve_device(opts)
+        apply_num_threads(opts)
         stored, nets = load_networks(opts.load_weights_folder, ("pose",), device=device)
         data_opts = _model_dataset_options(opts, stored)
         dataset = build_dataset(data_opts, "test", is_train=False, frame_ids=[0, 1])
@@ -388,6 +405,7 @@ def run_pose_evaluation(opts) -> Dict[str, Optional[float]]:
         from ..viz import plot_trajectories
 
         plot_trajectories(result.gt_centres, result.pred_centres_aligned, opts.plot,
-                          title=f"{os.path.basename(gt_file)}: trajectory RMSE {result.metrics.trajectory_rmse:.3f}")
+                          title=f"{os.path.basename(gt_file)}: trajectory RMSE {result.metrics.trajectory_rmse:.3f} "
+                                f"{POSE_UNITS} (prediction Sim(3)-aligned)", units=POSE_UNITS)
         print(f"-> wrote {opts.plot}")
     return result.metrics.as_dict()
