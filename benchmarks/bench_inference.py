@@ -57,6 +57,7 @@ from endoufm.benchmarking import (  # noqa: E402
     ratio,
     step_flops,
 )
+from endoufm.devices import autocast  # noqa: E402
 from endoufm.options import TRAIN_GROUPS, build_parser, load_config_file, resolve_device  # noqa: E402
 
 
@@ -140,7 +141,7 @@ def main(argv=None) -> dict:
     device = resolve_device(opts)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("bench_inference: --device cuda but CUDA is not available")
-    amp = bool(opts.amp) and device.type == "cuda"
+    amp = bool(opts.amp)  # bf16 autocast on every device, as the trainer
     load_before = load_status()
     started = time.time()
 
@@ -148,7 +149,7 @@ def main(argv=None) -> dict:
     g = torch.Generator().manual_seed(opts.seed + 2)
     x = torch.rand(opts.batch_size, 3, opts.height, opts.width, generator=g).to(device)
     times = {name: [] for name in variants}
-    with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+    with torch.inference_mode(), autocast(device, amp):
         unmerged, merged = (call(module, x).float() for module, call in
                             (variants["endoufm_unmerged"], variants["endoufm_merged"]))
         merge_diff = float((unmerged - merged).abs().max())
@@ -197,6 +198,7 @@ def main(argv=None) -> dict:
         "optimized": bool(opts.optimized),
         "config": opts.config or [],
         "torch_version": torch.__version__,
+        "cuda_version": torch.version.cuda,
         "cpu_threads": torch.get_num_threads(),
         "machine": machine_info(device),
         "load_before": load_before,

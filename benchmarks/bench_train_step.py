@@ -13,9 +13,14 @@ that a wrong fast path cannot hide) and the same seeded random batch:
 - optimised (``--optimized true``): the exact-math fast paths (endoufm.networks; see docs/benchmarks.md).
 
 A step = forward of all networks + every loss (``endoufm.trainer.process_batch``), backward, Adam step, as the
-trainer does (bf16 autocast with ``--amp`` on CUDA). The first step's losses and gradients of both paths are
-compared (``losses_match``). Every training option can be overridden on the command line (e.g.
-``--sam_input_size 512 640``, ``--checkpoint_sam``, ``--num_threads 2``).
+trainer does (bf16 autocast with ``--amp``, on every device; networks compiled with ``--compile true``). The
+first step's losses and gradients of both paths are compared (``losses_match``). Every training option can be
+overridden on the command line (e.g. ``--sam_input_size 512 640``, ``--checkpoint_sam``, ``--num_threads 2``,
+``--sam_attention flex``).
+
+``--reference optimized`` makes the reference the fast path itself in fp32 and eager, so that one lever is
+measured alone: ``--amp --reference optimized`` (bf16 against fp32), ``--compile true --reference optimized``
+(compiled against eager). The reference's numbers keep the ``*_unoptimized*`` key names.
 """
 
 from __future__ import annotations
@@ -60,8 +65,9 @@ def add_bench_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--interleaved_steps", type=int, default=0,
                    help="also time both paths alternately in ONE extra process (this many steps each, after "
                         "--warmup): the fairest speedup on a shared CPU (reported as speedup_interleaved)")
-    g.add_argument("--sam_attention", type=str, default=None, choices=["auto", "fused", "flex", "blocked"],
-                   help="SAM attention kernel of the optimised path (default auto: blocked on CPU, fused on CUDA)")
+    g.add_argument("--reference", type=str, default="authors", choices=["authors", "optimized"],
+                   help="the path the measured one is compared with: 'authors' (--optimized false, fp32, eager) "
+                        "or 'optimized' (the same fast path in fp32 and eager: isolates --amp or --compile)")
     g.add_argument("--reference_amp", action="store_true",
                    help="run the unoptimised path under --amp too (default: fp32 and no --checkpoint_sam, as the "
                         "authors trained)")
@@ -79,7 +85,10 @@ def main(argv=None) -> dict:
 
         if not torch.cuda.is_available():
             raise SystemExit("bench_train_step: --device cuda but CUDA is not available")
-    amp = bool(opts.amp) and device.type == "cuda"
+    from endoufm.devices import check_execution_options, versions
+
+    check_execution_options(opts, device, training=True)
+    amp = bool(opts.amp)
     loss_rtol = opts.loss_rtol if opts.loss_rtol is not None else (2e-2 if amp else 1e-4)
     grad_rtol = opts.grad_rtol if opts.grad_rtol is not None else (1e-1 if amp else 1e-3)
     load_before = load_status()
@@ -92,13 +101,16 @@ def main(argv=None) -> dict:
             for flag in (False, True):
                 child_opts = copy.copy(opts)
                 child_opts.optimized = flag
-                if not flag:  # the authors' execution: no activation checkpointing, fp32 unless asked
-                    child_opts.checkpoint_sam = False
+                if not flag:  # the reference: eager, fp32 unless asked; the authors' has no checkpointing
+                    child_opts.optimized = opts.reference == "optimized"
+                    child_opts.compile = False
                     child_opts.amp = bool(opts.amp and opts.reference_amp)
+                    if opts.reference == "authors":
+                        child_opts.checkpoint_sam = False
                 spec = {"opts": child_opts, "steps": opts.steps, "warmup": opts.warmup,
                         "grads_path": grads[flag] if r == 0 else os.path.join(tmp, f"grads_{flag}_{r}.pt"),
                         "perturb_std": opts.perturb_std, "sam_attention": opts.sam_attention}
-                label = "optimised" if flag else "unoptimised"
+                label = "measured" if flag else f"reference ({opts.reference})"
                 print(f"[bench_train_step] repeat {r + 1}/{opts.repeats}: {label} path ...", flush=True)
                 res = run_in_child(train_steps_child, spec)
                 print(f"[bench_train_step]   {label}: step {res['step_time_s']:.3f} s, peak "
@@ -112,7 +124,7 @@ def main(argv=None) -> dict:
             interleaved = run_in_child(interleaved_timing_child,
                                        {"opts": copy.copy(opts), "steps": opts.interleaved_steps,
                                         "warmup": opts.warmup, "perturb_std": opts.perturb_std,
-                                        "reference_amp": opts.reference_amp,
+                                        "reference_amp": opts.reference_amp, "reference": opts.reference,
                                         "sam_attention": opts.sam_attention})
             print(f"[bench_train_step]   interleaved: {interleaved['step_time_unoptimized_s']:.3f} s vs "
                   f"{interleaved['step_time_s']:.3f} s", flush=True)
@@ -156,10 +168,13 @@ def main(argv=None) -> dict:
         "sam_attention": runs[True][0]["sam_attention"],
         "amp": amp,
         "reference_amp": bool(amp and opts.reference_amp),
+        "reference": opts.reference,
+        "compile": bool(opts.compile),
+        "compile_backend": opts.compile_backend if opts.compile else None,
         "steps": opts.steps,
         "warmup": opts.warmup,
         "repeats": opts.repeats,
-        "torch_version": machine_info(device)["torch_version"],
+        **{k: v for k, v in versions(device).items() if k not in ("device", "device_name")},
         "cpu_threads": runs[True][0]["torch_threads"],
         "machine": machine_info(device),
         "load_before": load_before,

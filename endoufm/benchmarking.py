@@ -211,7 +211,7 @@ def _param_names(nets: Dict[str, nn.Module]) -> Dict[int, str]:
 
 
 def _step_setup(spec: Dict[str, Any]):
-    """What both timing children start from: torch threads, the device, ``amp`` (CUDA only), the four
+    """What both timing children start from: torch threads, the device, ``amp`` (``--amp``), the four
     networks with seeded random weights and their all-zero tensors perturbed (``perturb_std``), in training
     mode at step 0 on the device, Adam over their trainable tensors, and one seeded random batch.
     Returns ``(device, amp, nets, perturbed names, optimizer, inputs)``."""
@@ -223,7 +223,7 @@ def _step_setup(spec: Dict[str, Any]):
         torch.set_num_threads(opts.num_threads)
     torch.set_flush_denormal(True)
     device = resolve_device(opts)
-    amp = bool(opts.amp) and device.type == "cuda"
+    amp = bool(opts.amp)
     nets = build_seeded(opts, NETWORK_NAMES)
     perturbed = perturb_zero_init_(nets, seed=opts.seed + 1, std=float(spec.get("perturb_std", 0.05)))
     for net in nets.values():
@@ -245,9 +245,11 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
 
     Builds the four networks with seeded random weights (``checkpoints.build_seeded``), sets every all-zero
     parameter to seeded random values, makes one seeded random batch, and runs ``warmup + steps`` steps as the
-    trainer does: forward (bf16 autocast with ``--amp`` on CUDA) + all losses (``process_batch``),
-    ``zero_grad``, backward, Adam step. The timed part of a step is forward + backward + optimiser step.
+    trainer does: forward (bf16 autocast with ``--amp``) + all losses (``process_batch``), ``zero_grad``,
+    backward, Adam step, with the networks compiled under ``--compile`` (the first, warm-up steps compile).
+    The timed part of a step is forward + backward + optimiser step.
     """
+    from .devices import autocast, compile_networks
     from .trainer import process_batch
 
     opts: argparse.Namespace = spec["opts"]
@@ -257,6 +259,7 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     if opts.optimized and spec.get("sam_attention"):
         set_execution(nets, True, bool(opts.checkpoint_sam), spec["sam_attention"])
     names = _param_names(nets)
+    compile_networks(nets, opts)
 
     if device.type == "cuda":
         torch.cuda.empty_cache()
@@ -266,7 +269,7 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     first: Dict[str, Any] = {}
     for i in range(warmup + steps):
         with Timer(device) as t_fb:
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+            with autocast(device, amp):
                 _, total, terms = process_batch(nets, inputs, opts)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
@@ -285,6 +288,7 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     result = {
         "optimized": bool(opts.optimized),
         "amp": amp,
+        "compile": bool(getattr(opts, "compile", False)),
         "checkpoint_sam": bool(opts.checkpoint_sam),
         "sam_attention": getattr(getattr(nets["decomposition"], "encoder", None), "attention", None),
         "step_times_s": times,
@@ -327,20 +331,28 @@ def interleaved_timing_child(spec: Dict[str, Any]) -> Dict[str, Any]:
     of networks switched with ``set_execution``: a shared CPU's changing load then hits both paths alike.
 
     ``spec``: ``opts``, ``steps`` (timed steps per path), ``warmup`` (untimed steps per path first),
-    ``perturb_std``. Peak memory is not meaningful here (``train_steps_child`` measures it).
+    ``perturb_std``, ``reference`` (``"authors"``: the reference path is ``--optimized false``; ``"optimized"``:
+    the same fast path, fp32 unless ``reference_amp``, eager). With ``--compile`` the fast path calls compiled
+    wrappers (``torch.compile``) of the same networks, the reference the eager ones.
+    Peak memory is not meaningful here (``train_steps_child`` measures it).
     """
+    from .devices import autocast
     from .trainer import process_batch
 
     opts: argparse.Namespace = spec["opts"]
     device, amp, nets, _, optimizer, inputs = _step_setup(spec)
+    reference_optimized = spec.get("reference", "authors") == "optimized"
+    fast_nets = nets
+    if getattr(opts, "compile", False):
+        fast_nets = {k: torch.compile(v, backend=opts.compile_backend, dynamic=False) for k, v in nets.items()}
     times: Dict[bool, List[float]] = {False: [], True: []}
     for i in range(int(spec["warmup"]) + int(spec["steps"])):
         for flag in (False, True):
-            set_execution(nets, flag, bool(opts.checkpoint_sam), spec.get("sam_attention"))
+            set_execution(nets, flag or reference_optimized, bool(opts.checkpoint_sam), spec.get("sam_attention"))
             step_amp = amp and (flag or bool(spec.get("reference_amp", False)))
             with Timer(device) as t:
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=step_amp):
-                    _, total, _ = process_batch(nets, inputs, opts)
+                with autocast(device, step_amp):
+                    _, total, _ = process_batch(fast_nets if flag else nets, inputs, opts)
                 optimizer.zero_grad(set_to_none=True)
                 total.backward()
                 optimizer.step()
@@ -438,7 +450,8 @@ def machine_info(device: torch.device | str = "cpu") -> Dict[str, Any]:
     }
     if torch.device(device).type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
-        info["cuda_version"] = torch.version.cuda
+    info["cuda_version"] = torch.version.cuda  # the CUDA torch was built with (None: a CPU-only build)
+    info["cuda_available"] = torch.cuda.is_available()
     info.update(load_status())
     return info
 

@@ -153,6 +153,11 @@ def add_decomposition_options(p: argparse.ArgumentParser) -> None:
                         "authors' code; 'direct': one resize to sam_input_size as the paper describes")
     g.add_argument("--sam_input_size", type=int, nargs=2, default=[1024, 1024], metavar=("H", "W"),
                    help="SAM encoder input size (ref 1024 1024; e.g. 512 640 for the fast mode)")
+    g.add_argument("--sam_attention", type=str, default="auto",
+                   choices=["auto", "blocked", "fused", "flex", "plain"],
+                   help="SAM attention kernel of the --optimized path (same math): auto = blocked on the CPU, "
+                        "fused on CUDA; flex = FlexAttention (compiled; its backward is CUDA-only, so training "
+                        "with it on the CPU is refused); plain = SAM's own")
 
 
 def add_pose_options(p: argparse.ArgumentParser) -> None:
@@ -198,7 +203,9 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                    help="checkpoints hold trainable tensors only, plus the names of the frozen base weights")
     g.add_argument("--skip_nonfinite", action="store_true",
                    help="skip a step with a non-finite loss instead of stopping the run")
-    g.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA")
+    g.add_argument("--amp", action="store_true",
+                   help="bf16 autocast of the networks on every device (CUDA, and the CPU); losses and geometry "
+                        "stay fp32")
     g.add_argument("--sync_bn", type=_bool, default=True,
                    help="DDP: the pose net's BatchNorm normalises with the global batch's statistics, so N "
                         "processes compute what one process would (SyncBatchNorm on CUDA, GlobalBatchNorm2d on "
@@ -209,6 +216,12 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                    help="exact-math speed-ups: fused DINOv2 attention, SAM attention without N×N bias tensors "
                         "(blocked kernel on CPU, augmented q/k on CUDA), no SAM neck, MLP activation recompute "
                         "in the SAM blocks, channels-last Res-DSC; false = the authors' execution (same outputs)")
+    g.add_argument("--compile", type=_bool, default=False,
+                   help="torch.compile every network (in place: the same parameters and checkpoints; the first "
+                        "steps compile); the blocked SAM attention runs outside the compiled graphs")
+    g.add_argument("--compile_backend", type=str, default="inductor",
+                   help="torch.compile backend of --compile: inductor (generated kernels), aot_eager (traced "
+                        "forward and backward graphs run by eager kernels: quick to compile, for checks)")
 
 
 def add_eval_options(p: argparse.ArgumentParser) -> None:

@@ -29,7 +29,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from . import geometry, losses
+from . import devices, geometry, losses
 from .checkpoints import (
     NETWORK_NAMES,
     build_seeded,
@@ -160,12 +160,13 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
                    ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """Every loss term in fp32 (autocast off: projection needs fp32), then ``losses.total_loss``.
 
+    Network outputs in a reduced precision (``--amp``) are cast to fp32; fp32 and float64 stay as they are.
     The targets are the colour-augmented frames, as in the authors' code.
     """
     frame_ids = list(opts.frame_ids)
     with torch.autocast(inputs[("color_aug", 0, 0)].device.type, enabled=False):
-        out = {k: (v.float() if torch.is_tensor(v) else v) for k, v in outputs.items()}
-        poses = {f: T.float() for f, T in outputs["poses"].items()}
+        out = {k: (_at_least_fp32(v) if torch.is_tensor(v) else v) for k, v in outputs.items()}
+        poses = {f: _at_least_fp32(T) for f, T in outputs["poses"].items()}
         target = inputs[("color_aug", 0, 0)]
         l_ds = losses.decomposition_loss_frames([inputs[("color_aug", f, 0)] for f in frame_ids],
                                                 [out[("reflectance", f)] for f in frame_ids],
@@ -192,6 +193,10 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
         return losses.total_loss(per_scale, l_ds, l_mes, opts)
 
 
+def _at_least_fp32(t: torch.Tensor) -> torch.Tensor:
+    return t.float() if t.is_floating_point() and t.dtype in (torch.float16, torch.bfloat16) else t
+
+
 def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace
                   ) -> Tuple[Dict[Any, Any], torch.Tensor, Dict[str, torch.Tensor]]:
     """Forward all networks on one batch; returns (outputs, total loss, named loss terms)."""
@@ -212,8 +217,7 @@ class EndoUFMModel(nn.Module):
         return process_batch(self.nets, inputs, self.opts)
 
 
-def move_to(inputs: Dict, device: torch.device) -> Dict:
-    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in inputs.items()}
+move_to = devices.move_to  # non-blocking copies only to a CUDA device
 
 
 # --------------------------------------------------------------------------------------------------
@@ -253,6 +257,8 @@ class Trainer:
                 load_network_state(net, os.path.join(opts.load_weights_folder, f"{name}.pth"))
         for net in self.nets.values():
             net.to(self.device)
+        devices.check_execution_options(opts, self.device, training=True)
+        devices.compile_networks(self.nets, opts)
         self.params = [p for net in self.nets.values() for p in net.trainable_parameters()]
         self.optimizer = torch.optim.Adam(self.params, lr=opts.learning_rate, betas=(0.9, 0.999))
         milestones = list(range(opts.scheduler_step_size, max(opts.num_epochs, opts.scheduler_step_size) + 1,
@@ -305,7 +311,7 @@ class Trainer:
     def _loader(self, dataset: Dataset, sampler, batch_size: int) -> DataLoader:
         workers = self.opts.num_workers
         return DataLoader(SeededSamples(dataset), batch_size=batch_size, sampler=sampler, num_workers=workers,
-                          pin_memory=self.device.type == "cuda", persistent_workers=workers > 0,
+                          pin_memory=devices.pin_memory(self.device), persistent_workers=workers > 0,
                           drop_last=False)
 
     def set_train(self, train: bool = True) -> None:
@@ -356,8 +362,7 @@ class Trainer:
             for net in self.nets.values():
                 net.set_step(self.step)
             inputs = move_to(inputs, self.device)
-            with torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                enabled=opts.amp and self.device.type == "cuda"):
+            with devices.autocast(self.device, opts.amp):
                 outputs, total, terms = self.step_model(inputs)
             bad = [k for k, v in terms.items() if not torch.isfinite(v.detach()).all()]
             if not torch.isfinite(total.detach()):
@@ -414,7 +419,8 @@ class Trainer:
         protocol = self._val_depth_protocol(dataset)
         for inputs in self.val_loader:
             inputs = move_to(inputs, self.device)
-            outputs, total, terms = process_batch(self.nets, inputs, opts)
+            with devices.autocast(self.device, opts.amp):
+                outputs, total, terms = process_batch(self.nets, inputs, opts)
             terms = {k: float(v) for k, v in dict(terms, total=total).items()}
             if protocol is not None:
                 terms.update(self._val_depth_metrics(dataset, inputs, outputs, protocol))

@@ -114,6 +114,8 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
         adapter_blocks=opts.decomp_adapter_blocks, dvlora_warmup_steps=opts.dvlora_warmup_steps,
         res_dsc_blocks=res_dsc_blocks, decoder_train=opts.decomp_decoder_train,
         optimized=opts.optimized, input_resize=opts.decomp_input_resize, checkpoint_sam=opts.checkpoint_sam)
+    if opts.optimized and getattr(opts, "sam_attention", "auto") != "auto":
+        net.encoder.set_attention(opts.sam_attention)  # the fast path's kernel (the authors' path: plain)
     return freeze_for_training(net)
 
 

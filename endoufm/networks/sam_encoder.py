@@ -20,7 +20,8 @@ Differences in execution only (same outputs):
   ``"fused"`` the decomposed rel-pos term folded into augmented q/k so that
   ``F.scaled_dot_product_attention`` runs its fused (flash) kernel — exact in forward and backward, no
   N×N tensor kept, at (C + k_h + k_w) / C times the attention FLOPs,
-  ``"flex"`` (CUDA) FlexAttention with a score modifier adding the rel-pos terms (no extra FLOPs),
+  ``"flex"`` compiled FlexAttention with a score modifier adding the rel-pos terms (no extra FLOPs; its
+  backward exists only on CUDA: on the CPU it runs without gradients only),
   ``"blocked"`` SAM's math (no extra FLOPs) in cache-sized blocks of (heads × query rows): forward by
   the CPU flash kernel with each block's bias, backward by a hand-written exact gradient that recomputes
   each block's probabilities from the saved log-sum-exp — no N×N tensor, fastest on the CPU,
@@ -209,18 +210,20 @@ def attention_flex(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: flo
                    rel_h: Optional[torch.Tensor], rel_w: Optional[torch.Tensor]) -> torch.Tensor:
     """FlexAttention with a score modifier adding ``rel_h[key row] + rel_w[key column]`` (no extra FLOPs).
 
-    Compiled on CUDA. On the CPU FlexAttention has no backward; there it runs eagerly and only without
-    gradients (a clear error otherwise). Shapes as ``attention_plain``.
+    Compiled (``torch.compile``, one compilation per shape, cached). On the CPU FlexAttention has no backward:
+    there it runs only without gradients (evaluation, inference, frozen blocks; a clear error otherwise).
+    Shapes as ``attention_plain``.
     """
     try:
-        from torch.nn.attention.flex_attention import flex_attention
+        from torch.nn.attention.flex_attention import flex_attention  # noqa: F401 (availability check)
     except ImportError as exc:  # pragma: no cover - old torch
         raise RuntimeError("attention 'flex' needs torch.nn.attention.flex_attention (torch >= 2.5)") from exc
     needs_grad = torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for t in (q, k, v, rel_h, rel_w))
     if q.device.type == "cpu" and needs_grad:
-        raise RuntimeError("attention 'flex' has no backward on the CPU: use 'fused' (or 'plain') there")
-    fn = _compiled_flex_attention() if q.device.type == "cuda" else flex_attention
+        raise RuntimeError("option --sam_attention flex: FlexAttention has no backward on the CPU; train there "
+                           "with 'auto', 'blocked', 'fused' or 'plain'")
+    fn = _compiled_flex_attention()
     q4, k4, v4 = q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1)
     if rel_h is None:
         return fn(q4, k4, v4, scale=scale).squeeze(1)
@@ -329,6 +332,7 @@ class _BlockedRelPosAttention(torch.autograd.Function):
         return dq, dk, dv, d_rel_h, d_rel_w, None, None
 
 
+@torch.compiler.disable  # hand-written kernel and autograd.Function: kept out of --compile's graphs
 def attention_blocked(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
                       rel_h: Optional[torch.Tensor], rel_w: Optional[torch.Tensor],
                       max_elements: Optional[int] = None) -> torch.Tensor:
