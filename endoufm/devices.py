@@ -23,7 +23,7 @@ from torch import nn
 
 from .options import OptionsError
 
-__all__ = ["AMP_DTYPE", "autocast", "pin_memory", "move_to", "compile_networks", "check_execution_options",
+__all__ = ["AMP_DTYPE", "autocast", "autocast_disabled", "pin_memory", "move_to", "compile_networks", "check_execution_options",
            "versions"]
 
 AMP_DTYPE = torch.bfloat16
@@ -35,6 +35,15 @@ def autocast(device: torch.device | str, enabled: bool):
     if not enabled or device_type == "meta":
         return contextlib.nullcontext()
     return torch.autocast(device_type, dtype=AMP_DTYPE, enabled=True)
+
+
+def autocast_disabled(device: torch.device | str):
+    """Autocast switched off on ``device``'s type (the fp32 losses and geometry inside an ``--amp`` step); a
+    no-op context on the meta device, which has no autocast."""
+    device_type = torch.device(device).type
+    if device_type == "meta":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type, enabled=False)
 
 
 def pin_memory(device: torch.device | str) -> bool:

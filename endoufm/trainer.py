@@ -164,7 +164,7 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
     The targets are the colour-augmented frames, as in the authors' code.
     """
     frame_ids = list(opts.frame_ids)
-    with torch.autocast(inputs[("color_aug", 0, 0)].device.type, enabled=False):
+    with devices.autocast_disabled(inputs[("color_aug", 0, 0)].device):
         out = {k: (_at_least_fp32(v) if torch.is_tensor(v) else v) for k, v in outputs.items()}
         poses = {f: _at_least_fp32(T) for f, T in outputs["poses"].items()}
         target = inputs[("color_aug", 0, 0)]

@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from endoufm.networks import sam_encoder
 from endoufm.networks.adapters import attach_adapters, find_adapters
 from endoufm.networks.sam_encoder import SAM_PRESETS, SAMEncoderConfig, SAMImageEncoder, attention_fused
 from endoufm.pretrained.common import CheckpointKeyError
@@ -160,19 +161,35 @@ def test_fused_kernel_on_its_own_matches_materialised_bias():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_flex_attention_forward_matches_plain():
+@pytest.mark.slow
+def test_flex_attention_forward_matches_plain(monkeypatch):
+    """Compiled FlexAttention (CPU forward) = SAM's plain attention in windowed and global blocks, with
+    non-zero rel-pos tables; a forward that needs gradients on the CPU is refused naming the option.
+
+    64×64 input: token grid 4×4 = one 4×4 window, so windowed and global blocks share one compiled shape
+    (compiling takes ~10 s): the global blocks' 11-row tables are interpolated to 7 rows, the windowed
+    blocks' 7-row tables used as they are."""
     pytest.importorskip("torch.nn.attention.flex_attention")
     enc = _adapted_encoder()
-    x = torch.rand(1, 3, 96, 128)
+    for blk in enc.blocks:
+        assert blk.attn.rel_pos_h.abs().min() > 0 and blk.attn.rel_pos_w.abs().min() > 0
+    assert [blk.window_size > 0 for blk in enc.blocks] == [True, False, True, False]
+    x = torch.rand(1, 3, 64, 64)
+    seen = []
+    real = sam_encoder.attention_flex
+    monkeypatch.setitem(sam_encoder._KERNELS, "flex",
+                        lambda q, k, v, *a: seen.append(tuple(q.shape)) or real(q, k, v, *a))
     with torch.no_grad():
         enc.set_attention("plain")
-        plain = enc(x, block_indices=[3]).blocks[0]
+        plain = enc(x, block_indices=[0, 1, 2, 3]).blocks
         enc.set_attention("flex")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            flex = enc(x, block_indices=[3]).blocks[0]
-    torch.testing.assert_close(plain, flex, rtol=1e-5, atol=1e-5)
-    with pytest.raises(RuntimeError, match="no backward on the CPU"):
+            flex = enc(x, block_indices=[0, 1, 2, 3]).blocks
+    assert len(seen) == 4  # every block (windowed 0, 2 and global 1, 3) ran the flex kernel
+    for i, (a, b) in enumerate(zip(plain, flex)):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=f"block {i}")
+    with pytest.raises(RuntimeError, match="--sam_attention flex: FlexAttention has no backward on the CPU"):
         enc(x.requires_grad_(True), block_indices=[3])
 
 

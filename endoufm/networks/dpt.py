@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..devices import autocast_disabled
+
 __all__ = ["DPT_PRESETS", "ResidualConvUnit", "FeatureFusionBlock", "Scratch", "DPTReassembleFusion",
            "DepthHead"]
 
@@ -134,4 +136,7 @@ class DepthHead(nn.Module):
         x = self.conv1(x)
         x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=True)
         x = F.relu(self.conv2(x))
-        return torch.sigmoid(self.conv3(x))
+        # the disparity itself in fp32 under --amp: in bf16 (3 significant digits) its rounding would swamp
+        # the differences of neighbouring disparities that the smoothness loss L_mes measures
+        with autocast_disabled(x.device):
+            return torch.sigmoid(self.conv3(x.float() if x.dtype in (torch.float16, torch.bfloat16) else x))

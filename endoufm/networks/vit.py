@@ -212,7 +212,7 @@ class DinoVisionTransformer(nn.Module):
         n = self.pos_embed.shape[1] - 1
         if h * w == n and h == w:
             return self.pos_embed
-        pos = self.pos_embed.float()
+        pos = self.pos_embed if self.pos_embed.dtype == torch.float64 else self.pos_embed.float()
         cls_pos, patch_pos = pos[:, :1], pos[:, 1:]
         side = int(math.sqrt(n))
         dim = pos.shape[-1]
