@@ -230,7 +230,7 @@ def test_compiled_step_equals_eager_in_losses_and_gradients(tiny_opts):
     kept outside the graphs); the smallest sizes keep the tracing short."""
     torch._dynamo.reset()
     o = copy.copy(tiny_opts)
-    o.height, o.width, o.sam_input_size, o.scales = 32, 48, [32, 48], [0, 1]
+    o.height, o.width, o.sam_input_size = 32, 48, [32, 48]
     o.compile, o.compile_backend = True, "aot_eager"
     results = []
     for compile_it in (False, True):
@@ -302,7 +302,10 @@ def test_gpu_check_runs_end_to_end_on_the_cpu(tmp_path):
         assert data["amp"] is name.endswith(("amp", "amp_both")), name
         assert "configs/tiny.yaml" in data["config"][0], name
     train = json.loads((out / "train_b8_amp.json").read_text())
-    assert train["losses_match"] is True and train["batch_size"] == 2 and train["speedup_interleaved"] > 0
+    assert train["batch_size"] == 2 and train["speedup_interleaved"] > 0
+    # bf16 against the authors' fp32: every loss term within 2 %, the gradients as a whole within 5 % (single
+    # tensors whose gradient nearly cancels, e.g. a BatchNorm bias of the pose net, can differ more)
+    assert train["check"]["loss_rel_diff"] < 2e-2 and train["check"]["grad_global_rel_diff"] < 5e-2
     both = json.loads((out / "train_b4_amp_both.json").read_text())
     assert both["reference_amp"] is True and both["losses_match"] is True
     assert "torch" in (out / "gpu.txt").read_text()
