@@ -309,3 +309,37 @@ def test_gpu_check_runs_end_to_end_on_the_cpu(tmp_path):
     both = json.loads((out / "train_b4_amp_both.json").read_text())
     assert both["reference_amp"] is True and both["losses_match"] is True
     assert "torch" in (out / "gpu.txt").read_text()
+
+
+def _bench_train_step():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_train_step",
+                                                  os.path.join(ROOT, "benchmarks", "bench_train_step.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+BENCH_SMALL = ["--config", os.path.join(ROOT, "configs", "tiny.yaml"), "--height", "64", "--width", "80",
+               "--sam_input_size", "64", "80", "--device", "cpu", "--num_threads", "1", "--batch_size", "1",
+               "--steps", "1", "--warmup", "0"]
+
+
+@pytest.mark.slow
+def test_bench_train_step_amp_against_the_optimised_fp32_path(tmp_path):
+    """--amp --reference optimized: the reference child runs the fast path in fp32 (not the authors'), the
+    measured one in bf16 on the CPU; the versions are recorded."""
+    out = tmp_path / "amp.json"
+    data = _bench_train_step().main(BENCH_SMALL + ["--amp", "--reference", "optimized", "--output_json", str(out)])
+    assert data["reference"] == "optimized" and data["amp"] is True and data["compile"] is False
+    ref, measured = data["runs_unoptimized"][0], data["runs_optimized"][0]
+    assert ref["optimized"] and not ref["amp"] and measured["optimized"] and measured["amp"]
+    assert data["check"]["loss_rel_diff"] < 2e-2
+    assert data["torch_version"] == torch.__version__ and data["cuda_version"] == torch.version.cuda
+
+
+def test_bench_train_step_refuses_flex_training_on_the_cpu(tmp_path):
+    with pytest.raises(OptionsError, match="^option --sam_attention flex"):
+        _bench_train_step().main(BENCH_SMALL + ["--sam_attention", "flex", "--output_json", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
