@@ -411,6 +411,7 @@ class PatchEmbed(nn.Module):
 _RECOMPUTE = object()  # marks a saved tensor stored as "recompute from its source"
 
 
+@torch.compiler.disable  # saved-tensor hooks with per-call closures: --compile would recompile at every call
 def call_recomputing_input(module: nn.Module, x: torch.Tensor, source: torch.Tensor,
                            fn: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
     """``module(x)``, where ``x = fn(source)``, with every tensor autograd saves that aliases ``x``
