@@ -251,13 +251,13 @@ class Trainer:
         self.models_dir = os.path.join(self.run_dir, "models")
         self.is_main = self.rank == 0
 
+        devices.check_execution_options(opts, self.device, training=True)
         self.nets = build_seeded(opts, NETWORK_NAMES)
         if opts.load_weights_folder:
             for name, net in self.nets.items():
                 load_network_state(net, os.path.join(opts.load_weights_folder, f"{name}.pth"))
         for net in self.nets.values():
             net.to(self.device)
-        devices.check_execution_options(opts, self.device, training=True)
         devices.compile_networks(self.nets, opts)
         self.params = [p for net in self.nets.values() for p in net.trainable_parameters()]
         self.optimizer = torch.optim.Adam(self.params, lr=opts.learning_rate, betas=(0.9, 0.999))
