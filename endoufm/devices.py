@@ -21,10 +21,8 @@ from typing import Any, Dict
 import torch
 from torch import nn
 
-from .options import OptionsError
-
-__all__ = ["AMP_DTYPE", "autocast", "autocast_disabled", "pin_memory", "move_to", "compile_networks", "check_execution_options",
-           "versions"]
+__all__ = ["AMP_DTYPE", "autocast", "autocast_disabled", "pin_memory", "move_to", "compile_networks",
+           "check_execution_options", "versions"]
 
 AMP_DTYPE = torch.bfloat16
 
@@ -77,6 +75,8 @@ def check_execution_options(opts: argparse.Namespace, device: torch.device | str
     backward exists only on CUDA, so training with it on the CPU is refused (its forward, as in evaluation
     or inference, runs on the CPU too).
     """
+    from .options import OptionsError
+
     device = torch.device(device)
     impl = getattr(opts, "sam_attention", "auto")
     if training and impl == "flex" and device.type == "cpu" and getattr(opts, "optimized", True):
