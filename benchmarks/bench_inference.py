@@ -132,6 +132,7 @@ def main(argv=None) -> dict:
     import torch
 
     from endoufm.benchmarking import Timer, count_flops, load_status, machine_info, median, ratio, step_flops
+    from endoufm.devices import autocast
 
     if opts.num_threads > 0:
         torch.set_num_threads(opts.num_threads)
@@ -139,7 +140,7 @@ def main(argv=None) -> dict:
     device = resolve_device(opts)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("bench_inference: --device cuda but CUDA is not available")
-    amp = bool(opts.amp) and device.type == "cuda"
+    amp = bool(opts.amp)  # bf16 autocast on every device, as the trainer
     load_before = load_status()
     started = time.time()
 
@@ -147,7 +148,7 @@ def main(argv=None) -> dict:
     g = torch.Generator().manual_seed(opts.seed + 2)
     x = torch.rand(opts.batch_size, 3, opts.height, opts.width, generator=g).to(device)
     times = {name: [] for name in variants}
-    with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+    with torch.inference_mode(), autocast(device, amp):
         unmerged, merged = (call(module, x).float() for module, call in
                             (variants["endoufm_unmerged"], variants["endoufm_merged"]))
         merge_diff = float((unmerged - merged).abs().max())
@@ -196,6 +197,7 @@ def main(argv=None) -> dict:
         "optimized": bool(opts.optimized),
         "config": opts.config or [],
         "torch_version": torch.__version__,
+        "cuda_version": torch.version.cuda,
         "cpu_threads": torch.get_num_threads(),
         "machine": machine_info(device),
         "load_before": load_before,

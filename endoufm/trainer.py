@@ -30,7 +30,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from . import geometry, losses
+from . import devices, geometry, losses
 from .checkpoints import (
     NETWORK_NAMES,
     build_seeded,
@@ -58,7 +58,8 @@ class RunFolderError(EndoUFMError):
 RESUME_MAY_CHANGE = frozenset({
     "resume", "overwrite", "debug", "config", "num_epochs", "max_steps", "log_frequency", "save_frequency",
     "num_workers", "num_threads", "device", "data_path", "mask_dir", "log_dir", "model_name",
-    "load_weights_folder", "skip_nonfinite", "checkpoint_sam", "optimized",
+    "load_weights_folder", "skip_nonfinite", "checkpoint_sam", "optimized", "compile", "compile_backend",
+    "sam_attention",
 })
 """Options a ``--resume`` may change (where the data is, how long to train, how often to log or save, exact-math
 execution switches); any other option that differs from the run's ``opts.json`` is refused."""
@@ -178,12 +179,13 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
                    ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """Every loss term in fp32 (autocast off: projection needs fp32), then ``losses.total_loss``.
 
+    Network outputs in a reduced precision (``--amp``) are cast to fp32; fp32 and float64 stay as they are.
     The targets are the colour-augmented frames, as in the authors' code.
     """
     frame_ids = list(opts.frame_ids)
-    with torch.autocast(inputs[("color_aug", 0, 0)].device.type, enabled=False):
-        out = {k: (v.float() if torch.is_tensor(v) else v) for k, v in outputs.items()}
-        poses = {f: T.float() for f, T in outputs["poses"].items()}
+    with devices.autocast_disabled(inputs[("color_aug", 0, 0)].device):
+        out = {k: (_at_least_fp32(v) if torch.is_tensor(v) else v) for k, v in outputs.items()}
+        poses = {f: _at_least_fp32(T) for f, T in outputs["poses"].items()}
         target = inputs[("color_aug", 0, 0)]
         l_ds = losses.decomposition_loss_frames([inputs[("color_aug", f, 0)] for f in frame_ids],
                                                 [out[("reflectance", f)] for f in frame_ids],
@@ -222,6 +224,10 @@ def format_val_line(epoch: int, result: Dict[str, float]) -> str:
     return f"epoch {epoch} val: {losses_part}" + (f" | depth (median-scaled): {depth_part}" if depth_part else "")
 
 
+def _at_least_fp32(t: torch.Tensor) -> torch.Tensor:
+    return t.float() if t.is_floating_point() and t.dtype in (torch.float16, torch.bfloat16) else t
+
+
 def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace
                   ) -> Tuple[Dict[Any, Any], torch.Tensor, Dict[str, torch.Tensor]]:
     """Forward all networks on one batch; returns (outputs, total loss, named loss terms)."""
@@ -249,8 +255,7 @@ class EndoUFMModel(nn.Module):
         return process_batch(self.nets, inputs, self.opts)
 
 
-def move_to(inputs: Dict, device: torch.device) -> Dict:
-    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in inputs.items()}
+move_to = devices.move_to  # non-blocking copies only to a CUDA device
 
 
 def build_lr_scheduler(optimizer: torch.optim.Optimizer, opts: argparse.Namespace
@@ -295,12 +300,14 @@ class Trainer:
         self.is_main = self.rank == 0
         self._prepare_run_folder()
 
+        devices.check_execution_options(opts, self.device, training=True)
         self.nets = build_seeded(opts, NETWORK_NAMES)
         if opts.load_weights_folder:
             for name, net in self.nets.items():
                 load_network_state(net, os.path.join(opts.load_weights_folder, f"{name}.pth"))
         for net in self.nets.values():
             net.to(self.device)
+        devices.compile_networks(self.nets, opts)
         self.params = [p for net in self.nets.values() for p in net.trainable_parameters()]
         self.optimizer = torch.optim.Adam(self.params, lr=opts.learning_rate, betas=(0.9, 0.999))
         self.scheduler = build_lr_scheduler(self.optimizer, opts)
@@ -355,7 +362,7 @@ class Trainer:
     def _loader(self, dataset: Dataset, sampler, batch_size: int) -> DataLoader:
         workers = self.opts.num_workers
         return DataLoader(SeededSamples(dataset), batch_size=batch_size, sampler=sampler, num_workers=workers,
-                          pin_memory=self.device.type == "cuda", persistent_workers=workers > 0,
+                          pin_memory=devices.pin_memory(self.device), persistent_workers=workers > 0,
                           drop_last=False)
 
     def set_train(self, train: bool = True) -> None:
@@ -416,8 +423,7 @@ class Trainer:
                 rng = mask_perturbation_rng(opts.seed, self.step)
                 inputs[("mask", 0)] = perturb_label_maps(inputs[("mask", 0)], rng)
             buffers = self._snapshot_buffers()  # the forward pass updates BatchNorm statistics
-            with torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                enabled=opts.amp and self.device.type == "cuda"):
+            with devices.autocast(self.device, opts.amp):
                 outputs, total, terms = self.step_model(inputs)
             bad = [k for k, v in terms.items() if not torch.isfinite(v.detach()).all()]
             if not torch.isfinite(total.detach()):
@@ -488,7 +494,8 @@ class Trainer:
         protocol = self._val_depth_protocol(dataset)
         for inputs in self.val_loader:
             inputs = move_to(inputs, self.device)
-            outputs, total, terms = process_batch(self.nets, inputs, opts)
+            with devices.autocast(self.device, opts.amp):
+                outputs, total, terms = process_batch(self.nets, inputs, opts)
             terms = {k: float(v) for k, v in dict(terms, total=total).items()}
             if not self._outputs_finite(outputs, terms):  # never averaged, and the epoch cannot be selected
                 nonfinite += 1
