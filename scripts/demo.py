@@ -36,14 +36,23 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 
-def run(cmd, quiet: bool = False) -> None:
+STAGE_SECONDS: dict = {}
+"""Wall-clock seconds of each stage of this demo run (``run(..., stage=...)``), in the order they ran."""
+
+
+def run(cmd, quiet: bool = False, stage: str = "") -> None:
     print("$ " + " ".join(cmd), flush=True)
+    started = time.time()
     out = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE if quiet else None,
                          stderr=subprocess.STDOUT if quiet else None, text=True)
     if out.returncode:
         if quiet and out.stdout:
             print(out.stdout[-4000:])
         raise SystemExit(f"demo: command failed ({out.returncode}): {' '.join(cmd)}")
+    seconds = time.time() - started
+    if stage:
+        STAGE_SECONDS[stage] = round(STAGE_SECONDS.get(stage, 0.0) + seconds, 1)
+    print(f"[demo] {stage or cmd[1]}: {seconds:.0f} s", flush=True)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -75,9 +84,9 @@ def main(argv=None) -> dict:
     split = os.path.join(data, "splits")
     if not os.path.isfile(os.path.join(split, "gt_depths.npz")):
         run([py, "scripts/make_synthetic.py", "--out", data, "--num_sequences", str(args.sequences),
-             "--frames", str(args.frames), "--seed", str(args.seed)])
+             "--frames", str(args.frames), "--seed", str(args.seed)], stage="1 synthetic data")
     run([py, "scripts/generate_masks.py", "--data_path", data, "--split", split, "--method", "slic",
-         "--quiet"])
+         "--quiet"], stage="2 label maps")
 
     threads = ["--num_threads", str(args.num_threads)] if args.num_threads > 0 else []
     common = ["--config", "configs/tiny.yaml", "--data_path", data, "--split", split, "--eval_split", split,
@@ -101,7 +110,8 @@ def main(argv=None) -> dict:
 
     epochs = 1000  # --max_steps ends the run
     run([py, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps", str(args.steps),
-         "--num_epochs", str(epochs), "--lr_milestones", "--overwrite"])  # constant rate; a rerun starts afresh
+         "--num_epochs", str(epochs), "--lr_milestones", "--overwrite"],  # constant rate; a rerun starts afresh
+        stage="3 training")
 
     selected = os.path.basename(best_weights_folder(run_dir))  # models/best.json: the val split's choice
     evaluated = ["weights_init", selected] + (["weights_last"] if selected != "weights_last" else [])
@@ -115,7 +125,7 @@ def main(argv=None) -> dict:
         folder = weights.get(name, os.path.join(models, name))
         run([py, "evaluate_depth.py", "--load_weights_folder", folder, "--output_json", js,
              "--visualize_dir", os.path.join(out, f"vis_{name}"), "--visualize_every", str(args.visualize_every),
-             *threads], quiet=name == "weights_init")
+             *threads], quiet=name == "weights_init", stage="4 depth evaluation")
         with open(js) as f:
             results[name] = json.load(f)
     pose_js = os.path.join(out, f"pose_{selected}.json")
@@ -123,7 +133,7 @@ def main(argv=None) -> dict:
     run([py, "evaluate_pose.py", "--load_weights_folder", os.path.join(models, selected),
          "--eval_split", os.path.join(split, "test_files_sequence1.txt"),
          "--gt_poses_file", os.path.join(split, "gt_poses_sequence1.npz"), "--output_json", pose_js,
-         "--plot", trajectory, *threads])
+         "--plot", trajectory, *threads], stage="5 pose evaluation")
     with open(pose_js) as f:
         pose = json.load(f)
     summary = {
@@ -141,6 +151,7 @@ def main(argv=None) -> dict:
         "trajectory_rmse_mm": pose["trajectory_rmse"],
         "direction_cosine_median": pose["direction_cosine_median"],
         "seconds": round(time.time() - start, 1),
+        "stage_seconds": dict(STAGE_SECONDS),
     }
     md = write_summary(out, evaluated, labels, results, pose, selected, trajectory, args.steps, summary["seconds"])
     print("\n== EndoUFM demo (synthetic data, configs/tiny.yaml) ==")
@@ -149,6 +160,8 @@ def main(argv=None) -> dict:
         print(f"  {labels[name]:48s} AbsRel {results[name]['abs_rel']:.4f}   delta<1.25 {results[name]['a1']:.3f}")
     print(f"pose of the selected weights ({selected}): 5-frame ATE {pose['ate_mean']:.4f} mm, trajectory RMSE "
           f"{pose['trajectory_rmse']:.3f} mm, direction cosine {summary['direction_cosine_median']:.3f}")
+    print("time per stage: " + ", ".join(f"{k[2:]} {v:.0f} s" for k, v in STAGE_SECONDS.items())
+          + f"; {summary['seconds']:.0f} s in all")
     print(f"outputs in {out} ({summary['seconds']} s). Open {md} first (the tables, montages of the best / median "
           f"/ worst test frames, the trajectory); then {os.path.join(out, 'vis_' + selected)}/summary.md and its "
           f"NNNNN_montage.png per frame, and {trajectory}")
@@ -162,7 +175,9 @@ def write_summary(out: str, evaluated, labels, results, pose, selected: str, tra
                   seconds: float) -> str:
     """``<out>/summary.md``: the depth table of every evaluated weights folder, the pose numbers (mm), the
     montages of the selected weights' best / median / worst visualised frames and the trajectory plot."""
-    lines = ["# EndoUFM demo", "", f"Synthetic data, `configs/tiny.yaml`, {steps} training steps, {seconds} s.",
+    timing = ", ".join(f"{k[2:]} {v:.0f} s" for k, v in STAGE_SECONDS.items())
+    lines = ["# EndoUFM demo", "", f"Synthetic data, `configs/tiny.yaml`, {steps} training steps, {seconds} s "
+             f"({timing}).",
              "", "## Depth (synthetic test split, median scaling; RMSE in mm)", "",
              "| weights | Abs Rel | Sq Rel | RMSE | δ<1.25 | images |", "|---|---|---|---|---|---|"]
     for name in evaluated:
