@@ -41,11 +41,19 @@ __all__ = [
     "MES_VARIANTS",
     "LossWeights",
     "total_loss",
+    "LOSS_VARIANTS",
+    "AUTOMASK_NOISE_STD",
+    "reprojection_errors",
+    "min_reprojection",
+    "mean_normalized_smoothness",
+    "monodepth2_loss",
 ]
 
 SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
 MES_VARIANTS = ("reference", "paper")
+LOSS_VARIANTS = ("endoufm", "monodepth2")
+AUTOMASK_NOISE_STD = 1e-5  # monodepth2: identity errors + N(0, 1e-5²) break ties with the reprojections
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -329,5 +337,105 @@ def total_loss(per_scale: Sequence[Mapping[str, torch.Tensor]], ds: torch.Tensor
         mes_factor = 1.0 / num_scales if weights.mes_scale_by_num_scales else 1.0
         total = total + mes_factor * lambda_mes * mes
         terms["L_mes"] = mes.detach()
+    terms["total"] = total.detach()
+    return total, terms
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The plain photometric control: monodepth2's loss on the raw frames (no decomposition, no Φ_L)
+# ----------------------------------------------------------------------------------------------------------
+
+def reprojection_errors(disp: torch.Tensor, K: torch.Tensor, inv_K: torch.Tensor, poses: Sequence[torch.Tensor],
+                        I_t: torch.Tensor, sources: Sequence[torch.Tensor], min_depth: float, max_depth: float,
+                        ssim_weight: float = 0.85) -> Tuple[list, list]:
+    """pe(I_t, warp(I_s)) of every source under the predicted geometry (monodepth2's reprojection loss).
+
+    ``disp``: target disparity ``B×1×h×w`` at any scale (upsampled to full size, as monodepth2 without
+    ``v1_multiscale``); ``poses``: target→source ``B×4×4`` per source; ``I_t``, ``sources``: ``B×3×H×W``
+    raw frames. The warp samples with border padding and no valid mask (monodepth2). Returns
+    ``(errors, warped)``: per source ``B×1×H×W`` pe maps and the ``B×3×H×W`` warped sources.
+    """
+    height, width = I_t.shape[-2:]
+    errors, warped = [], []
+    for T, I_s in zip(poses, sources):
+        grid, _ = geometry.source_grid(disp, K, inv_K, T, min_depth, max_depth, height, width)
+        I_w = geometry.warp(I_s, grid)
+        errors.append(photometric_error(I_w, I_t, ssim_weight))
+        warped.append(I_w)
+    return errors, warped
+
+
+def min_reprojection(errors: Sequence[torch.Tensor], identity_errors: Optional[Sequence[torch.Tensor]] = None,
+                     noise_std: float = AUTOMASK_NOISE_STD) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """monodepth2's per-pixel minimum reprojection, with auto-masking when ``identity_errors`` are given.
+
+    ``errors``: per source ``B×1×H×W`` pe(I_t, warp(I_s)); ``identity_errors``: per source ``B×1×H×W``
+    pe(I_t, I_s) (the unwarped source), to which ``noise_std``·N(0, 1) is added (monodepth2: 1e-5).
+    At each pixel the loss is ``min(identity_1.., reproj_1..)``: where a source seen without any motion
+    matches better than every reprojection (static camera, a moving object at the camera's speed), the
+    pixel's loss is the identity error and no gradient reaches the geometry. Returns ``(per_pixel B×1×H×W,
+    identity_selected B×1×H×W bool or None)``.
+    """
+    if not errors:
+        raise ValueError("min_reprojection: no reprojection errors given")
+    reprojection = torch.cat(list(errors), 1)
+    if identity_errors is None:
+        return reprojection.min(1, keepdim=True)[0], None
+    identity = torch.cat(list(identity_errors), 1)
+    if noise_std:
+        identity = identity + torch.randn_like(identity) * noise_std
+    per_pixel, index = torch.cat([identity, reprojection], 1).min(1, keepdim=True)
+    return per_pixel, index < identity.shape[1]
+
+
+def mean_normalized_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """monodepth2's smoothness term: :func:`edge_aware_smoothness` of ``disp / (mean_image(disp) + 1e-7)``.
+
+    ``disp`` ``B×1×h×w`` (one scale), ``image`` ``B×3×h×w`` (the target at that scale). Scalar.
+    """
+    mean_disp = disp.mean(dim=(2, 3), keepdim=True)
+    return edge_aware_smoothness(disp / (mean_disp + 1e-7), image)
+
+
+def monodepth2_loss(disps: Mapping[int, torch.Tensor], K: torch.Tensor, inv_K: torch.Tensor,
+                    poses: Sequence[torch.Tensor], targets: Mapping[int, torch.Tensor],
+                    sources: Sequence[torch.Tensor], min_depth: float, max_depth: float,
+                    ssim_weight: float = 0.85, smoothness_weight: float = 1e-3, automask: bool = True,
+                    maps: Optional[Dict[str, object]] = None) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+    """monodepth2's training objective on the raw frames (the ``--loss_variant monodepth2`` control).
+
+    ``disps``: ``{scale s: B×1×H/2^s×W/2^s}`` target disparities; ``targets``: ``{s: I_t at scale s}`` (s = 0
+    full size: the reprojection target; every s: the smoothness image); ``sources``: full-size source frames,
+    in the order of ``poses`` (target→source ``B×4×4``). Per scale::
+
+        L(s) = mean_p min(pe(I_t, I_s)+noise, pe(I_t, warp_s(I_s)))  +  λ_sm · smooth(d_s / mean(d_s), I_t^s) / 2^s
+
+    and the total is the mean over the scales, ``λ_sm = smoothness_weight`` (1e-3). Returns ``(total, terms)``;
+    ``terms``: ``L_reproj``, ``L_smooth`` (means over the scales), ``L_reproj/scale{k}``, ``automask`` (the
+    fraction of pixels where the identity wins, scale 0), ``total``. ``maps``, when given, receives the scale-0
+    ``warped`` sources (list of ``B×3×H×W``) and ``identity_selected`` (``B×1×H×W`` bool or None) for logging.
+    """
+    I_t = targets[0]
+    identity = [photometric_error(I_s, I_t, ssim_weight) for I_s in sources] if automask else None
+    totals, reproj_terms, smooth_terms = [], [], []
+    terms: Dict[str, torch.Tensor] = {}
+    for k, (s, disp) in enumerate(sorted(disps.items())):
+        errors, warped = reprojection_errors(disp, K, inv_K, poses, I_t, sources, min_depth, max_depth,
+                                             ssim_weight)
+        per_pixel, identity_selected = min_reprojection(errors, identity)
+        reproj = per_pixel.mean()
+        smooth = mean_normalized_smoothness(disp, targets[s])
+        totals.append(reproj + smoothness_weight * smooth / (2 ** s))
+        reproj_terms.append(reproj.detach())
+        smooth_terms.append(smooth.detach())
+        terms[f"L_reproj/scale{k}"] = reproj.detach()
+        if k == 0:
+            if maps is not None:
+                maps.update(warped=warped, identity_selected=identity_selected)
+            if identity_selected is not None:
+                terms["automask"] = identity_selected.float().mean()
+    total = torch.stack(totals).mean()
+    terms["L_reproj"] = torch.stack(reproj_terms).mean()
+    terms["L_smooth"] = torch.stack(smooth_terms).mean()
     terms["total"] = total.detach()
     return total, terms

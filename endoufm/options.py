@@ -176,6 +176,14 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
                    help="divide L_mes by the number of scales as ref does (effective 0.00075 at 0.003)")
     g.add_argument("--mes_min_pixels", type=int, default=10, help="L_mes ignores regions smaller than this")
     g.add_argument("--ssim_weight", type=float, default=0.85, help="SSIM share of the photometric error")
+    g.add_argument("--loss_variant", type=str, default="endoufm", choices=["endoufm", "monodepth2"],
+                   help="'endoufm': the paper's losses (decomposition, Phi_L synthesis, L_a, L_ds, L_mes); "
+                        "'monodepth2': the plain photometric control on the raw frames (per-pixel minimum "
+                        "reprojection, auto-masking, SSIM+L1, smoothness --disparity_smoothness / 2^s); the "
+                        "decomposition and adjustment nets are not run (docs/training.md)")
+    g.add_argument("--disparity_smoothness", type=float, default=1e-3,
+                   help="--loss_variant monodepth2: weight of the mean-normalised edge-aware smoothness "
+                        "(monodepth2: 1e-3, divided by 2^s at scale s)")
 
 
 def add_training_options(p: argparse.ArgumentParser) -> None:
@@ -190,6 +198,12 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max_steps", type=int, default=0, help="stop after this many optimiser steps (0 = no limit)")
     g.add_argument("--log_frequency", type=int, default=200, help="steps between TensorBoard logs")
     g.add_argument("--save_frequency", type=int, default=1, help="epochs between weights_N folders")
+    g.add_argument("--selection_metric", type=str, default="auto",
+                   choices=["auto", "abs_rel", "photometric", "val_loss"],
+                   help="model selection (models/best.json) on the val split: 'abs_rel' (median-scaled, needs "
+                        "val depth GT), 'photometric' (the raw frames' minimum reprojection error under the "
+                        "predicted depth and poses, no decomposition / Phi_L), 'val_loss' (the training "
+                        "objective); 'auto' = abs_rel when the val split has depth GT, else photometric")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder to initialise the networks from (fine-tuning)")
     g.add_argument("--resume", type=str, nargs="?", const="last", default=None,

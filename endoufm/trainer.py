@@ -148,6 +148,8 @@ def forward_networks(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Na
     B = target.shape[0]
     outputs: Dict[Any, Any] = dict(nets["depth"](target))
     outputs["poses"] = predict_poses(nets["pose"], inputs, frame_ids)
+    if opts.loss_variant == "monodepth2":  # the photometric control: no decomposition in the step
+        return outputs
     frames = torch.cat([inputs[("color_aug", f, 0)] for f in frame_ids], 0)
     reflectance, shading = nets["decomposition"](frames)
     for i, f in enumerate(frame_ids):
@@ -160,8 +162,11 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
                    ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """Every loss term in fp32 (autocast off: projection needs fp32), then ``losses.total_loss``.
 
-    The targets are the colour-augmented frames, as in the authors' code.
+    The targets are the colour-augmented frames, as in the authors' code. ``--loss_variant monodepth2``:
+    :func:`monodepth2_losses` instead.
     """
+    if opts.loss_variant == "monodepth2":
+        return monodepth2_losses(inputs, outputs, opts)
     frame_ids = list(opts.frame_ids)
     with torch.autocast(inputs[("color_aug", 0, 0)].device.type, enabled=False):
         out = {k: (v.float() if torch.is_tensor(v) else v) for k, v in outputs.items()}
@@ -190,6 +195,38 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
             l_mes = losses.mask_guided_smoothness(out[("disp", 0)], target, inputs[("mask", 0)],
                                                   variant=opts.mes_variant, min_pixels=opts.mes_min_pixels)
         return losses.total_loss(per_scale, l_ds, l_mes, opts)
+
+
+def monodepth2_losses(inputs: Dict, outputs: Dict, opts: argparse.Namespace
+                      ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+    """The photometric control (``--loss_variant monodepth2``): ``losses.monodepth2_loss`` on the raw frames
+    ``("color", f, s)`` as monodepth2 (the networks saw the colour-augmented ones), in fp32."""
+    frame_ids = list(opts.frame_ids)
+    with torch.autocast(inputs[("color", 0, 0)].device.type, enabled=False):
+        disps = {s: outputs[("disp", s)].float() for s in opts.scales}
+        targets = {s: inputs[("color", 0, s)] for s in opts.scales}
+        maps: Dict[str, Any] = {}
+        total, terms = losses.monodepth2_loss(disps, inputs[("K", 0)], inputs[("inv_K", 0)],
+                                              [outputs["poses"][f].float() for f in frame_ids[1:]], targets,
+                                              [inputs[("color", f, 0)] for f in frame_ids[1:]], opts.min_depth,
+                                              opts.max_depth, opts.ssim_weight, opts.disparity_smoothness,
+                                              maps=maps)
+    for f, warped in zip(frame_ids[1:], maps["warped"]):
+        outputs[("synth", f)] = warped
+    return total, terms
+
+
+def validation_photometric_error(inputs: Dict, outputs: Dict, opts: argparse.Namespace) -> torch.Tensor:
+    """The selection criterion ``photometric`` (scalar): the mean over pixels of the per-pixel minimum over the
+    sources of pe(I_0, warp(I_f)) on the raw frames under the predicted scale-0 depth and poses; no
+    decomposition, no Phi_L, no auto-masking (so it cannot be lowered by the synthesis explaining the warp
+    error away)."""
+    frame_ids = list(opts.frame_ids)
+    errors, _ = losses.reprojection_errors(outputs[("disp", 0)].float(), inputs[("K", 0)], inputs[("inv_K", 0)],
+                                           [outputs["poses"][f].float() for f in frame_ids[1:]],
+                                           inputs[("color", 0, 0)], [inputs[("color", f, 0)] for f in frame_ids[1:]],
+                                           opts.min_depth, opts.max_depth, opts.ssim_weight)
+    return losses.min_reprojection(errors)[0].mean()
 
 
 def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace
@@ -268,7 +305,7 @@ class Trainer:
                 convert_to_global_batchnorm(self.model)
             self.nets = dict(self.model.nets)
             # DV-LoRA switches which tensors train mid-run: DDP must then tolerate unused parameters
-            phased = "dvlora" in (opts.depth_adapter, opts.decomp_adapter)
+            phased = "dvlora" in (opts.depth_adapter, opts.decomp_adapter) or opts.loss_variant == "monodepth2"
             self.step_model = nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
                                                                   find_unused_parameters=phased)
 
@@ -416,6 +453,7 @@ class Trainer:
             inputs = move_to(inputs, self.device)
             outputs, total, terms = process_batch(self.nets, inputs, opts)
             terms = {k: float(v) for k, v in dict(terms, total=total).items()}
+            terms["photometric"] = float(validation_photometric_error(inputs, outputs, opts))
             if protocol is not None:
                 terms.update(self._val_depth_metrics(dataset, inputs, outputs, protocol))
             for k, v in terms.items():
@@ -463,11 +501,11 @@ class Trainer:
         return result
 
     def _select(self, epoch: int, val: Optional[Dict[str, float]]) -> bool:
-        """Model selection on the val split, never on test: the lowest val ``depth/abs_rel`` when the val split
-        has depth GT, else the lowest val loss. Written to ``models/best.json``."""
+        """Model selection on the val split, never on test: the lowest val value of the
+        ``--selection_metric`` (:meth:`_selection_key`). Written to ``models/best.json``."""
         if val is None:
             return False
-        key = "depth/abs_rel" if "depth/abs_rel" in val else "total"
+        key = self._selection_key(val)
         if self.best is None or val[key] < self.best["value"]:
             self.best = {"epoch": epoch, "weights": f"weights_{epoch}", "criterion": f"val {key}",
                          "value": val[key]}
@@ -477,6 +515,18 @@ class Trainer:
             os.replace(tmp, os.path.join(self.models_dir, "best.json"))
             return True
         return False
+
+    def _selection_key(self, val: Dict[str, float]) -> str:
+        """The val entry ``--selection_metric`` names: ``depth/abs_rel``, ``photometric`` or ``total``; ``auto``
+        = ``depth/abs_rel`` when the val split has depth GT, else ``photometric``."""
+        metric = self.opts.selection_metric
+        if metric == "auto":
+            return "depth/abs_rel" if "depth/abs_rel" in val else "photometric"
+        key = {"abs_rel": "depth/abs_rel", "photometric": "photometric", "val_loss": "total"}[metric]
+        if key not in val:
+            raise ValueError(f"--selection_metric {metric}: the val split has no depth GT to compute "
+                             "depth/abs_rel (use auto, photometric or val_loss)")
+        return key
 
     # ---------------------------------------------------------------------------------------------
 
@@ -493,8 +543,9 @@ class Trainer:
         self.writer.add_image(f"{mode}/input", inputs[("color_aug", 0, 0)][j].clamp(0, 1), self.step)
         disp = outputs[("disp", 0)][j]
         self.writer.add_image(f"{mode}/disp", disp / disp.max().clamp_min(1e-8), self.step)
-        self.writer.add_image(f"{mode}/reflectance", outputs[("reflectance", 0)][j].clamp(0, 1), self.step)
-        self.writer.add_image(f"{mode}/shading", outputs[("shading", 0)][j].clamp(0, 1), self.step)
+        if ("reflectance", 0) in outputs:  # not run by --loss_variant monodepth2
+            self.writer.add_image(f"{mode}/reflectance", outputs[("reflectance", 0)][j].clamp(0, 1), self.step)
+            self.writer.add_image(f"{mode}/shading", outputs[("shading", 0)][j].clamp(0, 1), self.step)
         for f in self.opts.frame_ids[1:]:
             self.writer.add_image(f"{mode}/synth_{f}", outputs[("synth", f)][j].clamp(0, 1), self.step)
         if ("mask", 0) in inputs:

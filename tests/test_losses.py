@@ -361,3 +361,105 @@ def test_total_loss_keeps_graph():
     assert float(ms.grad) == pytest.approx(1.0) and float(a.grad) == pytest.approx(0.2)
     assert float(ds.grad) == pytest.approx(0.2) and float(mes.grad) == pytest.approx(0.003 / 4)
     assert not terms["total"].requires_grad
+
+
+# ---------------------------------------------------------------- the monodepth2 control (--loss_variant monodepth2)
+
+def np_monodepth2_smoothness(disp: np.ndarray, image: np.ndarray) -> float:
+    """monodepth2's get_smooth_loss(disp / (mean_image(disp) + 1e-7), image), by loops over pixels."""
+    b, _, h, w = disp.shape
+    sx, sy, nx, ny = 0.0, 0.0, 0, 0
+    for n in range(b):
+        d = disp[n, 0].astype(np.float64) / (disp[n, 0].astype(np.float64).mean() + 1e-7)
+        im = image[n].astype(np.float64)
+        for i in range(h):
+            for j in range(w):
+                if j + 1 < w:
+                    sx += abs(d[i, j] - d[i, j + 1]) * np.exp(-np.abs(im[:, i, j] - im[:, i, j + 1]).mean())
+                    nx += 1
+                if i + 1 < h:
+                    sy += abs(d[i, j] - d[i + 1, j]) * np.exp(-np.abs(im[:, i, j] - im[:, i + 1, j]).mean())
+                    ny += 1
+    return sx / nx + sy / ny
+
+
+def test_min_reprojection_is_the_per_pixel_minimum_over_sources():
+    e1, e2 = torch.rand(2, 1, 5, 6), torch.rand(2, 1, 5, 6)
+    per_pixel, selected = L.min_reprojection([e1, e2])
+    expected = np.minimum(e1.numpy(), e2.numpy())
+    np.testing.assert_allclose(per_pixel.numpy(), expected)
+    assert selected is None
+    # the mean of the per-pixel minimum is below the mean over sources of the per-source means
+    assert float(per_pixel.mean()) < 0.5 * float(e1.mean() + e2.mean())
+
+
+def test_automask_picks_the_identity_error_where_it_is_lower():
+    e1, e2 = torch.rand(1, 1, 6, 7) + 0.5, torch.rand(1, 1, 6, 7) + 0.5
+    i1, i2 = torch.rand(1, 1, 6, 7) + 0.5, torch.rand(1, 1, 6, 7) + 0.5
+    static = torch.zeros(1, 1, 6, 7, dtype=torch.bool)
+    static[..., 2:4, 1:5] = True
+    i1 = torch.where(static, torch.full_like(i1, 0.01), i1)  # an unwarped source matches here: static pixels
+    per_pixel, selected = L.min_reprojection([e1, e2], [i1, i2], noise_std=0.0)
+    reproj, identity = np.minimum(e1.numpy(), e2.numpy()), np.minimum(i1.numpy(), i2.numpy())
+    np.testing.assert_allclose(per_pixel.numpy(), np.minimum(reproj, identity))
+    np.testing.assert_array_equal(selected.numpy(), identity < reproj)
+    assert selected[static].all()
+    # monodepth2's tie-breaking noise (1e-5) does not change a clear choice; no gradient reaches the warp there
+    e1.requires_grad_(True)
+    per_pixel, selected = L.min_reprojection([e1, e2], [i1, i2])
+    assert selected[static].all()
+    per_pixel.sum().backward()
+    assert float(e1.grad[static].abs().sum()) == 0.0
+
+
+def test_mean_normalized_smoothness_matches_loop():
+    disp, image = torch.rand(2, 1, 5, 6) + 0.1, torch.rand(2, 3, 5, 6)
+    expected = np_monodepth2_smoothness(disp.numpy(), image.numpy())
+    assert float(L.mean_normalized_smoothness(disp, image)) == pytest.approx(expected, rel=1e-5)
+    # invariant to a per-image rescaling of the disparity (the point of the mean normalisation)
+    scaled = disp * torch.tensor([3.0, 0.2]).view(2, 1, 1, 1)
+    assert float(L.mean_normalized_smoothness(scaled, image)) == pytest.approx(expected, rel=1e-4)
+
+
+def test_monodepth2_loss_total_formula_with_a_static_camera():
+    """Zero motion: warp(I_s) = I_s, so each scale's reprojection is the per-pixel min over sources of
+    pe(I_t, I_s); total = mean over scales of [min-reprojection + 1e-3·smooth(d_s/mean d_s, I_t^s)/2^s]."""
+    b, h, w = 1, 8, 10
+    K = torch.eye(4).repeat(b, 1, 1)
+    K[:, 0, 0], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2] = 0.82 * w, 0.5 * w, 1.02 * h, 0.5 * h
+    I_t, I_a, I_b = torch.rand(b, 3, h, w), torch.rand(b, 3, h, w), torch.rand(b, 3, h, w)
+    disps = {0: torch.rand(b, 1, h, w) + 0.1, 1: torch.rand(b, 1, h // 2, w // 2) + 0.1}
+    targets = {0: I_t, 1: torch.nn.functional.interpolate(I_t, (h // 2, w // 2), mode="area")}
+    eye = torch.eye(4).repeat(b, 1, 1)
+    total, terms = L.monodepth2_loss(disps, K, torch.linalg.inv(K), [eye, eye], targets, [I_a, I_b], 0.1, 150.0,
+                                     0.85, 1e-3, automask=False)
+    reproj = np.minimum(np_pe(I_a.numpy(), I_t.numpy()), np_pe(I_b.numpy(), I_t.numpy())).mean()
+    expected = np.mean([reproj + 1e-3 * np_monodepth2_smoothness(disps[s].numpy(), targets[s].numpy()) / 2 ** s
+                        for s in (0, 1)])
+    assert float(total) == pytest.approx(expected, rel=1e-4)
+    assert float(terms["L_reproj"]) == pytest.approx(reproj, rel=1e-4)
+    # with auto-masking the identity errors (the same values) win everywhere up to the tie-breaking noise
+    total_masked, terms_masked = L.monodepth2_loss(disps, K, torch.linalg.inv(K), [eye, eye], targets, [I_a, I_b],
+                                                   0.1, 150.0, 0.85, 1e-3, automask=True)
+    assert float(total_masked) == pytest.approx(expected, abs=1e-4)
+    assert "automask" in terms_masked
+
+
+def test_validation_photometric_error_formula():
+    """Selection criterion: mean_p min_f pe(I_0, warp(I_f)) on the raw frames under the predicted geometry."""
+    import argparse
+
+    from endoufm.trainer import validation_photometric_error
+
+    b, h, w = 1, 8, 10
+    K = torch.eye(4).repeat(b, 1, 1)
+    K[:, 0, 0], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2] = 0.82 * w, 0.5 * w, 1.02 * h, 0.5 * h
+    frames = {f: torch.rand(b, 3, h, w) for f in (0, -1, 1)}
+    inputs = {("color", f, 0): x for f, x in frames.items()}
+    inputs.update({("K", 0): K, ("inv_K", 0): torch.linalg.inv(K)})
+    eye = torch.eye(4).repeat(b, 1, 1)
+    outputs = {("disp", 0): torch.rand(b, 1, h, w), "poses": {-1: eye, 1: eye}}
+    opts = argparse.Namespace(frame_ids=[0, -1, 1], min_depth=0.1, max_depth=150.0, ssim_weight=0.85)
+    expected = np.minimum(np_pe(frames[-1].numpy(), frames[0].numpy()),
+                          np_pe(frames[1].numpy(), frames[0].numpy())).mean()
+    assert float(validation_photometric_error(inputs, outputs, opts)) == pytest.approx(expected, rel=1e-4)

@@ -87,7 +87,9 @@ def test_run_folder_checkpoints_and_exact_resume(tiny_opts, synthetic, tmp_path)
     assert os.path.isfile(os.path.join(run, "opts.json"))
     assert os.path.isdir(os.path.join(run, "models", "weights_0"))
     assert os.path.isfile(os.path.join(run, "models", "weights_last", "training_state.pth"))
-    assert json.load(open(os.path.join(run, "models", "best.json")))["weights"].startswith("weights_")
+    best = json.load(open(os.path.join(run, "models", "best.json")))
+    assert best["weights"].startswith("weights_")
+    assert best["criterion"] == "val photometric"  # the synthetic val split has no depth GT: --selection_metric auto
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
 
     killed = copy.copy(base)
@@ -196,3 +198,41 @@ def test_validation_reports_depth_metrics_when_val_has_gt_and_selects_on_them(ti
     best = json.load(open(os.path.join(opts.log_dir, opts.model_name, "models", "best.json")))
     assert best["criterion"] == "val depth/abs_rel"
     assert os.path.isdir(os.path.join(opts.log_dir, opts.model_name, "models", best["weights"]))
+
+
+def test_monodepth2_control_step_runs_no_decomposition(tiny_opts, synthetic, tmp_path):
+    from endoufm.datasets import build_dataset
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, loss_variant="monodepth2")
+    ds = build_dataset(opts, "train", is_train=True)
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    nets = build_seeded(opts, ("depth", "decomposition", "pose", "adjust"))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the decomposition / adjustment net ran in a monodepth2 step")
+
+    nets["decomposition"].forward = refuse
+    nets["adjust"].forward = refuse
+    outputs, total, terms = process_batch(nets, batch, opts)
+    assert set(terms) >= {"L_reproj", "L_smooth", "automask", "total"} and "L_ms" not in terms
+    assert 0 < float(total.detach()) < 1 and ("synth", 1) in outputs
+    total.backward()
+    depth_grads = [p.grad for p in nets["depth"].trainable_parameters()]
+    assert any(g is not None and g.abs().sum() > 0 for g in depth_grads)
+    assert any(p.grad is not None for p in nets["pose"].trainable_parameters())
+
+
+def test_selection_metric_picks_the_val_key():
+    from types import SimpleNamespace
+
+    with_gt = {"total": 0.1, "photometric": 0.2, "depth/abs_rel": 0.3}
+    without_gt = {"total": 0.1, "photometric": 0.2}
+
+    def key(metric, val):
+        return Trainer._selection_key(SimpleNamespace(opts=SimpleNamespace(selection_metric=metric)), val)
+
+    assert key("auto", with_gt) == "depth/abs_rel" and key("auto", without_gt) == "photometric"
+    assert key("val_loss", with_gt) == "total" and key("photometric", with_gt) == "photometric"
+    assert key("abs_rel", with_gt) == "depth/abs_rel"
+    with pytest.raises(ValueError, match="--selection_metric abs_rel: the val split has no depth GT"):
+        key("abs_rel", without_gt)
