@@ -1,14 +1,25 @@
 #!/usr/bin/env python
-"""Does the tiny EndoUFM measurably learn? The README's demo, with a pass/fail verdict.
+"""Does the tiny EndoUFM measurably learn, and does it keep what it learned? A pass/fail benchmark.
 
-Runs ``scripts/demo.py`` (synthetic data → ``configs/tiny.yaml`` training → ``evaluate_depth.py`` on the
-untrained and the trained weights → ``evaluate_pose.py``) and checks that the median-scaled AbsRel on the
-synthetic test split falls well below the untrained model's:
+Two modes:
+
+- no ``--data``: the README's demo (``scripts/demo.py``: render the synthetic data → ``configs/tiny.yaml``
+  training → ``evaluate_depth.py``);
+- ``--data PATH``: train ``configs/tiny.yaml`` (the demo's recipe: the whole random tiny ViT trains at lr 3e-4)
+  on an existing SCARED-layout dataset with its splits (``PATH/splits`` or ``--splits DIR``: ``train_files.txt``,
+  ``val_files.txt``, ``test_files.txt`` and ``gt_depths.npz``), e.g. ``../shared/data/scenes/lit_seed11``.
+
+Both save ``weights_N`` after every epoch and evaluate every one of them (median-scaled AbsRel on the test
+split), so a run that learns and then degrades shows it. Options after ``--`` go to ``train.py`` (e.g.
+``-- --loss_variant monodepth2`` for the photometric control, ``--learning_rate 1e-4``)::
 
     python benchmarks/learning_check.py [--steps 450] [--max_ratio 0.8] [--output_json FILE]
+    python benchmarks/learning_check.py --data ../shared/data/scenes/lit_seed11 --steps 500 -- --lambda_mes 0
+    python benchmarks/learning_check.py --eval_run runs/NAME --data ../shared/data/scenes/lit_seed11  # no training
 
-Exit status 1 when ``abs_rel_trained > max_ratio · abs_rel_untrained``. Heavy (minutes on 2 CPU cores): a
-benchmark, not a unit test.
+Verdict: with ``--data``, the last epoch's AbsRel ≤ ``max_ratio`` × the constant-depth AbsRel of the test split
+and ≤ (1 + ``max_drop``) × the best epoch's; in the demo mode, trained ≤ ``max_ratio`` × untrained. Exit status 1
+on failure. Heavy (minutes to an hour on 2 CPU cores): a benchmark, not a unit test.
 """
 
 from __future__ import annotations
@@ -16,33 +27,158 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
+import subprocess
 import sys
+from typing import Dict, List, Optional
+
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
+# the demo's recipe for the random-weight tiny ViT (scripts/demo.py, docs/training.md)
+RECIPE = ["--config", "configs/tiny.yaml", "--train_depth_encoder", "true", "--train_dpt", "true",
+          "--learning_rate", "3e-4"]
+
+
+def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
+    """Median-scaled AbsRel of a constant depth map on every frame of ``gt_file`` (the no-learning level)."""
+    from endoufm.evaluation.depth import DepthEvaluator, eval_protocol
+    from endoufm.npz_stream import NpzStreamReader
+
+    evaluator = DepthEvaluator(eval_protocol(dataset), "median")
+    with NpzStreamReader(gt_file, key="data") as gt:
+        for i in range(len(gt)):
+            depth = np.asarray(gt[i], np.float32)
+            evaluator.add(np.ones_like(depth), depth, i)
+    return float(evaluator.finish().summary()["abs_rel"])
+
+
+def weights_folders(models_dir: str) -> List[str]:
+    """``weights_init`` (if present), ``weights_0``, ``weights_1``, … in epoch order, then ``weights_last``."""
+    names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
+    epochs = sorted(int(m.group(1)) for m in (re.fullmatch(r"weights_(\d+)", n) for n in names) if m)
+    ordered = (["weights_init"] if "weights_init" in names else []) + [f"weights_{e}" for e in epochs]
+    return ordered + (["weights_last"] if "weights_last" in names else [])
+
+
+def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Optional[str],
+                     names: Optional[List[str]] = None) -> Dict[str, Dict[str, float]]:
+    """Median-scaled depth metrics of each weights folder (``evaluate_depth.py`` in-process)."""
+    from endoufm.evaluation.depth import add_evaluate_depth_options, run_depth_evaluation
+    from endoufm.options import parse_options
+
+    results = {}
+    for name in names or weights_folders(models_dir):
+        argv = ["--load_weights_folder", os.path.join(models_dir, name), "--num_threads", "1"]
+        if data_path:
+            argv += ["--data_path", data_path]
+        if eval_split:
+            argv += ["--eval_split", eval_split]
+        cli = parse_options(argv, groups=("general", "data", "depth", "eval"), extra=add_evaluate_depth_options)
+        import contextlib
+        import io
+
+        with contextlib.redirect_stdout(io.StringIO()):
+            results[name] = run_depth_evaluation(cli)
+        print(f"  {name}: AbsRel {results[name]['abs_rel']:.4f}", flush=True)
+    return results
+
+
+def epoch_table(results: Dict[str, Dict[str, float]]) -> str:
+    """A markdown table epoch → AbsRel (weights_init as 'init', weights_last as 'last')."""
+    heads = [n.replace("weights_", "") for n in results]
+    cells = [f"{r['abs_rel']:.3f}" for r in results.values()]
+    return "| epoch | " + " | ".join(heads) + " |\n|" + "---|" * (len(heads) + 1) + "\n| AbsRel | " + \
+        " | ".join(cells) + " |"
+
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    train_extra: List[str] = []
+    if "--" in argv:
+        cut = argv.index("--")
+        argv, train_extra = argv[:cut], argv[cut + 1:]
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=450, help="training steps")
     p.add_argument("--max_ratio", type=float, default=0.8,
-                   help="pass when trained AbsRel <= max_ratio x untrained AbsRel")
-    p.add_argument("--out", default="demo", help="demo folder (data and run)")
-    p.add_argument("--fresh", action="store_true", help="re-render the data and retrain from scratch")
+                   help="pass when the last AbsRel <= max_ratio x the constant-depth AbsRel (--data) or the "
+                        "untrained AbsRel (demo)")
+    p.add_argument("--max_drop", type=float, default=0.1,
+                   help="--data: pass only when the last AbsRel <= (1 + max_drop) x the best epoch's")
+    p.add_argument("--data", default=None,
+                   help="train and evaluate on this SCARED-layout dataset (AF layout) instead of the demo's data")
+    p.add_argument("--splits", default=None, help="--data: split folder (default DATA/splits)")
+    p.add_argument("--model_name", default="learning_check", help="--data: run folder name under OUT/runs")
+    p.add_argument("--eval_run", default=None,
+                   help="--data: evaluate the weights_N of this existing run folder; no training")
+    p.add_argument("--out", default="demo", help="folder for the data (demo mode) and the runs")
+    p.add_argument("--fresh", action="store_true", help="demo: re-render the data and retrain from scratch")
     p.add_argument("--output_json", default=None, help="write the numbers and the verdict here")
     args = p.parse_args(argv)
 
-    import demo
+    if args.data is None:
+        if args.eval_run:
+            p.error("--eval_run needs --data")
+        import demo
 
-    demo_args = ["--steps", str(args.steps), "--out", args.out]
-    if args.fresh:
-        demo_args.append("--fresh")
-    summary = demo.main(demo_args)
-    ratio = summary["abs_rel_trained"] / summary["abs_rel_untrained"]
-    summary.update(ratio=ratio, max_ratio=args.max_ratio, passed=bool(ratio <= args.max_ratio))
-    print(f"learning check: AbsRel ratio trained/untrained = {ratio:.3f} "
-          f"({'PASS' if summary['passed'] else 'FAIL'}, threshold {args.max_ratio})")
+        demo_args = ["--steps", str(args.steps), "--out", args.out] + (["--fresh"] if args.fresh else [])
+        if train_extra:
+            p.error("options after -- are for --data mode (the demo trains its own recipe)")
+        summary = demo.main(demo_args)
+        models = os.path.join(ROOT, args.out, "runs", "tiny", "models") if not os.path.isabs(args.out) else \
+            os.path.join(args.out, "runs", "tiny", "models")
+        per_epoch = evaluate_folders(models, None, None)
+        ratio = summary["abs_rel_trained"] / summary["abs_rel_untrained"]
+        passed = ratio <= args.max_ratio
+        summary.update(ratio=ratio, max_ratio=args.max_ratio, passed=bool(passed),
+                       abs_rel_per_epoch={k: v["abs_rel"] for k, v in per_epoch.items()})
+        print(epoch_table(per_epoch))
+        print(f"learning check: AbsRel ratio trained/untrained = {ratio:.3f} "
+              f"({'PASS' if passed else 'FAIL'}, threshold {args.max_ratio})")
+    else:
+        data = os.path.abspath(args.data)
+        splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
+        gt_file = os.path.join(splits, "gt_depths.npz")
+        for need in ("train_files.txt", "val_files.txt", "test_files.txt", "gt_depths.npz"):
+            if not os.path.isfile(os.path.join(splits, need)):
+                raise SystemExit(f"learning_check: {os.path.join(splits, need)} not found (--data needs a split "
+                                 "folder with train/val/test_files.txt and gt_depths.npz)")
+        if args.eval_run:
+            run_dir = os.path.abspath(args.eval_run)
+        else:
+            runs = os.path.abspath(os.path.join(ROOT, args.out, "runs"))
+            run_dir = os.path.join(runs, args.model_name)
+            cmd = [sys.executable, "train.py", *RECIPE, "--dataset", "scared", "--layout", "af", "--data_path", data,
+                   "--split", splits, "--eval_split", splits, "--log_dir", runs, "--model_name", args.model_name,
+                   "--max_steps", str(args.steps), "--num_epochs", "100000", "--scheduler_step_size", "100000",
+                   "--save_frequency", "1", *train_extra]
+            print("$ " + " ".join(cmd), flush=True)
+            if subprocess.run(cmd, cwd=ROOT).returncode:
+                raise SystemExit("learning_check: training failed")
+        constant = constant_depth_abs_rel(gt_file)
+        print(f"constant depth: AbsRel {constant:.4f}; evaluating {run_dir}/models/weights_*", flush=True)
+        per_epoch = evaluate_folders(os.path.join(run_dir, "models"), data, splits)
+        epochs = {k: v["abs_rel"] for k, v in per_epoch.items() if re.fullmatch(r"weights_\d+", k)}
+        if not epochs:
+            raise SystemExit(f"learning_check: no weights_N folder in {run_dir}/models (no epoch completed)")
+        last = per_epoch.get("weights_last", per_epoch[max(epochs, key=lambda k: int(k.split('_')[1]))])["abs_rel"]
+        best_name = min(epochs, key=epochs.get)
+        best = epochs[best_name]
+        passed = last <= args.max_ratio * constant and last <= (1 + args.max_drop) * best
+        summary = {"data": data, "run": run_dir, "train_args": train_extra, "abs_rel_constant": constant,
+                   "abs_rel_per_epoch": {k: v["abs_rel"] for k, v in per_epoch.items()}, "abs_rel_last": last,
+                   "best_epoch": best_name, "abs_rel_best": best, "max_ratio": args.max_ratio,
+                   "max_drop": args.max_drop, "passed": bool(passed)}
+        selected = os.path.join(run_dir, "models", "best.json")
+        if os.path.isfile(selected):
+            summary["selected"] = json.load(open(selected))
+        print(epoch_table(per_epoch))
+        print(f"learning check: last AbsRel {last:.4f} vs constant depth {constant:.4f} (ratio "
+              f"{last / constant:.3f}, threshold {args.max_ratio}) and best epoch {best_name} {best:.4f} "
+              f"(last/best {last / best:.3f}, threshold {1 + args.max_drop:.2f}): {'PASS' if passed else 'FAIL'}")
     if args.output_json:
         with open(args.output_json, "w") as f:
             json.dump(summary, f, indent=2)
