@@ -1,0 +1,231 @@
+#!/usr/bin/env python
+"""Why does depth degrade while the loss falls? Loss and gradient diagnostics of a run's saved epochs.
+
+For each ``weights_N`` of a run folder (``--epochs`` picks some), on the test split of a dataset whose test frames
+have depth GT (``gt_depths.npz``) and camera poses (SCARED ``frame_data`` JSON), e.g.
+``../shared/data/scenes/lit_seed11``::
+
+    python benchmarks/loss_diagnostics.py --run runs/NAME --data ../shared/data/scenes/lit_seed11 --output_json d.json
+
+it reports, averaged over the test samples (target + its two neighbours, no augmentation):
+
+- ``pred/*`` and ``gt/*``: the EndoUFM loss terms (``L_ms``, ``L_a``, ``total``) with the network's depth and
+  poses, and with the true depth and poses plugged in (same decomposition and Φ_L): if the true geometry does
+  not score lower, the synthesis can explain the warp error away;
+- ``*/raw_warp``: the raw frames' warp error pe(I_0, warp(I_f)) (masked mean over sources, no decomposition);
+  ``*/decomp_warp``: pe(I_0, warp(R_f)·warp(S_f)) (the decomposition without Φ_L); ``*/ms_no_phi``: L_ms with
+  ΔS = 0; ``*/phi_abs``: mean |ΔS|; ``*/min_reproj``: the ``photometric`` selection criterion;
+- ``grad/*``: the norm of the gradient reaching the disparity maps (all scales) from each weighted term —
+  ``L_ms``, ``L_a`` and, for comparison, the monodepth2 reprojection loss on the raw frames — on a fixed set of
+  training batches; ``grad/ms_through_phi``: the part of the L_ms gradient that flows through Φ_L's input;
+- ``abs_rel``: the median-scaled AbsRel of the test frames, and ``val/*`` the same criteria on the val split.
+
+Heavy-ish (a few seconds per epoch on 2 CPU cores): a benchmark, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import re
+import sys
+from typing import Dict, List
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from endoufm import geometry, losses  # noqa: E402
+from endoufm.checkpoints import NETWORK_NAMES, load_networks  # noqa: E402
+from endoufm.trainer import compute_losses, forward_networks, validation_photometric_error  # noqa: E402
+
+
+def frame_pose(data_path: str, folder: str, frame: int) -> np.ndarray:
+    """World-to-camera 4×4 (mm) of split frame ``frame`` (file index frame − 1), AF layout or release layout."""
+    from endoufm.datasets.scared import read_frame_pose
+
+    for template in ("{folder}/image_02/data/frame_data/frame_data{k:06d}.json",
+                     "{folder}/data/frame_data/frame_data{k:06d}.json"):
+        path = os.path.join(data_path, template.format(folder=folder, k=frame - 1))
+        if os.path.isfile(path):
+            return read_frame_pose(path)
+    raise FileNotFoundError(f"no frame_data JSON for {folder} frame {frame} under {data_path}")
+
+
+def depth_to_disp(depth: torch.Tensor, min_depth: float, max_depth: float) -> torch.Tensor:
+    """The sigmoid disparity whose ``disp_to_depth`` is ``depth`` (inverse of ``geometry.disp_to_depth``)."""
+    return (1.0 / depth - 1.0 / max_depth) / (1.0 / min_depth - 1.0 / max_depth)
+
+
+def gt_geometry(sample: Dict, gt_depth: np.ndarray, data_path: str, opts, height: int, width: int, scale: float):
+    """(disparity B×1×H×W, poses {f: B×4×4}) of the true geometry, depth and translations ×``scale``."""
+    d = torch.from_numpy(gt_depth)[None, None].float()
+    d = torch.nn.functional.interpolate(d, (height, width), mode="nearest")
+    d = torch.where(d > 0, d, d[d > 0].median()) * scale
+    disp = depth_to_disp(d, opts.min_depth, opts.max_depth)
+    folder, frame = sample["folder"], int(sample["frame_index"])
+    P0 = frame_pose(data_path, folder, frame)
+    poses = {}
+    for f in opts.frame_ids[1:]:
+        T = frame_pose(data_path, folder, frame + f) @ np.linalg.inv(P0)  # frame-0 camera → frame-f camera
+        T[:3, 3] *= scale
+        poses[f] = torch.from_numpy(T).float()[None]
+    return disp, poses
+
+
+def warp_diagnostics(inputs: Dict, outputs: Dict, nets, opts) -> Dict[str, float]:
+    """Scale-0 terms: raw warp error, decomposition without Φ_L, L_ms with / without ΔS, |ΔS|."""
+    target = inputs[("color_aug", 0, 0)]
+    K, inv_K = inputs[("K", 0)], inputs[("inv_K", 0)]
+    h, w = target.shape[-2:]
+    out: Dict[str, List[float]] = {k: [] for k in ("raw_warp", "decomp_warp", "ms_no_phi", "ms", "phi_abs")}
+    for f in opts.frame_ids[1:]:
+        terms = losses.source_terms(outputs[("disp", 0)], K, inv_K, outputs["poses"][f], target,
+                                    outputs[("reflectance", 0)], inputs[("color_aug", f, 0)],
+                                    outputs[("reflectance", f)], outputs[("shading", f)], nets["adjust"],
+                                    opts.min_depth, opts.max_depth, opts.ssim_weight)
+        valid = terms["valid"]
+        out["raw_warp"].append(float(losses.synthesis_loss(target, terms["image_warped"], valid)))
+        decomp = terms["reflectance_warped"] * terms["shading_warped"]
+        out["decomp_warp"].append(float(losses.synthesis_loss(target, decomp.clamp(0, 1), valid)))
+        out["ms"].append(float(terms["ms"]))
+        out["phi_abs"].append(float((terms["delta_shading"].abs() * valid).sum() / valid.sum().clamp_min(1)))
+        no_phi = terms["reflectance_warped"] * terms["shading_warped"].clamp(0, 1)
+        out["ms_no_phi"].append(float(losses.synthesis_loss(target, no_phi, valid)))
+    result = {k: float(np.mean(v)) for k, v in out.items()}
+    result["min_reproj"] = float(validation_photometric_error(inputs, outputs, opts))
+    return result
+
+
+def gradient_norms(nets, batch: Dict, opts) -> Dict[str, float]:
+    """‖∂(weighted term)/∂disp‖ over all scales for L_ms, L_a and the monodepth2 reprojection loss."""
+    outputs = forward_networks(nets, batch, opts)
+    disps = [outputs[("disp", s)] for s in opts.scales]
+    for d in disps:
+        d.retain_grad()
+    result = {}
+    S = len(opts.scales)
+
+    def norm_of(loss):
+        grads = torch.autograd.grad(loss, disps, retain_graph=True, allow_unused=True)
+        return float(torch.sqrt(sum((g.float() ** 2).sum() for g in grads if g is not None)))
+
+    # the per-term scalars with their graph (total_loss detaches its logged terms)
+    target, K, inv_K = batch[("color_aug", 0, 0)], batch[("K", 0)], batch[("inv_K", 0)]
+    ms, a, ms_phi = 0.0, 0.0, 0.0
+    for s in opts.scales:
+        for f in opts.frame_ids[1:]:
+            t = losses.source_terms(outputs[("disp", s)], K, inv_K, outputs["poses"][f], target,
+                                    outputs[("reflectance", 0)], batch[("color_aug", f, 0)],
+                                    outputs[("reflectance", f)], outputs[("shading", f)], nets["adjust"],
+                                    opts.min_depth, opts.max_depth, opts.ssim_weight)
+            n = len(opts.frame_ids) - 1
+            ms = ms + opts.lambda_ms * t["ms"] / (n * S)
+            a = a + opts.lambda_a * t["a"] / (n * S)
+            # the same L_ms with Φ_L's input detached: the difference is the gradient through Φ_L's input
+            dS = nets["adjust"](((target - t["image_warped"]).abs() * t["valid"]).detach())
+            synth = t["reflectance_warped"] * torch.clamp(t["shading_warped"] + dS, 0, 1)
+            ms_phi = ms_phi + opts.lambda_ms * losses.synthesis_loss(target, synth, t["valid"]) / (n * S)
+    result["grad/L_ms"] = norm_of(ms)
+    result["grad/L_a"] = norm_of(a)
+    result["grad/L_ms_phi_input_detached"] = norm_of(ms_phi)
+    result["grad/ms_through_phi"] = norm_of(ms - ms_phi)  # gradients are linear: the Φ_L-input path alone
+    control = copy.copy(opts)
+    control.loss_variant = "monodepth2"
+    from endoufm.trainer import monodepth2_losses
+
+    total_md2, _ = monodepth2_losses(batch, outputs, control)
+    result["grad/monodepth2"] = norm_of(total_md2)
+    return result
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", required=True, help="run folder (holds models/weights_N)")
+    p.add_argument("--data", required=True, help="dataset root with splits/ (test GT depth, frame_data poses)")
+    p.add_argument("--splits", default=None, help="split folder (default DATA/splits)")
+    p.add_argument("--epochs", type=int, nargs="*", default=None, help="epochs to analyse (default: all)")
+    p.add_argument("--grad_batches", type=int, default=2, help="training batches (of 4) for the gradient norms")
+    p.add_argument("--gt_scale", type=float, default=1.0,
+                   help="scale applied to the true depth and translations (any scale is the same geometry; it "
+                        "keeps the depth inside the disparity range)")
+    p.add_argument("--output_json", default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    data = os.path.abspath(args.data)
+    splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
+    models = os.path.join(args.run, "models")
+    names = sorted((n for n in os.listdir(models) if re.fullmatch(r"weights_\d+", n)), key=lambda n: int(n[8:]))
+    if args.epochs:
+        names = [f"weights_{e}" for e in args.epochs if f"weights_{e}" in names]
+    gt = np.load(os.path.join(splits, "gt_depths.npz"))["data"]
+    from endoufm.datasets import build_dataset
+    from endoufm.evaluation.depth import DepthEvaluator, eval_protocol
+
+    results = {}
+    for name in names:
+        opts, nets = load_networks(os.path.join(models, name), NETWORK_NAMES)
+        opts.loss_variant = "endoufm"  # the EndoUFM terms (a control run's decomposition is its untrained one)
+        opts.data_path, opts.split, opts.eval_split = data, splits, splits
+        opts.lambda_mes, opts.num_workers = 0.0, 0
+        for net in nets.values():
+            net.eval()
+        test = build_dataset(opts, "test", is_train=False, check_depth=False)  # GT: gt_depths.npz
+        rec: Dict[str, List[float]] = {}
+        evaluator = DepthEvaluator(eval_protocol("scared"), "median")
+        h, w = opts.height, opts.width
+        with torch.no_grad():
+            for i in range(len(test)):
+                sample = test[i]
+                line = test.lines[i]
+                inputs = torch.utils.data.default_collate([sample])
+                outputs = forward_networks(nets, inputs, opts)
+                _, depth = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
+                evaluator.add(1.0 / depth[0, 0].numpy(), gt[i], i)
+                _, terms = compute_losses(nets, inputs, outputs, opts)
+                for k in ("L_ms", "L_a", "total"):
+                    rec.setdefault(f"pred/{k}", []).append(float(terms[k]))
+                for k, v in warp_diagnostics(inputs, outputs, nets, opts).items():
+                    rec.setdefault(f"pred/{k}", []).append(v)
+                disp_gt, poses_gt = gt_geometry({"folder": line.folder, "frame_index": line.frame}, gt[i], data,
+                                                opts, h, w, args.gt_scale)
+                plugged = dict(outputs)
+                for s in opts.scales:
+                    plugged[("disp", s)] = disp_gt
+                plugged["poses"] = poses_gt
+                _, terms = compute_losses(nets, inputs, plugged, opts)
+                for k in ("L_ms", "L_a", "total"):
+                    rec.setdefault(f"gt/{k}", []).append(float(terms[k]))
+                for k, v in warp_diagnostics(inputs, plugged, nets, opts).items():
+                    rec.setdefault(f"gt/{k}", []).append(v)
+            val = build_dataset(opts, "val", is_train=False)
+            for i in range(len(val)):
+                inputs = torch.utils.data.default_collate([val[i]])
+                outputs = forward_networks(nets, inputs, opts)
+                _, terms = compute_losses(nets, inputs, outputs, opts)
+                rec.setdefault("val/total", []).append(float(terms["total"]))
+                rec.setdefault("val/photometric", []).append(float(validation_photometric_error(inputs, outputs,
+                                                                                                  opts)))
+        train = build_dataset(opts, "train", is_train=False)
+        for b in range(args.grad_batches):
+            idx = [(b * 4 + j) * 7 % len(train) for j in range(4)]
+            batch = torch.utils.data.default_collate([train[j] for j in idx])
+            for k, v in gradient_norms(nets, batch, opts).items():
+                rec.setdefault(k, []).append(v)
+        row = {k: float(np.mean(v)) for k, v in rec.items()}
+        row["abs_rel"] = float(evaluator.finish().summary()["abs_rel"])
+        results[name] = row
+        print(name + ": " + ", ".join(f"{k} {v:.4g}" for k, v in row.items()), flush=True)
+    if args.output_json:
+        with open(args.output_json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
