@@ -117,19 +117,17 @@ def gradient_norms(nets, batch: Dict, opts) -> Dict[str, float]:
     # the per-term scalars with their graph (total_loss detaches its logged terms)
     target, K, inv_K = batch[("color_aug", 0, 0)], batch[("K", 0)], batch[("inv_K", 0)]
     ms, a, ms_phi = 0.0, 0.0, 0.0
+    n = len(opts.frame_ids) - 1
     for s in opts.scales:
         for f in opts.frame_ids[1:]:
-            t = losses.source_terms(outputs[("disp", s)], K, inv_K, outputs["poses"][f], target,
-                                    outputs[("reflectance", 0)], batch[("color_aug", f, 0)],
-                                    outputs[("reflectance", f)], outputs[("shading", f)], nets["adjust"],
-                                    opts.min_depth, opts.max_depth, opts.ssim_weight)
-            n = len(opts.frame_ids) - 1
+            args = (outputs[("disp", s)], K, inv_K, outputs["poses"][f], target, outputs[("reflectance", 0)],
+                    batch[("color_aug", f, 0)], outputs[("reflectance", f)], outputs[("shading", f)],
+                    nets["adjust"], opts.min_depth, opts.max_depth, opts.ssim_weight)
+            t = losses.source_terms(*args, opts.detach_adjust_input)  # as the run trained
             ms = ms + opts.lambda_ms * t["ms"] / (n * S)
             a = a + opts.lambda_a * t["a"] / (n * S)
             # the same L_ms with Φ_L's input detached: the difference is the gradient through Φ_L's input
-            dS = nets["adjust"](((target - t["image_warped"]).abs() * t["valid"]).detach())
-            synth = t["reflectance_warped"] * torch.clamp(t["shading_warped"] + dS, 0, 1)
-            ms_phi = ms_phi + opts.lambda_ms * losses.synthesis_loss(target, synth, t["valid"]) / (n * S)
+            ms_phi = ms_phi + opts.lambda_ms * losses.source_terms(*args, True)["ms"] / (n * S)
     result["grad/L_ms"] = norm_of(ms)
     result["grad/L_a"] = norm_of(a)
     result["grad/L_ms_phi_input_detached"] = norm_of(ms_phi)

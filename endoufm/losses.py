@@ -143,15 +143,19 @@ def synthesis_loss(I_t: torch.Tensor, I_hat: torch.Tensor, valid: torch.Tensor,
 
 def synthesize_target(R_s_warped: torch.Tensor, S_s_warped: torch.Tensor, I_t: torch.Tensor,
                       I_s_warped: torch.Tensor, valid: torch.Tensor,
-                      adjust_net: Callable[[torch.Tensor], torch.Tensor]) -> Dict[str, torch.Tensor]:
+                      adjust_net: Callable[[torch.Tensor], torch.Tensor],
+                      detach_adjust_input: bool = False) -> Dict[str, torch.Tensor]:
     """Î_{s→t} through the shading adjustment Φ_L (REFERENCE §4, IID-SfMLearner's mapping synthesis).
 
     ``ΔS = Φ_L(|I_t − Î_s| ⊙ M_s)``, ``S' = clamp(Ŝ_s + ΔS, 0, 1)``, ``Î_{s→t} = R̂_s ⊙ S'`` (S broadcast over
     channels), with R̂_s, Ŝ_s, Î_s the source reflectance ``B×3×H×W``, shading ``B×1×H×W`` and image
-    ``B×3×H×W`` warped into the target. Nothing is detached but M (already detached by ``valid_mask``).
+    ``B×3×H×W`` warped into the target. Nothing is detached but M (already detached by ``valid_mask``), unless
+    ``detach_adjust_input``: then Φ_L's input is detached, so no gradient reaches the depth and pose through the
+    error map Φ_L is fed (``--detach_adjust_input``; docs/training.md).
     Returns ``dict(image=Î B×3×H×W, shading=S' B×1×H×W, delta_shading=ΔS B×1×H×W)``.
     """
-    delta_shading = adjust_net((I_t - I_s_warped).abs() * valid)
+    error = (I_t - I_s_warped).abs() * valid
+    delta_shading = adjust_net(error.detach() if detach_adjust_input else error)
     shading = torch.clamp(S_s_warped + delta_shading, 0, 1)
     return {"image": R_s_warped * shading, "shading": shading, "delta_shading": delta_shading}
 
@@ -166,7 +170,7 @@ def mean_over_sources(values: Sequence[torch.Tensor]) -> torch.Tensor:
 def source_terms(disp: torch.Tensor, K: torch.Tensor, inv_K: torch.Tensor, T: torch.Tensor,
                  I_t: torch.Tensor, R_t: torch.Tensor, I_s: torch.Tensor, R_s: torch.Tensor, S_s: torch.Tensor,
                  adjust_net: Callable[[torch.Tensor], torch.Tensor], min_depth: float, max_depth: float,
-                 ssim_weight: float = 0.85) -> Dict[str, torch.Tensor]:
+                 ssim_weight: float = 0.85, detach_adjust_input: bool = False) -> Dict[str, torch.Tensor]:
     """One source at one scale, end to end (REFERENCE §4–5): warp, valid mask, synthesis, L_ms, L_a.
 
     ``disp``: target disparity at the scale (``B×1×h×w``); ``K``, ``inv_K``: full-resolution ``B×4×4``;
@@ -181,7 +185,7 @@ def source_terms(disp: torch.Tensor, K: torch.Tensor, inv_K: torch.Tensor, T: to
     R_w = geometry.warp(R_s, grid)
     S_w = geometry.warp(S_s, grid)
     I_w = geometry.warp(I_s, grid)
-    synth = synthesize_target(R_w, S_w, I_t, I_w, valid, adjust_net)
+    synth = synthesize_target(R_w, S_w, I_t, I_w, valid, adjust_net, detach_adjust_input)
     return {
         "ms": synthesis_loss(I_t, synth["image"], valid, ssim_weight),
         "a": reflectance_alignment_loss(R_t, R_w, valid),

@@ -181,6 +181,10 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
                         "'monodepth2': the plain photometric control on the raw frames (per-pixel minimum "
                         "reprojection, auto-masking, SSIM+L1, smoothness --disparity_smoothness / 2^s); the "
                         "decomposition and adjustment nets are not run (docs/training.md)")
+    g.add_argument("--detach_adjust_input", type=_bool, default=False,
+                   help="detach Phi_L's input |I_0 - warp(I_f)|*M from the depth and pose, so the geometry "
+                        "learns only through the warped R, S and not through the error map Phi_L cancels "
+                        "(ref: false)")
     g.add_argument("--disparity_smoothness", type=float, default=1e-3,
                    help="--loss_variant monodepth2: weight of the mean-normalised edge-aware smoothness "
                         "(monodepth2: 1e-3, divided by 2^s at scale s)")

@@ -183,7 +183,7 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
                 terms = losses.source_terms(out[("disp", s)], K, inv_K, poses[f], target, out[("reflectance", 0)],
                                             inputs[("color_aug", f, 0)], out[("reflectance", f)],
                                             out[("shading", f)], nets["adjust"], opts.min_depth, opts.max_depth,
-                                            opts.ssim_weight)
+                                            opts.ssim_weight, opts.detach_adjust_input)
                 ms_terms.append(terms["ms"])
                 a_terms.append(terms["a"])
                 if s == 0:

@@ -463,3 +463,21 @@ def test_validation_photometric_error_formula():
     expected = np.minimum(np_pe(frames[-1].numpy(), frames[0].numpy()),
                           np_pe(frames[1].numpy(), frames[0].numpy())).mean()
     assert float(validation_photometric_error(inputs, outputs, opts)) == pytest.approx(expected, rel=1e-4)
+
+
+def test_detach_adjust_input_cuts_the_gradient_through_phi_input():
+    """Î = R̂·clamp(Ŝ + Φ_L(|I_t − Î_s|·M)): with the input detached, Î_s (the warped source) gets no gradient."""
+    R_w, S_w = torch.rand(1, 3, 4, 5), torch.rand(1, 1, 4, 5) * 0.5
+    I_t, valid = torch.rand(1, 3, 4, 5), torch.ones(1, 1, 4, 5)
+
+    def adjust(x):
+        return 0.3 * x.mean(1, keepdim=True)
+
+    I_w = torch.rand(1, 3, 4, 5, requires_grad=True)
+    L.synthesize_target(R_w, S_w, I_t, I_w, valid, adjust)["image"].sum().backward()
+    assert I_w.grad is not None and float(I_w.grad.abs().sum()) > 0
+    I_w = torch.rand(1, 3, 4, 5, requires_grad=True)
+    out = L.synthesize_target(R_w, S_w, I_t, I_w, valid, adjust, detach_adjust_input=True)
+    expected = R_w * torch.clamp(S_w + 0.3 * ((I_t - I_w) * valid).abs().mean(1, keepdim=True), 0, 1)
+    torch.testing.assert_close(out["image"], expected.detach())
+    assert not out["image"].requires_grad
