@@ -33,6 +33,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--test_stride", type=int, default=2, help="test lines every N-th frame of the test sequence")
     p.add_argument("--scene_points", choices=["test", "all"], default="test",
                    help="write scene_points TIFFs for the test frames only or for every frame")
+    p.add_argument("--lighting", choices=["endoscope", "uniform"], default="endoscope",
+                   help="endoscope: a point light at the camera with inverse-square falloff and specular "
+                        "highlights; uniform: Lambertian shading without falloff or highlights")
     p.add_argument("--no_export", action="store_true", help="skip gt_depths.npz / gt_poses_sequence1.npz")
     args = p.parse_args(argv)
     if args.num_sequences < 1 or args.frames < 4:
@@ -42,7 +45,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     result = make_synthetic_dataset(args.out, args.num_sequences, args.frames, height=args.height,
                                     width=args.width, seed=args.seed, test_stride=args.test_stride,
                                     export_gt=not args.no_export, scene_points=args.scene_points,
-                                    progress=True)
+                                    progress=True, lighting=args.lighting)
     lines = ", ".join(f"{k} {v}" for k, v in result["lines"].items())
     print(f"-> {result['num_frames']} frames in {result['seconds']:.1f} s; split {result['split_dir']} ({lines})")
     if result["gt_depths"]:

@@ -95,3 +95,40 @@ def test_views_have_parallax_depth_range_and_consistent_gt(tmp_path):
                for j in (0, 1)]
         warped = cv2.remap(img[1], maps[..., 0], maps[..., 1], cv2.INTER_LINEAR)
         assert np.abs(warped - img[0])[inside].mean() < 0.6 * np.abs(img[1] - img[0]).mean()
+
+
+def _flat_scene(wetness: float):
+    """A flat plane z = 0 (one +1 mm bump far away so the ray march brackets), constant albedo and wetness."""
+    from endoufm.datasets.synthetic import SurfaceScene
+
+    height = np.zeros((64, 64), np.float32)
+    height[32, 32] = 1.0
+    zeros = np.zeros_like(height)
+    albedo = np.full((16, 16, 3), 0.3, np.float32)
+    return SurfaceScene(height, zeros, zeros, 1.0, albedo, np.full((16, 16), wetness, np.float32), 1.0,
+                        np.ones((8, 8, 3), np.float32))
+
+
+def _centre_radiance(scene, distance_mm: float, lighting: str) -> float:
+    """Render a 16×20 view straight down from ``distance_mm``; undo gamma and the shoulder at the centre pixel."""
+    from endoufm.datasets.synthetic import _LOOK_DOWN, _pixel_rays, render_view
+
+    pose = np.eye(4)
+    pose[:3, :3] = _LOOK_DOWN
+    pose[:3, 3] = (2.0, 2.0, distance_mm)
+    image, points = render_view(scene, pose, _pixel_rays(16, 20), None, lighting)
+    assert abs(points[8, 10, 2] - distance_mm) < 1e-3  # the centre ray hits the plane at the camera's height
+    value = (image[8, 10, 0].astype(np.float64) / 255.0) ** 2.2
+    return -np.log(1.0 - value) / 1.1
+
+
+def test_endoscope_lighting_falls_off_with_the_squared_distance_and_has_highlights():
+    dry, wet = _flat_scene(0.0), _flat_scene(1.0)
+    # the centre pixel faces the light (cos = 1): radiance = (50/r)²·(1.1·0.3 + 0.9·wetness) + 0.01·0.3
+    for r in (40.0, 80.0):
+        assert _centre_radiance(dry, r, "endoscope") == pytest.approx((50 / r) ** 2 * 0.33 + 0.003, rel=0.03)
+        assert _centre_radiance(wet, r, "endoscope") == pytest.approx((50 / r) ** 2 * 1.23 + 0.003, rel=0.03)
+    # the uniform control: no falloff, no highlight
+    assert _centre_radiance(dry, 40.0, "uniform") == pytest.approx(_centre_radiance(wet, 80.0, "uniform"), rel=0.03)
+    with pytest.raises(ValueError, match="lighting must be one of"):
+        _centre_radiance(dry, 40.0, "sun")

@@ -45,6 +45,9 @@ _COARSE_TEXEL_MM = 2.0
 _NUM_SAMPLES = 20  # ray-march samples between the heightfield's envelope planes
 _REFINE_STEPS = 6
 _REMAP_COLS = 1024
+LIGHTING = ("endoscope", "uniform")
+"""``endoscope``: the light at the camera centre, inverse-square falloff, wet specular highlights (default);
+``uniform``: the same Lambertian shading with neither falloff nor highlights (a control for the lighting)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -227,8 +230,13 @@ def _pixel_rays(height: int, width: int) -> np.ndarray:
 
 
 def render_view(scene: SurfaceScene, cam_to_scene: np.ndarray, rays: np.ndarray,
-                rng: Optional[np.random.Generator] = None) -> Tuple[np.ndarray, np.ndarray]:
+                rng: Optional[np.random.Generator] = None,
+                lighting: str = "endoscope") -> Tuple[np.ndarray, np.ndarray]:
     """Ray-cast one view: (RGB uint8 ``H×W×3``, camera-frame points float32 ``H×W×3`` in mm, NaN = no hit).
+
+    Radiance at a surface point at distance r from the camera (the light), cos = n·l, albedo ρ, wetness w:
+    ``endoscope``: ``(50/r)²·(1.1ρ·cos + 0.9w·cos⁴⁰) + 0.01ρ``; ``uniform``: ``1.1ρ·cos + 0.01ρ``; then
+    sensor noise, the shoulder ``1 − exp(−1.1·radiance)`` and gamma 1/2.2.
 
     Each ray is sampled ``_NUM_SAMPLES`` times between the heightfield's envelope planes; the first sign
     change of (ray height − surface height) brackets the first hit, regula falsi refines it.
@@ -294,8 +302,11 @@ def render_view(scene: SurfaceScene, cam_to_scene: np.ndarray, rays: np.ndarray,
     albedo = albedo * _lookup(scene.coarse, px, py, _COARSE_TEXEL_MM)
     wet = _lookup(scene.wetness, px, py, scene.texel_mm)
 
-    falloff = (50.0 / np.maximum(dist[:, 0], 1.0)) ** 2
-    specular = 0.9 * wet * cos ** 40
+    if lighting not in LIGHTING:
+        raise ValueError(f"render_view: lighting must be one of {LIGHTING}, got {lighting!r}")
+    endoscope = lighting == "endoscope"
+    falloff = (50.0 / np.maximum(dist[:, 0], 1.0)) ** 2 if endoscope else np.ones(n, np.float32)
+    specular = 0.9 * wet * cos ** 40 if endoscope else np.zeros(n, np.float32)
     radiance = falloff[:, None] * (1.1 * albedo * cos[:, None] + specular[:, None]) + 0.01 * albedo
     if rng is not None:
         radiance = radiance + rng.normal(0.0, 0.004, radiance.shape).astype(np.float32)
@@ -335,7 +346,8 @@ def _write_json(path: str, data: Dict[str, Any]) -> None:
 
 def make_synthetic_dataset(out_dir: str, num_sequences: int, frames_per_sequence: int, height: int = 256,
                            width: int = 320, seed: int = 0, test_stride: int = 2, export_gt: bool = True,
-                           scene_points: str = "test", progress: bool = False) -> Dict[str, Any]:
+                           scene_points: str = "test", progress: bool = False,
+                           lighting: str = "endoscope") -> Dict[str, Any]:
     """Render the dataset (see the module docstring) and return what was written.
 
     Sequences ``dataset1..N-1`` (``keyframe1``) train, ``datasetN`` tests (with one sequence, it serves all
@@ -344,11 +356,15 @@ def make_synthetic_dataset(out_dir: str, num_sequences: int, frames_per_sequence
     sequence. ``scene_points``: write the TIFFs for ``"test"`` frames only (default) or ``"all"``.
     ``export_gt``: write ``splits/gt_depths.npz`` and ``splits/gt_poses_sequence1.npz`` with the same code as
     ``scripts/export_gt_depth.py`` / ``export_gt_pose.py``.
+    ``lighting``: ``"endoscope"`` (default: point light at the camera, falloff, highlights) or ``"uniform"``
+    (:func:`render_view`).
     Returns ``{"data_path", "split_dir", "sequences", "num_frames", "lines": {split: count},
     "gt_depths", "gt_poses_sequence1", "seconds"}``.
     """
     if num_sequences < 1 or frames_per_sequence < 4:
         raise ValueError("need at least 1 sequence of at least 4 frames")
+    if lighting not in LIGHTING:
+        raise ValueError(f"lighting must be one of {LIGHTING}, got {lighting!r}")
     if scene_points not in ("test", "all"):
         raise ValueError(f"scene_points must be 'test' or 'all', got {scene_points!r}")
     start = time.time()
@@ -391,7 +407,7 @@ def make_synthetic_dataset(out_dir: str, num_sequences: int, frames_per_sequence
             ({f for _, f, _ in test_lines} if name == test_name else set())
         for k in range(F):
             noise_rng = np.random.default_rng([int(seed), s_index, k, 1])
-            image, points = render_view(scene, cam_to_scene[k], rays, noise_rng)
+            image, points = render_view(scene, cam_to_scene[k], rays, noise_rng, lighting)
             frame = k + 1
             tmp = os.path.join(image_dir, f"{frame:010d}.tmp.png")
             if not cv2.imwrite(tmp, image[:, :, ::-1]):
