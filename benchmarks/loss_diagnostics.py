@@ -18,7 +18,9 @@ it reports, averaged over the test samples (target + its two neighbours, no augm
 - ``grad/*``: the norm of the gradient reaching the disparity maps (all scales) from each weighted term —
   ``L_ms``, ``L_a`` and, for comparison, the monodepth2 reprojection loss on the raw frames — on a fixed set of
   training batches; ``grad/ms_through_phi``: the part of the L_ms gradient that flows through Φ_L's input;
-- ``abs_rel``: the median-scaled AbsRel of the test frames, and ``val/*`` the same criteria on the val split.
+- ``abs_rel``: the median-scaled AbsRel of the test frames, ``depth_cv`` / ``gt_depth_cv`` the predicted / true
+  depth's std/mean per frame (near 0: a constant map), and ``val/*`` the loss and the ``photometric`` criterion
+  on the val split.
 
 Heavy-ish (a few seconds per epoch on 2 CPU cores): a benchmark, not a test.
 """
@@ -185,6 +187,10 @@ def main(argv=None) -> int:
                 outputs = forward_networks(nets, inputs, opts)
                 _, depth = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
                 evaluator.add(1.0 / depth[0, 0].numpy(), gt[i], i)
+                d = depth[0, 0].numpy()
+                rec.setdefault("depth_cv", []).append(float(d.std() / d.mean()))  # near 0: a constant map
+                g = gt[i][gt[i] > 0]
+                rec.setdefault("gt_depth_cv", []).append(float(g.std() / g.mean()))
                 _, terms = compute_losses(nets, inputs, outputs, opts)
                 for k in ("L_ms", "L_a", "total"):
                     rec.setdefault(f"pred/{k}", []).append(float(terms[k]))
