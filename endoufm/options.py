@@ -185,6 +185,10 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
                    help="detach Phi_L's input |I_0 - warp(I_f)|*M from the depth and pose, so the geometry "
                         "learns only through the warped R, S and not through the error map Phi_L cancels "
                         "(ref: false)")
+    g.add_argument("--automask", type=_bool, default=True,
+                   help="--loss_variant monodepth2: monodepth2's auto-masking (a pixel whose unwarped source "
+                        "matches better than every reprojection takes the identity error; false: plain "
+                        "minimum reprojection)")
     g.add_argument("--disparity_smoothness", type=float, default=1e-3,
                    help="--loss_variant monodepth2: weight of the mean-normalised edge-aware smoothness "
                         "(monodepth2: 1e-3, divided by 2^s at scale s)")

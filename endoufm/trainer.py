@@ -210,7 +210,7 @@ def monodepth2_losses(inputs: Dict, outputs: Dict, opts: argparse.Namespace
                                               [outputs["poses"][f].float() for f in frame_ids[1:]], targets,
                                               [inputs[("color", f, 0)] for f in frame_ids[1:]], opts.min_depth,
                                               opts.max_depth, opts.ssim_weight, opts.disparity_smoothness,
-                                              maps=maps)
+                                              automask=opts.automask, maps=maps)
     for f, warped in zip(frame_ids[1:], maps["warped"]):
         outputs[("synth", f)] = warped
     return total, terms

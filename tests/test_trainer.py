@@ -220,6 +220,9 @@ def test_monodepth2_control_step_runs_no_decomposition(tiny_opts, synthetic, tmp
     depth_grads = [p.grad for p in nets["depth"].trainable_parameters()]
     assert any(g is not None and g.abs().sum() > 0 for g in depth_grads)
     assert any(p.grad is not None for p in nets["pose"].trainable_parameters())
+    opts.automask = False  # plain minimum reprojection: no automask fraction is reported
+    _, _, terms = process_batch(nets, batch, opts)
+    assert "automask" not in terms and "L_reproj" in terms
 
 
 def test_selection_metric_picks_the_val_key():
