@@ -147,12 +147,16 @@ def test_a_frame_with_nonfinite_pixels_is_a_data_error_naming_it(tiny_opts, synt
 
 
 def test_a_val_result_from_nonfinite_outputs_is_never_selected():
-    trainer = types.SimpleNamespace(best=None)
+    trainer = types.SimpleNamespace(best=None, opts=types.SimpleNamespace(selection_metric="val_loss"))
+    trainer._selection_key = lambda val: Trainer._selection_key(trainer, val)
     assert not Trainer._select(trainer, 0, {"total": float("nan"), "nonfinite_batches": 0.0})
     assert not Trainer._select(trainer, 0, {"total": 0.01, "nonfinite_batches": 1.0})  # NaN poses: L_ms, L_a = 0
     assert trainer.best is None
     assert Trainer._select(trainer, 1, {"total": 0.3, "nonfinite_batches": 0.0}) and trainer.best["epoch"] == 1
     assert not Trainer._select(trainer, 2, {"total": float("-inf"), "nonfinite_batches": 0.0})
+    assert trainer.best["epoch"] == 1
+    trainer.opts.selection_metric = "auto"  # no val GT: the photometric error, which must be finite too
+    assert not Trainer._select(trainer, 3, {"total": 0.1, "photometric": float("nan"), "nonfinite_batches": 0.0})
     assert trainer.best["epoch"] == 1
     outputs = {("disp", 0): torch.ones(1, 1, 2, 2), "poses": {-1: torch.full((1, 4, 4), float("nan"))}}
     assert not Trainer._outputs_finite(outputs, {"total": 0.0})
@@ -197,7 +201,7 @@ def test_best_record_is_written_after_the_checkpoint_it_names(tiny_opts, synthet
     opts = small_opts(tiny_opts, synthetic_small, tmp_path, lambda_mes=0.0, num_epochs=1)
     trainer = Trainer(opts)
     monkeypatch.setattr(trainer, "run_epoch", lambda: False)
-    monkeypatch.setattr(trainer, "validate", lambda: {"total": 0.5, "nonfinite_batches": 0.0})
+    monkeypatch.setattr(trainer, "validate", lambda: {"total": 0.5, "photometric": 0.2, "nonfinite_batches": 0.0})
     real = trainer.save_checkpoint
 
     def full_disk(folder):
