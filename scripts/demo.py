@@ -1,13 +1,14 @@
 #!/usr/bin/env python
-"""The main job end to end on an embedded default, on 2 CPU cores in about N min (MEASURED TIME: the lead
-fills in N from a quiet-machine run of ``python scripts/demo.py --fresh --num_threads 2``):
+"""The main job end to end on an embedded default, on 2 CPU cores in 13–15 min (measured: 919 s from a fresh
+clone, training 721–848 s of it; see the README):
 
 1. render a small synthetic endoscopy dataset in SCARED's layout (``scripts/make_synthetic.py``), with its
    split files, depth GT (``gt_depths.npz``) and pose GT (``gt_poses_sequence1.npz``);
 2. make label maps for the mask-guided smoothness (SLIC superpixels stand in for SAM automatic masks here,
    as no SAM checkpoint ships with the code; ``scripts/generate_masks.py --method slic``);
 3. train the tiny configuration (``configs/tiny.yaml``: the paper's code paths at test size) with ``train.py``,
-   with the whole depth network trainable (``--train_depth_encoder true --train_dpt true``) at lr 3e-4: the
+   with the whole depth network trainable (``--train_depth_encoder true --train_dpt true``) at lr 3e-4
+   (×0.1 after epoch 7, ``--lr_decay_epoch``): the
    tiny ViT has random weights, so there are no pretrained features for the adapters alone to adapt (with
    the frozen random ViT the depth stays at the constant-depth level after 300 steps, docs/training.md), and
    with reflection-padded disparity heads (``--disp_head_padding reflect``: no line along the image border);
@@ -68,6 +69,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--summary_json", default=None, help="write the numbers to this JSON file")
     p.add_argument("--num_threads", type=int, default=0,
                    help="torch CPU threads of every step (train.py's --num_threads; 0 = torch's default)")
+    p.add_argument("--lr_decay_epoch", type=int, default=7,
+                   help="the learning rate is multiplied by 0.1 after this many epochs (39 steps each; train.py's "
+                        "--lr_milestones): at a constant 3e-4 the depth formed by epoch 6 and then degraded "
+                        "(docs/training.md)")
     p.add_argument("--visualize_every", type=int, default=5,
                    help="pictures of every N-th test frame (evaluate_depth.py --visualize_every)")
     return unify_booleans(p).parse_args(argv)
@@ -110,7 +115,7 @@ def main(argv=None) -> dict:
 
     epochs = 1000  # --max_steps ends the run
     run([py, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps", str(args.steps),
-         "--num_epochs", str(epochs), "--lr_milestones", "--overwrite"],  # constant rate; a rerun starts afresh
+         "--num_epochs", str(epochs), "--lr_milestones", str(args.lr_decay_epoch), "--overwrite"],  # a rerun starts afresh
         stage="3 training")
 
     selected = os.path.basename(best_weights_folder(run_dir))  # models/best.json: the val split's choice
