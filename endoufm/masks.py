@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from .errors import EndoUFMError
+
 if TYPE_CHECKING:  # torch is imported where the online perturbation runs
     import torch
 
