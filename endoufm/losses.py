@@ -52,7 +52,7 @@ __all__ = [
 SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
 MES_VARIANTS = ("reference", "paper")
-MES_DISP_EPS = 1e-7  # d̄ = disp / (per-image mean + 1e-7), as the authors' code
+MES_DISP_EPS = 1e-7  # d̄ = disp / (per-image mean + 1e-7), as the authors' code and monodepth2
 LOSS_VARIANTS = ("endoufm", "monodepth2")
 AUTOMASK_NOISE_STD = 1e-5  # monodepth2: identity errors + N(0, 1e-5²) break ties with the reprojections
 
@@ -199,6 +199,11 @@ def source_terms(disp: torch.Tensor, K: torch.Tensor, inv_K: torch.Tensor, T: to
 # Smoothness
 # ----------------------------------------------------------------------------------------------------------
 
+def normalize_disparity_per_image(disp: torch.Tensor) -> torch.Tensor:
+    """``disp / (mean over H, W of that image + 1e-7)`` (monodepth2's convention; the authors' L_mes), ``B×1×H×W``."""
+    return disp / (disp.mean(dim=(2, 3), keepdim=True) + MES_DISP_EPS)
+
+
 def _gradient_terms(disp: torch.Tensor, image: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Edge-aware gradient terms ``|∂x d|·e^{−mean_c|∂x I|}`` (``B×1×H×(W−1)``) and the ∂y one
     (``B×1×(H−1)×W``); ∂x d(y, x) = d(y, x) − d(y, x+1)."""
@@ -258,7 +263,7 @@ def mask_guided_smoothness(disp: torch.Tensor, image: torch.Tensor, labels: torc
     if labels.numel() and int(labels.min()) < 0:
         raise ValueError("mask_guided_smoothness: labels must be ≥ 0 (one non-negative id per region)")
 
-    norm_disp = disp / (disp.mean(dim=(2, 3), keepdim=True) + MES_DISP_EPS)
+    norm_disp = normalize_disparity_per_image(disp)
 
     term_x, term_y = _gradient_terms(norm_disp, image)                     # B×1×H×(W−1), B×1×(H−1)×W
     term_x, term_y = term_x[:, 0], term_y[:, 0]
@@ -391,8 +396,7 @@ def mean_normalized_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch
 
     ``disp`` ``B×1×h×w`` (one scale), ``image`` ``B×3×h×w`` (the target at that scale). Scalar.
     """
-    mean_disp = disp.mean(dim=(2, 3), keepdim=True)
-    return edge_aware_smoothness(disp / (mean_disp + 1e-7), image)
+    return edge_aware_smoothness(normalize_disparity_per_image(disp), image)
 
 
 def monodepth2_loss(disps: Mapping[int, torch.Tensor], K: torch.Tensor, inv_K: torch.Tensor,
