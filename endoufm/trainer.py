@@ -236,14 +236,15 @@ def _at_least_fp32(t: torch.Tensor) -> torch.Tensor:
 def monodepth2_losses(inputs: Dict, outputs: Dict, opts: argparse.Namespace
                       ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """The photometric control (``--loss_variant monodepth2``): ``losses.monodepth2_loss`` on the raw frames
-    ``("color", f, s)`` as monodepth2 (the networks saw the colour-augmented ones), in fp32."""
+    ``("color", f, s)`` as monodepth2 (the networks saw the colour-augmented ones); autocast off and reduced
+    precision outputs cast to fp32, as :func:`compute_losses`."""
     frame_ids = list(opts.frame_ids)
-    with torch.autocast(inputs[("color", 0, 0)].device.type, enabled=False):
-        disps = {s: outputs[("disp", s)].float() for s in opts.scales}
+    with devices.autocast_disabled(inputs[("color", 0, 0)].device):
+        disps = {s: _at_least_fp32(outputs[("disp", s)]) for s in opts.scales}
         targets = {s: inputs[("color", 0, s)] for s in opts.scales}
         maps: Dict[str, Any] = {}
         total, terms = losses.monodepth2_loss(disps, inputs[("K", 0)], inputs[("inv_K", 0)],
-                                              [outputs["poses"][f].float() for f in frame_ids[1:]], targets,
+                                              [_at_least_fp32(outputs["poses"][f]) for f in frame_ids[1:]], targets,
                                               [inputs[("color", f, 0)] for f in frame_ids[1:]], opts.min_depth,
                                               opts.max_depth, opts.ssim_weight, opts.disparity_smoothness,
                                               automask=opts.automask, maps=maps)
@@ -256,13 +257,14 @@ def validation_photometric_error(inputs: Dict, outputs: Dict, opts: argparse.Nam
     """The selection criterion ``photometric`` (scalar): the mean over pixels of the per-pixel minimum over the
     sources of pe(I_0, warp(I_f)) on the raw frames under the predicted scale-0 depth and poses; no
     decomposition, no Phi_L, no auto-masking (so it cannot be lowered by the synthesis explaining the warp
-    error away)."""
+    error away). Autocast off, as :func:`compute_losses`."""
     frame_ids = list(opts.frame_ids)
-    errors, _ = losses.reprojection_errors(outputs[("disp", 0)].float(), inputs[("K", 0)], inputs[("inv_K", 0)],
-                                           [outputs["poses"][f].float() for f in frame_ids[1:]],
-                                           inputs[("color", 0, 0)], [inputs[("color", f, 0)] for f in frame_ids[1:]],
-                                           opts.min_depth, opts.max_depth, opts.ssim_weight)
-    return losses.min_reprojection(errors)[0].mean()
+    with devices.autocast_disabled(inputs[("color", 0, 0)].device):
+        errors, _ = losses.reprojection_errors(
+            _at_least_fp32(outputs[("disp", 0)]), inputs[("K", 0)], inputs[("inv_K", 0)],
+            [_at_least_fp32(outputs["poses"][f]) for f in frame_ids[1:]], inputs[("color", 0, 0)],
+            [inputs[("color", f, 0)] for f in frame_ids[1:]], opts.min_depth, opts.max_depth, opts.ssim_weight)
+        return losses.min_reprojection(errors)[0].mean()
 
 
 def process_batch(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace
