@@ -345,6 +345,32 @@ def total_loss(per_scale: Sequence[Mapping[str, torch.Tensor]], ds: torch.Tensor
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Depth consistency across frames (SC-SfMLearner), an option outside the paper: --lambda_gc
+# ----------------------------------------------------------------------------------------------------------
+
+def geometric_consistency(depth_t: torch.Tensor, depth_s: torch.Tensor, K: torch.Tensor, inv_K: torch.Tensor,
+                          T: torch.Tensor) -> torch.Tensor:
+    """SC-SfMLearner's depth inconsistency (Bian et al., NeurIPS 2019, eq. (4)), scalar.
+
+    ``depth_t``, ``depth_s``: the predicted depths of the target and of one source, ``B×1×H×W`` (any unit, one
+    scale: the network's); ``K``, ``inv_K``: ``B×4×4`` at that resolution; ``T``: target→source ``B×4×4``.
+    The target's points ``X = depth_t·K⁻¹·p`` are moved into the source camera, ``z = (T·X)_z``, and compared
+    with the source depth sampled where they land, ``D' = depth_s(π(K·T·X))`` (bilinear, align_corners=True):
+    ``D_diff = |z − D'| / (z + D')`` ∈ [0, 1], averaged over the pixels that land inside the source image with
+    ``z > 0``. Scale-free: 0 for any consistent depth pair and pose, whatever their common scale; gradients
+    reach both depths and the pose.
+    """
+    b, _, h, w = depth_t.shape
+    points = geometry.backproject(depth_t, inv_K)
+    z = torch.matmul(T.to(points.dtype), points)[:, 2:3].reshape(b, 1, h, w)
+    grid = geometry.project(points, K, T, h, w)
+    sampled = geometry.warp(depth_s, grid)
+    valid = geometry.valid_mask(grid) * (z.detach() > 0).to(z.dtype)
+    diff = (z - sampled).abs() / (z + sampled).abs().clamp_min(1e-7)
+    return _masked_mean(diff, valid)
+
+
+# ----------------------------------------------------------------------------------------------------------
 # The plain photometric control: monodepth2's loss on the raw frames (no decomposition, no Φ_L)
 # ----------------------------------------------------------------------------------------------------------
 

@@ -232,6 +232,11 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--disparity_smoothness", type=float, default=1e-3,
                    help="--loss_variant monodepth2: weight of the mean-normalised edge-aware smoothness "
                         "(monodepth2: 1e-3, divided by 2^s at scale s)")
+    g.add_argument("--lambda_gc", type=float, default=0.0,
+                   help="weight of SC-SfMLearner's depth-consistency loss |z(T*X_0) - D_f'| / (z + D_f') between "
+                        "the target's depth moved into each source and the depth predicted on that source "
+                        "(scale 0; either --loss_variant; runs the depth net on the sources too; not in the "
+                        "paper, ref: 0 = off; docs/training.md)")
 
 
 def add_training_options(p: argparse.ArgumentParser) -> None:
@@ -250,10 +255,12 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--log_frequency", type=int, default=200, help="steps between TensorBoard logs")
     g.add_argument("--save_frequency", type=int, default=1, help="epochs between weights_N folders")
     g.add_argument("--selection_metric", type=str, default="auto",
-                   choices=["auto", "abs_rel", "photometric", "val_loss"],
+                   choices=["auto", "abs_rel", "photometric", "depth_consistency", "val_loss"],
                    help="model selection (models/best.json) on the val split: 'abs_rel' (median-scaled, needs "
                         "val depth GT), 'photometric' (the raw frames' minimum reprojection error under the "
-                        "predicted depth and poses, no decomposition / Phi_L), 'val_loss' (the training "
+                        "predicted depth and poses, no decomposition / Phi_L), 'depth_consistency' (the "
+                        "--lambda_gc term: the target's depth moved into each source vs the depth predicted "
+                        "there; a flat map scores well, docs/training.md), 'val_loss' (the training "
                         "objective); 'auto' = abs_rel when the val split has depth GT, else photometric")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder to initialise the networks from (fine-tuning)")
@@ -593,6 +600,7 @@ _LOWER_BOUNDS: Dict[str, Any] = {
     "min_depth": (0, False), "adapter_rank": (1, True), "decomp_adapter_rank": (1, True),
     "decomp_adapter_blocks": (0, True), "dvlora_warmup_steps": (0, True), "mes_min_pixels": (0, True),
     "lambda_ms": (0, True), "lambda_a": (0, True), "lambda_ds": (0, True), "lambda_mes": (0, True),
+    "lambda_gc": (0, True),
     "visualize_every": (1, True), "min_valid_pixels": (0, True),
 }
 

@@ -160,6 +160,13 @@ def predict_poses(pose_net: nn.Module, inputs: Dict, frame_ids: List[int]) -> Di
     return poses
 
 
+def source_disparities(depth_net: nn.Module, inputs: Dict, frame_ids: List[int]) -> Dict[Any, torch.Tensor]:
+    """``{("disp_source", f): B×1×H×W}``: the depth net's scale-0 disparity of every source frame (one call)."""
+    B = inputs[("color_aug", 0, 0)].shape[0]
+    sources = depth_net(torch.cat([inputs[("color_aug", f, 0)] for f in frame_ids[1:]], 0))[("disp", 0)]
+    return {("disp_source", f): sources[i * B:(i + 1) * B] for i, f in enumerate(frame_ids[1:])}
+
+
 def forward_networks(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Namespace) -> Dict[Any, Any]:
     """Depth of the target, poses to the sources, decomposition of every frame (one batched call)."""
     frame_ids = list(opts.frame_ids)
@@ -167,6 +174,8 @@ def forward_networks(nets: Dict[str, nn.Module], inputs: Dict, opts: argparse.Na
     B = target.shape[0]
     outputs: Dict[Any, Any] = dict(nets["depth"](target))
     outputs["poses"] = predict_poses(nets["pose"], inputs, frame_ids)
+    if getattr(opts, "lambda_gc", 0.0) > 0:  # the sources' depth, for the depth-consistency loss
+        outputs.update(source_disparities(nets["depth"], inputs, frame_ids))
     if opts.loss_variant == "monodepth2":  # the photometric control: no decomposition in the step
         return outputs
     frames = torch.cat([inputs[("color_aug", f, 0)] for f in frame_ids], 0)
@@ -183,10 +192,41 @@ def compute_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
 
     Network outputs in a reduced precision (``--amp``) are cast to fp32; fp32 and float64 stay as they are.
     The targets are the colour-augmented frames, as in the authors' code. ``--loss_variant monodepth2``:
-    :func:`monodepth2_losses` instead.
+    :func:`monodepth2_losses` instead. ``--lambda_gc`` > 0 adds λ_gc·L_gc (:func:`geometric_consistency_loss`)
+    to either.
     """
     if opts.loss_variant == "monodepth2":
-        return monodepth2_losses(inputs, outputs, opts)
+        total, terms = monodepth2_losses(inputs, outputs, opts)
+    else:
+        total, terms = endoufm_losses(nets, inputs, outputs, opts)
+    if getattr(opts, "lambda_gc", 0.0) > 0:
+        gc = geometric_consistency_loss(inputs, outputs, opts)
+        total = total + opts.lambda_gc * gc
+        terms = dict(terms, L_gc=gc.detach(), total=total.detach())
+    return total, terms
+
+
+def geometric_consistency_loss(inputs: Dict, outputs: Dict, opts: argparse.Namespace) -> torch.Tensor:
+    """``--lambda_gc``'s term: :func:`losses.geometric_consistency` of the scale-0 target depth against each
+    source's predicted depth, averaged over the sources; autocast off, reduced precision cast to fp32."""
+    frame_ids = list(opts.frame_ids)
+    with devices.autocast_disabled(inputs[("color_aug", 0, 0)].device):
+        h, w = inputs[("color_aug", 0, 0)].shape[-2:]
+
+        def depth_of(disp):
+            return geometry.disp_to_depth(geometry.upsample_to(_at_least_fp32(disp), (h, w)), opts.min_depth,
+                                          opts.max_depth)[1]
+
+        depth_t = depth_of(outputs[("disp", 0)])
+        return losses.mean_over_sources([
+            losses.geometric_consistency(depth_t, depth_of(outputs[("disp_source", f)]), inputs[("K", 0)],
+                                         inputs[("inv_K", 0)], _at_least_fp32(outputs["poses"][f]))
+            for f in frame_ids[1:]])
+
+
+def endoufm_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts: argparse.Namespace
+                   ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+    """The paper's losses (eq. (7)): L_ds, L_ms and L_a at every scale through Φ_L, L_mes; fp32 (autocast off)."""
     frame_ids = list(opts.frame_ids)
     with devices.autocast_disabled(inputs[("color_aug", 0, 0)].device):
         out = {k: (_at_least_fp32(v) if torch.is_tensor(v) else v) for k, v in outputs.items()}
@@ -540,6 +580,9 @@ class Trainer:
                 nonfinite += 1
                 continue
             terms["photometric"] = float(validation_photometric_error(inputs, outputs, opts))
+            if ("disp_source", opts.frame_ids[1]) not in outputs:
+                outputs.update(source_disparities(self.nets["depth"], inputs, list(opts.frame_ids)))
+            terms["depth_consistency"] = float(geometric_consistency_loss(inputs, outputs, opts))
             if protocol is not None:
                 terms.update(self._val_depth_metrics(dataset, inputs, outputs, protocol))
             for k, v in terms.items():
@@ -613,15 +656,17 @@ class Trainer:
                 json.dump(self.best, f, indent=2)
 
     def _selection_key(self, val: Dict[str, float]) -> str:
-        """The val entry ``--selection_metric`` names: ``depth/abs_rel``, ``photometric`` or ``total``; ``auto``
+        """The val entry ``--selection_metric`` names: ``depth/abs_rel``, ``photometric``, ``depth_consistency``
+        or ``total``; ``auto``
         = ``depth/abs_rel`` when the val split has depth GT, else ``photometric``."""
         metric = self.opts.selection_metric
         if metric == "auto":
             return "depth/abs_rel" if "depth/abs_rel" in val else "photometric"
-        key = {"abs_rel": "depth/abs_rel", "photometric": "photometric", "val_loss": "total"}[metric]
+        key = {"abs_rel": "depth/abs_rel", "photometric": "photometric", "depth_consistency": "depth_consistency",
+               "val_loss": "total"}[metric]
         if key not in val:
             raise ValueError(f"--selection_metric {metric}: the val split has no depth GT to compute "
-                             "depth/abs_rel (use auto, photometric or val_loss)")
+                             "depth/abs_rel (use auto, photometric, depth_consistency or val_loss)")
         return key
 
     # ---------------------------------------------------------------------------------------------

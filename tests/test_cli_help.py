@@ -37,6 +37,7 @@ EXPECTED_GROUPS = {
     "benchmarks/bench_train_step.py": TRAINING + ["benchmark"],
     "benchmarks/learning_check.py": [],
     "benchmarks/loss_diagnostics.py": [],
+    "benchmarks/selection_criteria.py": [],
 }
 
 # runs the script's __main__ with --help, then reports whether torch got imported

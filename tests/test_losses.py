@@ -507,3 +507,64 @@ def test_detach_adjust_input_cuts_the_gradient_through_phi_input():
     expected = R_w * torch.clamp(S_w + 0.3 * ((I_t - I_w) * valid).abs().mean(1, keepdim=True), 0, 1)
     torch.testing.assert_close(out["image"], expected.detach())
     assert not out["image"].requires_grad
+
+
+# ---------------------------------------------------------------- depth consistency (--lambda_gc, SC-SfMLearner)
+
+def _plane_case(depth_t, depth_s, tz, scale=1.0):
+    """A fronto-parallel plane at ``depth_t``; the camera moves ``tz`` towards it; the source's depth map is
+    ``depth_s``; everything ×``scale``."""
+    h, w = 12, 16
+    K = torch.tensor([[[10.0, 0, 8, 0], [0, 10.0, 6, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = -tz * scale
+    return (torch.full((1, 1, h, w), depth_t * scale), torch.full((1, 1, h, w), depth_s * scale), K,
+            torch.linalg.inv(K), T)
+
+
+def test_geometric_consistency_is_sc_sfmlearners_normalised_difference():
+    assert float(L.geometric_consistency(*_plane_case(5.0, 4.0, 1.0))) < 1e-6      # consistent: the plane at 4
+    assert abs(float(L.geometric_consistency(*_plane_case(5.0, 8.0, 1.0))) - 4 / 12) < 1e-5  # |4−8|/(4+8)
+    assert abs(float(L.geometric_consistency(*_plane_case(5.0, 5.0, 1.0))) - 1 / 9) < 1e-5   # ignores the motion
+    # scale-free: depths and translation ×7 give the same value
+    assert abs(float(L.geometric_consistency(*_plane_case(5.0, 8.0, 1.0, scale=7.0))) - 4 / 12) < 1e-5
+
+
+def test_geometric_consistency_matches_a_per_pixel_reference_and_reaches_every_input():
+    torch.manual_seed(3)
+    h, w = 9, 11
+    K = torch.tensor([[[8.0, 0, 5, 0], [0, 8.0, 4, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    dt = (2 + torch.rand(1, 1, h, w)).requires_grad_()
+    ds = (2 + torch.rand(1, 1, h, w)).requires_grad_()
+    from endoufm.geometry import transformation_from_parameters
+    aa = (0.02 * torch.randn(1, 1, 3)).requires_grad_()
+    tr = (0.1 * torch.randn(1, 1, 3)).requires_grad_()
+    T = transformation_from_parameters(aa, tr)
+    value = L.geometric_consistency(dt, ds, K, torch.linalg.inv(K), T)
+    # reference, pixel by pixel: X = d·K⁻¹(u, v, 1); Y = R X + t; (u', v') = K Y / Y_z; bilinear sample of ds
+    Kn, Tn = K[0, :3, :3].double(), T[0].detach().double()
+    d_t, d_s = dt[0, 0].detach().double(), ds[0, 0].detach().double()
+    total, count = 0.0, 0
+    for v in range(h):
+        for u in range(w):
+            X = d_t[v, u] * torch.linalg.solve(Kn, torch.tensor([u, v, 1.0], dtype=torch.float64))
+            Y = Tn[:3, :3] @ X + Tn[:3, 3]
+            p = Kn @ Y
+            x, y = float(p[0] / p[2]), float(p[1] / p[2])
+            if not (-1 < x < w and -1 < y < h):
+                continue
+            x0, y0 = int(np.floor(x)), int(np.floor(y))
+
+            def at(yy, xx):  # border padding
+                return d_s[min(max(yy, 0), h - 1), min(max(xx, 0), w - 1)]
+
+            ax, ay = x - x0, y - y0
+            s = ((1 - ax) * (1 - ay) * at(y0, x0) + ax * (1 - ay) * at(y0, x0 + 1) + (1 - ax) * ay * at(y0 + 1, x0)
+                 + ax * ay * at(y0 + 1, x0 + 1))
+            total += float(abs(Y[2] - s) / (Y[2] + s))
+            count += 1
+    assert count > 0.8 * h * w
+    assert abs(float(value) - total / count) < 1e-4
+    value.backward()
+    for t in (dt, ds, aa, tr):
+        assert t.grad is not None and t.grad.abs().sum() > 0

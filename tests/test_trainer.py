@@ -6,6 +6,7 @@ import socket
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -319,5 +320,60 @@ def test_selection_metric_picks_the_val_key():
     assert key("auto", with_gt) == "depth/abs_rel" and key("auto", without_gt) == "photometric"
     assert key("val_loss", with_gt) == "total" and key("photometric", with_gt) == "photometric"
     assert key("abs_rel", with_gt) == "depth/abs_rel"
+    assert key("depth_consistency", dict(without_gt, depth_consistency=0.01)) == "depth_consistency"
     with pytest.raises(ValueError, match="--selection_metric abs_rel: the val split has no depth GT"):
         key("abs_rel", without_gt)
+
+
+@pytest.mark.parametrize("variant", ["endoufm", "monodepth2"])
+def test_lambda_gc_adds_the_depth_consistency_term(tiny_opts, synthetic, tmp_path, variant):
+    from endoufm import geometry, losses
+    from endoufm.datasets import build_dataset
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, loss_variant=variant, lambda_gc=0.0)
+    ds = build_dataset(opts, "train", is_train=False)
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    nets = build_seeded(opts, ("depth", "decomposition", "pose", "adjust"))
+    with torch.no_grad():
+        _, base, base_terms = process_batch(nets, batch, opts)
+    assert "L_gc" not in base_terms and ("disp_source", 1) not in process_batch(nets, batch, opts)[0]
+    opts.lambda_gc = 0.5
+    outputs, total, terms = process_batch(nets, batch, opts)
+    # the sources' depth is the depth net's own prediction on each source frame
+    with torch.no_grad():
+        for f in opts.frame_ids[1:]:
+            assert torch.allclose(outputs[("disp_source", f)], nets["depth"](batch[("color_aug", f, 0)])[("disp", 0)],
+                                  atol=1e-5)
+        h, w = batch[("color_aug", 0, 0)].shape[-2:]
+
+        def depth(d):
+            return geometry.disp_to_depth(geometry.upsample_to(d, (h, w)), opts.min_depth, opts.max_depth)[1]
+        gc = np.mean([float(losses.geometric_consistency(depth(outputs[("disp", 0)]),
+                                                         depth(outputs[("disp_source", f)]), batch[("K", 0)],
+                                                         batch[("inv_K", 0)], outputs["poses"][f]))
+                      for f in opts.frame_ids[1:]])
+    assert gc > 0 and abs(float(terms["L_gc"]) - gc) < 1e-6
+    assert abs(float(total.detach()) - (float(base) + 0.5 * gc)) < 1e-5
+    assert abs(float(terms["total"]) - float(total.detach())) < 1e-7
+    total.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in nets["depth"].trainable_parameters())
+
+
+def test_validation_reports_depth_consistency_and_can_select_on_it(tiny_opts, synthetic, tmp_path):
+    from endoufm import trainer as T
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, selection_metric="depth_consistency",
+                      num_workers=0)
+    trainer = Trainer(opts)
+    val = trainer.validate()
+    # the mean over the val samples (batch 1) of the --lambda_gc term on the depth net's own source depths
+    values = []
+    trainer.set_train(False)
+    with torch.no_grad():
+        for i in range(len(trainer.datasets["val"])):
+            inputs = torch.utils.data.default_collate([trainer.datasets["val"][i]])
+            outputs = T.forward_networks(trainer.nets, inputs, opts)
+            outputs.update(T.source_disparities(trainer.nets["depth"], inputs, list(opts.frame_ids)))
+            values.append(float(T.geometric_consistency_loss(inputs, outputs, opts)))
+    assert values and abs(val["depth_consistency"] - np.mean(values)) < 1e-6
+    assert trainer._select(0, val) and trainer.best["criterion"] == "val depth_consistency"

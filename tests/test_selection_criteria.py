@@ -1,0 +1,78 @@
+"""benchmarks/selection_criteria.py: the GT-free depth-consistency criterion on a known geometry."""
+
+import argparse
+import importlib.util
+import os
+
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location("selection_criteria",
+                                               os.path.join(ROOT, "benchmarks", "selection_criteria.py"))
+sc = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(sc)
+
+MIN_D, MAX_D = 0.1, 100.0
+
+
+def _disp_of(depth):  # the sigmoid disparity whose disp_to_depth is ``depth``
+    return (1.0 / depth - 1.0 / MAX_D) / (1.0 / MIN_D - 1.0 / MAX_D)
+
+
+def _case(depth_target, depth_source, tz):
+    """A fronto-parallel plane; the camera moves ``tz`` towards it; the 'depth net' returns depth_source."""
+    h, w = 12, 16
+    K = torch.tensor([[[10.0, 0, 8, 0], [0, 10.0, 6, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = -tz  # target camera → source camera: points get closer by tz
+    inputs = {("K", 0): K, ("inv_K", 0): torch.linalg.inv(K), ("color", 0, 0): torch.zeros(1, 3, h, w),
+              ("color_aug", 1, 0): torch.zeros(1, 3, h, w)}
+    outputs = {("disp", 0): _disp_of(torch.full((1, 1, h, w), depth_target)), "poses": {1: T}}
+    nets = {"depth": lambda image: {("disp", 0): _disp_of(torch.full((1, 1, h, w), depth_source))}}
+    opts = argparse.Namespace(frame_ids=[0, 1], min_depth=MIN_D, max_depth=MAX_D)
+    return sc.depth_consistency(nets, inputs, outputs, opts)
+
+
+def test_consistent_geometry_scores_zero():
+    # plane at 5, camera 1 closer: the source sees the plane at 4 → consistent
+    assert _case(5.0, 4.0, 1.0) < 1e-4
+
+
+def test_inconsistent_depth_scores_the_normalised_difference():
+    # the source's depth is 8 where the moved points are at 4: |4 − 8| / (4 + 8) = 1/3 (SC-SfMLearner's D_diff)
+    assert abs(_case(5.0, 8.0, 1.0) - 1.0 / 3.0) < 1e-3
+    # a depth that ignores the motion (4 vs 5) is penalised too: 1/9
+    assert abs(_case(5.0, 5.0, 1.0) - 1.0 / 9.0) < 1e-3
+
+
+def test_spearman_matches_the_rank_formula():
+    assert abs(sc._spearman([1, 2, 3, 4], [10, 20, 30, 40]) - 1.0) < 1e-12
+    assert abs(sc._spearman([1, 2, 3, 4], [4, 3, 2, 1]) + 1.0) < 1e-12
+    # 1 − 6Σd²/(n(n²−1)) for distinct ranks: ranks (1,2,3,4) vs (2,1,4,3): Σd² = 4 → 1 − 24/60 = 0.6
+    assert abs(sc._spearman([1, 2, 3, 4], [2, 1, 4, 3]) - 0.6) < 1e-12
+
+
+def test_composed_poses_chain_the_adjacent_pairs():
+    from endoufm.trainer import predict_poses
+
+    torch.manual_seed(0)
+    table = {}
+
+    def pose_net(first, second):  # a fixed random pose per ordered pair of frames (frames tagged by value)
+        key = (float(first.flatten()[0]), float(second.flatten()[0]))
+        if key not in table:
+            table[key] = (0.1 * torch.randn(1, 1, 3), torch.randn(1, 1, 3))
+        return table[key]
+
+    inputs = {("color_aug", f, 0): torch.full((1, 3, 4, 4), float(f)) for f in range(-2, 3)}
+    one = sc.composed_poses(pose_net, inputs, 1)
+    direct = predict_poses(pose_net, inputs, [0, -1, 1])
+    for f in (-1, 1):
+        assert torch.allclose(one[f], direct[f], atol=1e-6)
+    two = sc.composed_poses(pose_net, inputs, 2)
+    # T_{0→2} = T_{1→2} · T_{0→1}, with T_{1→2} the pose net's (I_1, I_2) pair; T_{0→−2} via the inverted pairs
+    from endoufm.geometry import transformation_from_parameters as tfp
+    T12 = tfp(*pose_net(inputs[("color_aug", 1, 0)], inputs[("color_aug", 2, 0)]))
+    assert torch.allclose(two[2], T12 @ direct[1], atol=1e-5)
+    Tm1m2 = tfp(*pose_net(inputs[("color_aug", -2, 0)], inputs[("color_aug", -1, 0)]), invert=True)
+    assert torch.allclose(two[-2], Tm1m2 @ direct[-1], atol=1e-5)
