@@ -12,14 +12,15 @@ Criteria (all on the val samples, target + its neighbours, no augmentation):
 
 - ``val_loss``: the training loss of the run's ``--loss_variant`` (what ``--selection_metric val_loss`` uses);
 - ``photometric``: the per-pixel minimum over the sources of pe(I_0, warp(I_f)) on the raw frames under the
-  predicted depth and poses (``--selection_metric photometric``, the ``auto`` choice without GT);
+  predicted depth and poses (``--selection_metric photometric``);
 - ``photometric_wide``: the same with sources ``±--wide`` frames away (the pose net predicts those poses
   directly): a longer baseline, so the depth matters more relative to what a pose can compensate (val lines
   whose ±wide neighbours do not exist are left out of this one and the next);
 - ``photometric_composed``: the same sources, with ``T_{0→±wide}`` the product of the adjacent-frame poses;
 - ``depth_consistency``: SC-SfMLearner's geometric consistency, ``|z(T_{0→f}·X_0) − D_f(p')| / (z + D_f(p'))``
   averaged over the valid pixels and the ±1 sources, with ``D_f`` the depth net's prediction on frame f sampled
-  where the target's points land (scale-free: both depths and the translation share the network's scale).
+  where the target's points land (scale-free: both depths and the translation share the network's scale);
+- ``photometric_consistency``: ``photometric + depth_consistency`` (the trainer's ``auto`` choice without GT).
 
 ``relief`` (the predicted depth's std/mean, not a criterion) is reported beside them: near 0 is a flat map.
 
@@ -41,7 +42,8 @@ from typing import Dict, List
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-CRITERIA = ("val_loss", "photometric", "photometric_wide", "photometric_composed", "depth_consistency")
+CRITERIA = ("val_loss", "photometric", "photometric_wide", "photometric_composed", "depth_consistency",
+            "photometric_consistency")
 
 
 def _spearman(a, b) -> float:
@@ -165,7 +167,9 @@ def main(argv=None) -> int:
                     rec[key].append(float(losses.min_reprojection(errors)[0].mean()))
                 _, d = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
                 rec["relief"].append(float(d.std() / d.mean()))
+        rec.pop("photometric_consistency")
         row = {k: float(np.mean(v)) for k, v in rec.items()}
+        row["photometric_consistency"] = row["photometric"] + row["depth_consistency"]  # as the trainer's
         if name in abs_rel:
             row["abs_rel"] = float(abs_rel[name])
         results[name] = row

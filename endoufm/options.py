@@ -255,13 +255,15 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--log_frequency", type=int, default=200, help="steps between TensorBoard logs")
     g.add_argument("--save_frequency", type=int, default=1, help="epochs between weights_N folders")
     g.add_argument("--selection_metric", type=str, default="auto",
-                   choices=["auto", "abs_rel", "photometric", "depth_consistency", "val_loss"],
+                   choices=["auto", "abs_rel", "photometric_consistency", "photometric", "depth_consistency",
+                            "val_loss"],
                    help="model selection (models/best.json) on the val split: 'abs_rel' (median-scaled, needs "
-                        "val depth GT), 'photometric' (the raw frames' minimum reprojection error under the "
-                        "predicted depth and poses, no decomposition / Phi_L), 'depth_consistency' (the "
+                        "val depth GT); 'photometric' (the raw frames' minimum reprojection error under the "
+                        "predicted depth and poses, no decomposition / Phi_L); 'depth_consistency' (the "
                         "--lambda_gc term: the target's depth moved into each source vs the depth predicted "
-                        "there; a flat map scores well, docs/training.md), 'val_loss' (the training "
-                        "objective); 'auto' = abs_rel when the val split has depth GT, else photometric")
+                        "there; a flat map scores well); 'photometric_consistency' (their sum); 'val_loss' (the "
+                        "training objective); 'auto' = abs_rel when the val split has depth GT, else "
+                        "photometric_consistency (docs/training.md)")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder to initialise the networks from (fine-tuning)")
     g.add_argument("--resume", type=str, nargs="?", const="last", default=None,

@@ -583,6 +583,7 @@ class Trainer:
             if ("disp_source", opts.frame_ids[1]) not in outputs:
                 outputs.update(source_disparities(self.nets["depth"], inputs, list(opts.frame_ids)))
             terms["depth_consistency"] = float(geometric_consistency_loss(inputs, outputs, opts))
+            terms["photometric_consistency"] = terms["photometric"] + terms["depth_consistency"]
             if protocol is not None:
                 terms.update(self._val_depth_metrics(dataset, inputs, outputs, protocol))
             for k, v in terms.items():
@@ -656,17 +657,17 @@ class Trainer:
                 json.dump(self.best, f, indent=2)
 
     def _selection_key(self, val: Dict[str, float]) -> str:
-        """The val entry ``--selection_metric`` names: ``depth/abs_rel``, ``photometric``, ``depth_consistency``
-        or ``total``; ``auto``
-        = ``depth/abs_rel`` when the val split has depth GT, else ``photometric``."""
+        """The val entry ``--selection_metric`` names: ``depth/abs_rel``, ``photometric``, ``depth_consistency``,
+        ``photometric_consistency`` (their sum) or ``total``; ``auto`` = ``depth/abs_rel`` when the val split has
+        depth GT, else ``photometric_consistency`` (docs/training.md: the criteria measured on a lit scene)."""
         metric = self.opts.selection_metric
         if metric == "auto":
-            return "depth/abs_rel" if "depth/abs_rel" in val else "photometric"
-        key = {"abs_rel": "depth/abs_rel", "photometric": "photometric", "depth_consistency": "depth_consistency",
-               "val_loss": "total"}[metric]
+            return "depth/abs_rel" if "depth/abs_rel" in val else "photometric_consistency"
+        key = {"abs_rel": "depth/abs_rel", "val_loss": "total"}.get(metric, metric)
         if key not in val:
             raise ValueError(f"--selection_metric {metric}: the val split has no depth GT to compute "
-                             "depth/abs_rel (use auto, photometric, depth_consistency or val_loss)")
+                             "depth/abs_rel (use auto, photometric_consistency, photometric, depth_consistency or "
+                             "val_loss)")
         return key
 
     # ---------------------------------------------------------------------------------------------

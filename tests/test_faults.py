@@ -155,8 +155,9 @@ def test_a_val_result_from_nonfinite_outputs_is_never_selected():
     assert Trainer._select(trainer, 1, {"total": 0.3, "nonfinite_batches": 0.0}) and trainer.best["epoch"] == 1
     assert not Trainer._select(trainer, 2, {"total": float("-inf"), "nonfinite_batches": 0.0})
     assert trainer.best["epoch"] == 1
-    trainer.opts.selection_metric = "auto"  # no val GT: the photometric error, which must be finite too
-    assert not Trainer._select(trainer, 3, {"total": 0.1, "photometric": float("nan"), "nonfinite_batches": 0.0})
+    trainer.opts.selection_metric = "auto"  # no val GT: photometric + depth consistency, which must be finite too
+    assert not Trainer._select(trainer, 3, {"total": 0.1, "photometric_consistency": float("nan"),
+                                            "nonfinite_batches": 0.0})
     assert trainer.best["epoch"] == 1
     outputs = {("disp", 0): torch.ones(1, 1, 2, 2), "poses": {-1: torch.full((1, 4, 4), float("nan"))}}
     assert not Trainer._outputs_finite(outputs, {"total": 0.0})

@@ -91,7 +91,8 @@ def test_run_folder_checkpoints_and_exact_resume(tiny_opts, synthetic, tmp_path)
     assert os.path.isfile(os.path.join(run, "models", "weights_last", "training_state.pth"))
     best = json.load(open(os.path.join(run, "models", "best.json")))
     assert best["weights"].startswith("weights_")
-    assert best["criterion"] == "val photometric"  # the synthetic val split has no depth GT: --selection_metric auto
+    # the synthetic val split has no depth GT: --selection_metric auto = photometric + depth consistency
+    assert best["criterion"] == "val photometric_consistency"
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
 
     killed = copy.copy(base)
@@ -312,12 +313,12 @@ def test_selection_metric_picks_the_val_key():
     from types import SimpleNamespace
 
     with_gt = {"total": 0.1, "photometric": 0.2, "depth/abs_rel": 0.3}
-    without_gt = {"total": 0.1, "photometric": 0.2}
+    without_gt = {"total": 0.1, "photometric": 0.2, "photometric_consistency": 0.25}
 
     def key(metric, val):
         return Trainer._selection_key(SimpleNamespace(opts=SimpleNamespace(selection_metric=metric)), val)
 
-    assert key("auto", with_gt) == "depth/abs_rel" and key("auto", without_gt) == "photometric"
+    assert key("auto", with_gt) == "depth/abs_rel" and key("auto", without_gt) == "photometric_consistency"
     assert key("val_loss", with_gt) == "total" and key("photometric", with_gt) == "photometric"
     assert key("abs_rel", with_gt) == "depth/abs_rel"
     assert key("depth_consistency", dict(without_gt, depth_consistency=0.01)) == "depth_consistency"
@@ -376,4 +377,5 @@ def test_validation_reports_depth_consistency_and_can_select_on_it(tiny_opts, sy
             outputs.update(T.source_disparities(trainer.nets["depth"], inputs, list(opts.frame_ids)))
             values.append(float(T.geometric_consistency_loss(inputs, outputs, opts)))
     assert values and abs(val["depth_consistency"] - np.mean(values)) < 1e-6
+    assert abs(val["photometric_consistency"] - (val["photometric"] + val["depth_consistency"])) < 1e-9
     assert trainer._select(0, val) and trainer.best["criterion"] == "val depth_consistency"
