@@ -237,6 +237,10 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
                         "the target's depth moved into each source and the depth predicted on that source "
                         "(scale 0; either --loss_variant; runs the depth net on the sources too; not in the "
                         "paper, ref: 0 = off; docs/training.md)")
+    g.add_argument("--gc_start_epoch", type=int, default=0,
+                   help="--lambda_gc applies from this epoch on (0-based; before it the term is off): a flat "
+                        "depth map is perfectly consistent, so from the first step the term can keep the depth "
+                        "from forming (docs/training.md)")
 
 
 def add_training_options(p: argparse.ArgumentParser) -> None:
@@ -602,7 +606,7 @@ _LOWER_BOUNDS: Dict[str, Any] = {
     "min_depth": (0, False), "adapter_rank": (1, True), "decomp_adapter_rank": (1, True),
     "decomp_adapter_blocks": (0, True), "dvlora_warmup_steps": (0, True), "mes_min_pixels": (0, True),
     "lambda_ms": (0, True), "lambda_a": (0, True), "lambda_ds": (0, True), "lambda_mes": (0, True),
-    "lambda_gc": (0, True),
+    "lambda_gc": (0, True), "gc_start_epoch": (0, True),
     "visualize_every": (1, True), "min_valid_pixels": (0, True),
 }
 

@@ -322,6 +322,16 @@ def mask_perturbation_rng(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(state))
 
 
+def options_for_epoch(opts: argparse.Namespace, epoch: int) -> argparse.Namespace:
+    """The options the steps of epoch ``epoch`` use: ``--lambda_gc`` applies from ``--gc_start_epoch`` on (a
+    copy with ``lambda_gc = 0`` before it, so neither the term nor the sources' depth is computed)."""
+    if getattr(opts, "lambda_gc", 0.0) > 0 and epoch < getattr(opts, "gc_start_epoch", 0):
+        early = argparse.Namespace(**vars(opts))
+        early.lambda_gc = 0.0
+        return early
+    return opts
+
+
 class EndoUFMModel(nn.Module):
     """The four networks as one module, so one DDP wrapper covers a whole step."""
 
@@ -454,6 +464,7 @@ class Trainer:
         done = False
         for epoch in range(self.epoch, opts.num_epochs):
             self.epoch = epoch
+            self.model.opts = options_for_epoch(opts, epoch)  # the step's (and this epoch's val) options
             done = self._stop_on_data_error(self.run_epoch)
             if done:
                 break
@@ -574,7 +585,7 @@ class Trainer:
         for inputs in self.val_loader:
             inputs = move_to(inputs, self.device)
             with devices.autocast(self.device, opts.amp):
-                outputs, total, terms = process_batch(self.nets, inputs, opts)
+                outputs, total, terms = process_batch(self.nets, inputs, self.model.opts)
             terms = {k: float(v) for k, v in dict(terms, total=total).items()}
             if not self._outputs_finite(outputs, terms):  # never averaged, and the epoch cannot be selected
                 nonfinite += 1

@@ -379,3 +379,19 @@ def test_validation_reports_depth_consistency_and_can_select_on_it(tiny_opts, sy
     assert values and abs(val["depth_consistency"] - np.mean(values)) < 1e-6
     assert abs(val["photometric_consistency"] - (val["photometric"] + val["depth_consistency"])) < 1e-9
     assert trainer._select(0, val) and trainer.best["criterion"] == "val depth_consistency"
+
+
+def test_gc_start_epoch_turns_the_depth_consistency_term_on_at_that_epoch(tiny_opts, synthetic, tmp_path):
+    from endoufm.trainer import options_for_epoch
+
+    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, lambda_gc=0.5, gc_start_epoch=1,
+                      num_epochs=2, max_steps=4)
+    assert options_for_epoch(opts, 0).lambda_gc == 0.0 and options_for_epoch(opts, 1) is opts
+    assert opts.lambda_gc == 0.5  # the run's options are not changed
+    Trainer(opts).train()
+    records = [json.loads(line) for line in open(os.path.join(opts.log_dir, opts.model_name, "losses.jsonl"))]
+    by_epoch = {e: [r for r in records if r.get("epoch") == e and "L_ms" in r] for e in (0, 1)}
+    assert by_epoch[0] and by_epoch[1]
+    assert all("L_gc" not in r for r in by_epoch[0]) and all("L_gc" in r for r in by_epoch[1])
+    stored = json.load(open(os.path.join(opts.log_dir, opts.model_name, "opts.json")))
+    assert stored["lambda_gc"] == 0.5 and stored["gc_start_epoch"] == 1
