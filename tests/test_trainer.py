@@ -315,13 +315,17 @@ def test_selection_metric_picks_the_val_key():
     with_gt = {"total": 0.1, "photometric": 0.2, "depth/abs_rel": 0.3}
     without_gt = {"total": 0.1, "photometric": 0.2, "photometric_consistency": 0.25}
 
-    def key(metric, val):
-        return Trainer._selection_key(SimpleNamespace(opts=SimpleNamespace(selection_metric=metric)), val)
+    def key(metric, val, lambda_gc=0.0):
+        return Trainer._selection_key(SimpleNamespace(opts=SimpleNamespace(selection_metric=metric,
+                                                                           lambda_gc=lambda_gc)), val)
 
     assert key("auto", with_gt) == "depth/abs_rel" and key("auto", without_gt) == "photometric_consistency"
     assert key("val_loss", with_gt) == "total" and key("photometric", with_gt) == "photometric"
     assert key("abs_rel", with_gt) == "depth/abs_rel"
     assert key("depth_consistency", dict(without_gt, depth_consistency=0.01)) == "depth_consistency"
+    # a run that trains on the consistency term is not selected on it
+    assert key("auto", without_gt, lambda_gc=0.5) == "photometric"
+    assert key("auto", with_gt, lambda_gc=0.5) == "depth/abs_rel"
     with pytest.raises(ValueError, match="--selection_metric abs_rel: the val split has no depth GT"):
         key("abs_rel", without_gt)
 
