@@ -267,8 +267,7 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                         "--lambda_gc term: the target's depth moved into each source vs the depth predicted "
                         "there; a flat map scores well); 'photometric_consistency' (their sum); 'val_loss' (the "
                         "training objective); 'auto' = abs_rel when the val split has depth GT, else "
-                        "photometric_consistency (photometric with --lambda_gc > 0: the run trains on the "
-                        "consistency term; docs/training.md)")
+                        "photometric_consistency (docs/training.md)")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder to initialise the networks from (fine-tuning)")
     g.add_argument("--resume", type=str, nargs="?", const="last", default=None,

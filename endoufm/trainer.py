@@ -670,13 +670,10 @@ class Trainer:
     def _selection_key(self, val: Dict[str, float]) -> str:
         """The val entry ``--selection_metric`` names: ``depth/abs_rel``, ``photometric``, ``depth_consistency``,
         ``photometric_consistency`` (their sum) or ``total``; ``auto`` = ``depth/abs_rel`` when the val split has
-        depth GT, else ``photometric_consistency``, or ``photometric`` when the run trains on the consistency
-        term (``--lambda_gc`` > 0: a term the run minimises cannot judge it; docs/training.md measures both)."""
+        depth GT, else ``photometric_consistency`` (docs/training.md: the criteria measured on a lit scene)."""
         metric = self.opts.selection_metric
         if metric == "auto":
-            if "depth/abs_rel" in val:
-                return "depth/abs_rel"
-            return "photometric" if getattr(self.opts, "lambda_gc", 0.0) > 0 else "photometric_consistency"
+            return "depth/abs_rel" if "depth/abs_rel" in val else "photometric_consistency"
         key = {"abs_rel": "depth/abs_rel", "val_loss": "total"}.get(metric, metric)
         if key not in val:
             raise ValueError(f"--selection_metric {metric}: the val split has no depth GT to compute "

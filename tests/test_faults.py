@@ -202,7 +202,8 @@ def test_best_record_is_written_after_the_checkpoint_it_names(tiny_opts, synthet
     opts = small_opts(tiny_opts, synthetic_small, tmp_path, lambda_mes=0.0, num_epochs=1)
     trainer = Trainer(opts)
     monkeypatch.setattr(trainer, "run_epoch", lambda: False)
-    monkeypatch.setattr(trainer, "validate", lambda: {"total": 0.5, "photometric": 0.2, "nonfinite_batches": 0.0})
+    val = {"total": 0.5, "photometric": 0.2, "photometric_consistency": 0.25, "nonfinite_batches": 0.0}
+    monkeypatch.setattr(trainer, "validate", lambda: val)
     real = trainer.save_checkpoint
 
     def full_disk(folder):

@@ -323,9 +323,8 @@ def test_selection_metric_picks_the_val_key():
     assert key("val_loss", with_gt) == "total" and key("photometric", with_gt) == "photometric"
     assert key("abs_rel", with_gt) == "depth/abs_rel"
     assert key("depth_consistency", dict(without_gt, depth_consistency=0.01)) == "depth_consistency"
-    # a run that trains on the consistency term is not selected on it
-    assert key("auto", without_gt, lambda_gc=0.5) == "photometric"
-    assert key("auto", with_gt, lambda_gc=0.5) == "depth/abs_rel"
+    assert key("auto", without_gt, lambda_gc=0.1) == "photometric_consistency"  # whether or not it trains on it
+    assert key("auto", with_gt, lambda_gc=0.1) == "depth/abs_rel"
     with pytest.raises(ValueError, match="--selection_metric abs_rel: the val split has no depth GT"):
         key("abs_rel", without_gt)
 
