@@ -58,11 +58,17 @@ def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
     return float(evaluator.finish().summary()["abs_rel"])
 
 
+def epoch_folders(models_dir: str) -> List[str]:
+    """``weights_0``, ``weights_1``, … of ``models_dir`` in epoch order (the per-epoch folders only)."""
+    names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
+    epochs = sorted(int(m.group(1)) for m in (re.fullmatch(r"weights_(\d+)", n) for n in names) if m)
+    return [f"weights_{e}" for e in epochs]
+
+
 def weights_folders(models_dir: str) -> List[str]:
     """``weights_init`` (if present), ``weights_0``, ``weights_1``, … in epoch order, then ``weights_last``."""
     names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
-    epochs = sorted(int(m.group(1)) for m in (re.fullmatch(r"weights_(\d+)", n) for n in names) if m)
-    ordered = (["weights_init"] if "weights_init" in names else []) + [f"weights_{e}" for e in epochs]
+    ordered = (["weights_init"] if "weights_init" in names else []) + epoch_folders(models_dir)
     return ordered + (["weights_last"] if "weights_last" in names else [])
 
 

@@ -31,12 +31,14 @@ import argparse
 import copy
 import json
 import os
-import re
 import sys
 from typing import Dict, List
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+
+from learning_check import epoch_folders  # noqa: E402
 
 
 def _import_heavy_modules() -> None:
@@ -167,7 +169,7 @@ def main(argv=None) -> int:
     data = os.path.abspath(args.data)
     splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
     models = os.path.join(args.run, "models")
-    names = sorted((n for n in os.listdir(models) if re.fullmatch(r"weights_\d+", n)), key=lambda n: int(n[8:]))
+    names = epoch_folders(models)
     if args.epochs:
         names = [f"weights_{e}" for e in args.epochs if f"weights_{e}" in names]
     gt = np.load(os.path.join(splits, "gt_depths.npz"))["data"]

@@ -35,12 +35,14 @@ import argparse
 import copy
 import json
 import os
-import re
 import sys
 from typing import Dict, List
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+
+from learning_check import epoch_folders  # noqa: E402
 
 CRITERIA = ("val_loss", "photometric", "photometric_wide", "photometric_composed", "depth_consistency",
             "photometric_consistency")
@@ -61,23 +63,6 @@ def _spearman(a, b) -> float:
     if len(a) < 3:
         return float("nan")
     return float(np.corrcoef(ranks(a), ranks(b))[0, 1])
-
-
-def depth_consistency(nets, inputs, outputs, opts) -> float:
-    """``losses.geometric_consistency`` (SC-SfMLearner's ``--lambda_gc`` term) of the target's scale-0 depth
-    against the depth net's prediction on each source, averaged over the sources."""
-    from endoufm import geometry, losses
-
-    h, w = inputs[("color", 0, 0)].shape[-2:]
-
-    def depth_of(disp):
-        return geometry.disp_to_depth(geometry.upsample_to(disp, (h, w)), opts.min_depth, opts.max_depth)[1]
-
-    depth0 = depth_of(outputs[("disp", 0)])
-    values = [float(losses.geometric_consistency(depth0, depth_of(nets["depth"](inputs[("color_aug", f, 0)])[("disp", 0)]),
-                                                 inputs[("K", 0)], inputs[("inv_K", 0)], outputs["poses"][f]))
-              for f in opts.frame_ids[1:]]
-    return sum(values) / len(values)
 
 
 def composed_poses(pose_net, inputs, wide: int):
@@ -122,6 +107,7 @@ def main(argv=None) -> int:
         compute_losses,
         forward_networks,
         predict_poses,
+        validation_depth_consistency,
         validation_photometric_error,
     )
 
@@ -130,7 +116,7 @@ def main(argv=None) -> int:
     data = os.path.abspath(args.data)
     splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
     models = os.path.join(args.run, "models")
-    names = sorted((n for n in os.listdir(models) if re.fullmatch(r"weights_\d+", n)), key=lambda n: int(n[8:]))
+    names = epoch_folders(models)
     abs_rel = json.load(open(args.abs_rel_json))["abs_rel_per_epoch"] if args.abs_rel_json else {}
     results: Dict[str, Dict[str, float]] = {}
     for name in names:
@@ -151,7 +137,8 @@ def main(argv=None) -> int:
                 _, terms = compute_losses(nets, inputs, outputs, opts)
                 rec["val_loss"].append(float(terms["total"]))
                 rec["photometric"].append(float(validation_photometric_error(inputs, outputs, opts)))
-                rec["depth_consistency"].append(depth_consistency(nets, inputs, outputs, opts))
+                rec["depth_consistency"].append(float(validation_depth_consistency(nets["depth"], inputs, outputs,
+                                                                                   opts)))
                 try:
                     winputs = torch.utils.data.default_collate([val_wide[i]])
                 except Exception:  # a neighbour ±wide frames away does not exist: no wide term for this line

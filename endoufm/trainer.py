@@ -224,6 +224,15 @@ def geometric_consistency_loss(inputs: Dict, outputs: Dict, opts: argparse.Names
             for f in frame_ids[1:]])
 
 
+def validation_depth_consistency(depth_net: nn.Module, inputs: Dict, outputs: Dict, opts: argparse.Namespace
+                                 ) -> torch.Tensor:
+    """The selection criterion ``depth_consistency`` (scalar): :func:`geometric_consistency_loss` with the depth
+    net's prediction on each source (:func:`source_disparities`, run here unless the step already did)."""
+    if ("disp_source", opts.frame_ids[1]) not in outputs:
+        outputs = {**outputs, **source_disparities(depth_net, inputs, list(opts.frame_ids))}
+    return geometric_consistency_loss(inputs, outputs, opts)
+
+
 def endoufm_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts: argparse.Namespace
                    ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """The paper's losses (eq. (7)): L_ds, L_ms and L_a at every scale through Φ_L, L_mes; fp32 (autocast off)."""
@@ -591,9 +600,7 @@ class Trainer:
                 nonfinite += 1
                 continue
             terms["photometric"] = float(validation_photometric_error(inputs, outputs, opts))
-            if ("disp_source", opts.frame_ids[1]) not in outputs:
-                outputs.update(source_disparities(self.nets["depth"], inputs, list(opts.frame_ids)))
-            terms["depth_consistency"] = float(geometric_consistency_loss(inputs, outputs, opts))
+            terms["depth_consistency"] = float(validation_depth_consistency(self.nets["depth"], inputs, outputs, opts))
             terms["photometric_consistency"] = terms["photometric"] + terms["depth_consistency"]
             if protocol is not None:
                 terms.update(self._val_depth_metrics(dataset, inputs, outputs, protocol))

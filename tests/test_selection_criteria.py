@@ -1,4 +1,5 @@
-"""benchmarks/selection_criteria.py: the GT-free depth-consistency criterion on a known geometry."""
+"""The GT-free val criterion depth_consistency (trainer.validation_depth_consistency, which the trainer and
+benchmarks/selection_criteria.py use) on a known geometry, and the benchmark's helpers."""
 
 import argparse
 import importlib.util
@@ -25,12 +26,14 @@ def _case(depth_target, depth_source, tz):
     K = torch.tensor([[[10.0, 0, 8, 0], [0, 10.0, 6, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
     T = torch.eye(4)[None].clone()
     T[0, 2, 3] = -tz  # target camera → source camera: points get closer by tz
-    inputs = {("K", 0): K, ("inv_K", 0): torch.linalg.inv(K), ("color", 0, 0): torch.zeros(1, 3, h, w),
+    inputs = {("K", 0): K, ("inv_K", 0): torch.linalg.inv(K), ("color_aug", 0, 0): torch.zeros(1, 3, h, w),
               ("color_aug", 1, 0): torch.zeros(1, 3, h, w)}
     outputs = {("disp", 0): _disp_of(torch.full((1, 1, h, w), depth_target)), "poses": {1: T}}
     nets = {"depth": lambda image: {("disp", 0): _disp_of(torch.full((1, 1, h, w), depth_source))}}
     opts = argparse.Namespace(frame_ids=[0, 1], min_depth=MIN_D, max_depth=MAX_D)
-    return sc.depth_consistency(nets, inputs, outputs, opts)
+    from endoufm.trainer import validation_depth_consistency
+
+    return float(validation_depth_consistency(nets["depth"], inputs, outputs, opts))
 
 
 def test_consistent_geometry_scores_zero():
