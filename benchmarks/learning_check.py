@@ -40,6 +40,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
+from endoufm.training.run_folder import weights_folders  # noqa: E402
+
 # the demo's recipe for the random-weight tiny ViT (scripts/demo.py, docs/training.md)
 RECIPE = ["--config", "configs/tiny.yaml", "--train_depth_encoder", "true", "--train_dpt", "true",
           "--learning_rate", "3e-4"]
@@ -48,7 +50,7 @@ RECIPE = ["--config", "configs/tiny.yaml", "--train_depth_encoder", "true", "--t
 def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
     """Median-scaled AbsRel of a constant depth map on every frame of ``gt_file`` (the no-learning level)."""
     from endoufm.evaluation.depth import DepthEvaluator, eval_protocol
-    from endoufm.npz_stream import NpzStreamReader
+    from endoufm.io.npz_stream import NpzStreamReader
 
     evaluator = DepthEvaluator(eval_protocol(dataset), "median")
     with NpzStreamReader(gt_file, key="data") as gt:
@@ -56,20 +58,6 @@ def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
             depth = np.asarray(gt[i], np.float32)
             evaluator.add(np.ones_like(depth), depth, i)
     return float(evaluator.finish().summary()["abs_rel"])
-
-
-def epoch_folders(models_dir: str) -> List[str]:
-    """``weights_0``, ``weights_1``, … of ``models_dir`` in epoch order (the per-epoch folders only)."""
-    names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
-    epochs = sorted(int(m.group(1)) for m in (re.fullmatch(r"weights_(\d+)", n) for n in names) if m)
-    return [f"weights_{e}" for e in epochs]
-
-
-def weights_folders(models_dir: str) -> List[str]:
-    """``weights_init`` (if present), ``weights_0``, ``weights_1``, … in epoch order, then ``weights_last``."""
-    names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
-    ordered = (["weights_init"] if "weights_init" in names else []) + epoch_folders(models_dir)
-    return ordered + (["weights_last"] if "weights_last" in names else [])
 
 
 def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Optional[str],

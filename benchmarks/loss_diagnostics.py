@@ -36,9 +36,8 @@ from typing import Dict, List
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
-from learning_check import epoch_folders  # noqa: E402
+from endoufm.training.run_folder import epoch_folders  # noqa: E402
 
 
 def _import_heavy_modules() -> None:

@@ -28,7 +28,6 @@ import json
 import os
 from typing import TYPE_CHECKING, Dict, List, Mapping, Optional, Sequence, Tuple
 
-import cv2
 import numpy as np
 
 # torch is imported inside the functions, so that ``scripts/scale_robustness.py --help`` does not load it
@@ -37,6 +36,7 @@ if TYPE_CHECKING:
     from torch import nn
 
 from .errors import InputNotFoundError
+from .io.images import IMAGE_EXTENSIONS, read_rgb_uint8, resize_image
 
 __all__ = [
     "MODES",
@@ -56,7 +56,6 @@ __all__ = [
 
 MODES = ("resize", "crop")
 DEFAULT_SCALES = (0.5, 0.625, 0.75, 0.875)
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
 # ==================================================================================================
@@ -237,9 +236,9 @@ def load_frames(folder: str, height: int, width: int, max_frames: Optional[int] 
 
     if not os.path.isdir(folder):
         raise InputNotFoundError(f"frames folder not found: {folder}")
-    names = sorted(n for n in os.listdir(folder) if n.lower().endswith(IMAGE_EXTS))
+    names = sorted(n for n in os.listdir(folder) if n.lower().endswith(IMAGE_EXTENSIONS))
     if not names:
-        raise InputNotFoundError(f"no images ({', '.join(IMAGE_EXTS)}) in {folder}")
+        raise InputNotFoundError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) in {folder}")
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
     names = names[::every]
@@ -248,10 +247,10 @@ def load_frames(folder: str, height: int, width: int, max_frames: Optional[int] 
     frames = []
     for name in names:
         path = os.path.join(folder, name)
-        bgr = cv2.imread(path, cv2.IMREAD_COLOR)
-        if bgr is None:
+        rgb = read_rgb_uint8(path)
+        if rgb is None:
             raise ValueError(f"cannot read image {path}")
-        rgb = cv2.cvtColor(cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+        rgb = np.ascontiguousarray(resize_image(rgb, width, height, mode="area"))
         frames.append(torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0)
     return torch.stack(frames), names
 

@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .devices import cpu_model
+
 __all__ = [
     "SCARED_K",
     "random_batch",
@@ -302,7 +304,7 @@ def train_steps_child(spec: Dict[str, Any]) -> Dict[str, Any]:
         "num_trainable": int(sum(p.numel() for p in params)),
         "perturbed_zero_init": len(perturbed),
         "torch_threads": torch.get_num_threads(),
-        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else _cpu_model(),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_model(),
     }
     if device.type == "cuda":
         result["peak_reserved_mb"] = torch.cuda.max_memory_reserved(device) / MB
@@ -425,17 +427,6 @@ def compare_step_results(path_a: str, path_b: str, loss_rtol: float, grad_rtol: 
 # --------------------------------------------------------------------------------------------------
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def load_status() -> Dict[str, Any]:
     """1/5/15-minute load averages and the CPU count (the CPU may be shared)."""
     try:
@@ -448,7 +439,7 @@ def load_status() -> Dict[str, Any]:
 def machine_info(device: torch.device | str = "cpu") -> Dict[str, Any]:
     """CPU model, core count, torch threads, torch/Python versions, GPU name (CUDA), load averages."""
     info = {
-        "cpu_model": _cpu_model(),
+        "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "torch_version": torch.__version__,

@@ -22,8 +22,6 @@ import argparse
 import copy
 import os
 import random
-import shutil
-import tempfile
 from typing import Any, Dict, Iterable, Optional, Set, Tuple
 
 import numpy as np
@@ -31,8 +29,10 @@ import torch
 from torch import nn
 
 from .errors import CheckpointError, CheckpointNotFoundError, EndoUFMError, NonFiniteError, disk_error
+from .io.atomic import atomic_folder
+from .networks.build import build_networks
+from .networks.pretrained.common import CheckpointKeyError, load_strict
 from .options import load_options, save_options
-from .pretrained.common import CheckpointKeyError, load_strict
 
 PRETRAINED_OPTIONS = {"depth": "depth_anything_ckpt", "decomposition": "medsam_ckpt", "pose": "pose_ckpt"}
 NETWORK_NAMES = ("depth", "decomposition", "pose", "adjust")
@@ -40,34 +40,6 @@ NETWORK_NAMES = ("depth", "decomposition", "pose", "adjust")
 
 def _unwrap(net: nn.Module) -> nn.Module:
     return net.module if hasattr(net, "module") and isinstance(net, nn.parallel.DistributedDataParallel) else net
-
-
-def _atomic_folder(folder: str):
-    """A context manager: yields a temporary folder that replaces ``folder`` on success."""
-
-    class _Ctx:
-        def __enter__(self):
-            parent = os.path.dirname(os.path.abspath(folder))
-            os.makedirs(parent, exist_ok=True)
-            self.tmp = tempfile.mkdtemp(prefix="." + os.path.basename(folder) + ".tmp-", dir=parent)
-            return self.tmp
-
-        def __exit__(self, exc_type, exc, tb):
-            if exc_type is not None:
-                shutil.rmtree(self.tmp, ignore_errors=True)
-                return False
-            # a kill between the two renames leaves only ``folder.old`` (complete): see ``complete_folder``
-            old = folder + ".old"
-            if os.path.exists(folder):
-                if os.path.exists(old):
-                    shutil.rmtree(old)
-                os.replace(folder, old)
-            os.replace(self.tmp, folder)
-            if os.path.exists(old):
-                shutil.rmtree(old, ignore_errors=True)
-            return False
-
-    return _Ctx()
 
 
 def pretrained_base_keys(net: nn.Module, base_source: Optional[str]) -> Set[str]:
@@ -137,7 +109,7 @@ def save_networks(folder: str, nets: Dict[str, nn.Module], opts: argparse.Namesp
     if bad:
         raise NonFiniteError(f"refusing to write {folder}: {len(bad)} tensor(s) hold NaN or inf, e.g. "
                              f"{', '.join(bad[:5])} (the previous checkpoint there is left as it was)")
-    with _atomic_folder(folder) as tmp:
+    with atomic_folder(folder) as tmp:
         path = os.path.join(tmp, "opts.json")
         try:
             save_options(opts, tmp)
@@ -152,15 +124,6 @@ def save_networks(folder: str, nets: Dict[str, nn.Module], opts: argparse.Namesp
         except (OSError, RuntimeError) as exc:
             raise disk_error(os.path.join(folder, os.path.basename(path)), exc) from exc
     return folder
-
-
-def complete_folder(folder: str, required: str = "training_state.pth") -> Optional[str]:
-    """``folder`` if it holds ``required``, else ``folder.old`` when a save was killed between its two renames
-    (the previous complete checkpoint), else ``None``."""
-    for candidate in (folder, folder + ".old"):
-        if os.path.isfile(os.path.join(candidate, required)):
-            return candidate
-    return None
 
 
 def load_torch_file(path: str, weights_only: bool = True) -> Any:
@@ -183,8 +146,6 @@ def load_torch_file(path: str, weights_only: bool = True) -> Any:
 
 def build_seeded(opts: argparse.Namespace, names: Iterable[str]) -> Dict[str, nn.Module]:
     """Build networks under ``torch.manual_seed(opts.seed)``: random weights are reproducible."""
-    from .networks.build import build_networks
-
     state = torch.random.get_rng_state()
     torch.manual_seed(opts.seed)
     try:

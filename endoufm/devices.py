@@ -16,13 +16,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import platform
 from typing import Any, Dict
 
 import torch
 from torch import nn
 
+from .options import OptionsError
+
 __all__ = ["AMP_DTYPE", "autocast", "autocast_disabled", "pin_memory", "move_to", "compile_networks",
-           "check_execution_options", "versions"]
+           "check_execution_options", "versions", "cpu_model"]
 
 AMP_DTYPE = torch.bfloat16
 
@@ -75,13 +78,23 @@ def check_execution_options(opts: argparse.Namespace, device: torch.device | str
     backward exists only on CUDA, so training with it on the CPU is refused (its forward, as in evaluation
     or inference, runs on the CPU too).
     """
-    from .options import OptionsError
-
     device = torch.device(device)
     impl = getattr(opts, "sam_attention", "auto")
     if training and impl == "flex" and device.type == "cpu" and getattr(opts, "optimized", True):
         raise OptionsError("option --sam_attention flex: FlexAttention has no backward on the CPU, so it cannot "
                            "train there; use 'auto' (the blocked kernel on the CPU), 'blocked', 'fused' or 'plain'")
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere; "unknown")."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def versions(device: torch.device | str) -> Dict[str, Any]:
@@ -91,8 +104,6 @@ def versions(device: torch.device | str) -> Dict[str, Any]:
     if device.type == "cuda":
         name = torch.cuda.get_device_name(device)
     else:
-        from .benchmarking import _cpu_model
-
-        name = _cpu_model()
+        name = cpu_model()
     return {"device": device.type, "device_name": name, "torch_version": torch.__version__,
             "cuda_version": torch.version.cuda}

@@ -11,10 +11,9 @@ This module must stay import-light (no torch): the CLI wrapper imports it before
 from __future__ import annotations
 
 import errno
-import os
 
-__all__ = ["EndoUFMError", "CheckpointError", "CheckpointNotFoundError", "InputNotFoundError", "DiskFullError", "NonFiniteError", "atomic_write",
-           "disk_error"]
+__all__ = ["EndoUFMError", "CheckpointError", "CheckpointNotFoundError", "InputNotFoundError", "DiskFullError",
+           "NonFiniteError", "disk_error"]
 
 
 class EndoUFMError(Exception):
@@ -56,30 +55,3 @@ def disk_error(path: str, exc: BaseException) -> EndoUFMError:
         return DiskFullError(f"could not write {path}: the disk is full (or the file-size limit was reached); "
                              "free space and rerun (earlier files were left as they were)")
     return EndoUFMError(f"could not write {path}: {exc}")
-
-
-class atomic_write:
-    """``with atomic_write(path) as tmp:`` write ``tmp``; on success it replaces ``path`` (a rename), on any
-    error ``tmp`` is removed and ``path`` is left as it was. Write failures become ``disk_error``."""
-
-    def __init__(self, path: str) -> None:
-        self.path = path
-        folder = os.path.dirname(os.path.abspath(path))
-        stem, ext = os.path.splitext(os.path.basename(path))  # the extension kept: cv2 / numpy go by it
-        self.tmp = os.path.join(folder, f".{stem}.tmp-{os.getpid()}{ext}")
-
-    def __enter__(self) -> str:
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            os.replace(self.tmp, self.path)
-            return False
-        try:
-            os.remove(self.tmp)
-        except OSError:
-            pass
-        if isinstance(exc, (OSError, RuntimeError)) and not isinstance(exc, EndoUFMError):
-            raise disk_error(self.path, exc) from exc
-        return False

@@ -303,13 +303,13 @@ class LossWeights:
 
 
 def total_loss(per_scale: Sequence[Mapping[str, torch.Tensor]], ds: torch.Tensor, mes: Optional[torch.Tensor],
-               weights) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+               weights: LossWeights) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """The training objective (paper eq. (7), as the authors' code weights it, REFERENCE §5).
 
     ``per_scale``: one ``dict(ms=L_ms(scale), a=L_a(scale))`` per scale (each the mean over the sources);
     ``ds``: L_ds (computed once; scale-independent); ``mes``: L_mes, or None when ``weights.lambda_mes == 0``
-    (then the term is absent and no labels are needed); ``weights``: a :class:`LossWeights` or the options
-    namespace (``lambda_ms``, ``lambda_a``, ``lambda_ds``, ``lambda_mes``, ``mes_scale_by_num_scales``).
+    (then the term is absent and no labels are needed); ``weights``: the :class:`LossWeights`
+    (``LossWeights.from_options(opts)`` in training).
 
     ``total = (1/S) Σ_scale [λ_ms·L_ms + λ_a·L_a + λ_ds·L_ds] + c·λ_mes·L_mes``, c = 1/S if
     ``mes_scale_by_num_scales`` else 1. Returns ``(total, terms)``; ``terms`` holds detached scalars for

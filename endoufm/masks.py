@@ -40,6 +40,8 @@ import cv2
 import numpy as np
 
 from .errors import EndoUFMError
+from .io.atomic import atomic_write
+from .io.images import read_rgb_uint8, resize_image
 
 if TYPE_CHECKING:  # torch is imported where the online perturbation runs
     import torch
@@ -161,14 +163,12 @@ def save_label_map(stem: str, labels: np.ndarray) -> str:
         raise MaskError("label map holds negative labels")
     os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
     max_label = int(labels.max()) if labels.size else 0
-    if max_label <= _PNG_MAX_LABEL:
-        path, tmp = stem + ".png", stem + ".tmp.png"
-        if not cv2.imwrite(tmp, labels.astype(np.uint16)):
-            raise MaskError(f"could not write {tmp}")
-    else:
-        path, tmp = stem + ".npy", stem + ".tmp.npy"
-        np.save(tmp, labels.astype(np.int32))
-    os.replace(tmp, path)
+    path = stem + (".png" if max_label <= _PNG_MAX_LABEL else ".npy")
+    with atomic_write(path) as tmp:
+        if path.endswith(".npy"):
+            np.save(tmp, labels.astype(np.int32))
+        elif not cv2.imwrite(tmp, labels.astype(np.uint16)):
+            raise MaskError(f"could not write {path}")
     for ext in LABEL_MAP_EXTS:
         other = stem + ext
         if other != path and os.path.exists(other):
@@ -343,14 +343,12 @@ def perturb_label_maps(labels: torch.Tensor, generator: Any = None) -> torch.Ten
 
 
 def _read_rgb(path: str, size: Optional[Tuple[int, int]]) -> np.ndarray:
-    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    image = read_rgb_uint8(path)
     if image is None:
         raise MaskError(f"unreadable frame: {path}")
     if size is not None:
-        height, width = size
-        if image.shape[:2] != (height, width):
-            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(image[:, :, ::-1])
+        image = resize_image(image, size[1], size[0], mode="area")
+    return image
 
 
 class SLICMaskGenerator:
@@ -394,7 +392,7 @@ def generate_label_maps(frames: Sequence[str], data_path: str, mask_dir: str, ge
 
     if generator is None and source_mask_dir is None:
         raise MaskError("generate_label_maps needs a SAM generator or a source_mask_dir")
-    from .image_headers import HeaderProblem, label_map_header
+    from .io.image_headers import HeaderProblem, label_map_header
 
     counts = {"written": 0, "skipped": 0, "redone": 0, "max_label": 0}
     unique = list(dict.fromkeys(os.path.abspath(f) for f in frames))
@@ -451,7 +449,7 @@ def build_sam_generator(checkpoint: Optional[str], model_type: str = "vit_b", de
     import torch
     from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
 
-    from endoufm.pretrained.common import load_checkpoint_file, load_strict
+    from endoufm.networks.pretrained.common import load_checkpoint_file, load_strict
 
     if model_type not in sam_model_registry:
         raise MaskError(f"--model_type must be one of {sorted(sam_model_registry)}, got {model_type!r}")

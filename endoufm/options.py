@@ -21,7 +21,8 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 
 import yaml
 
-from .errors import EndoUFMError, disk_error
+from .errors import EndoUFMError
+from .io.atomic import write_json
 
 __all__ = [
     "GROUPS",
@@ -39,6 +40,10 @@ __all__ = [
     "load_config_file",
     "OptionsError",
     "check_options",
+    "BOOKKEEPING_OPTIONS",
+    "EXECUTION_OPTIONS",
+    "RESUME_MAY_CHANGE",
+    "GROUPING_IGNORES",
 ]
 
 
@@ -524,18 +529,7 @@ def options_from_dict(values: Dict[str, Any], groups: Iterable[str] = GROUPS.key
 
 def save_options(opts: argparse.Namespace, folder: str, name: str = "opts.json") -> str:
     """Write the resolved options as JSON (atomically) and return the file path."""
-    os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, name)
-    tmp = path + ".tmp"
-    try:
-        with open(tmp, "w") as f:
-            json.dump(vars(opts), f, indent=2, sort_keys=True)
-    except OSError as exc:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise disk_error(path, exc) from exc
-    os.replace(tmp, path)
-    return path
+    return write_json(os.path.join(folder, name), vars(opts), indent=2, sort_keys=True)
 
 
 # options older versions stored in opts.json that no longer exist and do not change a network: ignored on load
@@ -585,6 +579,23 @@ def resolve_device(opts: argparse.Namespace):
     if opts.device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(opts.device)
+
+
+BOOKKEEPING_OPTIONS = frozenset({
+    "resume", "overwrite", "debug", "config", "log_frequency", "save_frequency", "num_workers", "num_threads",
+    "device", "data_path", "log_dir", "model_name", "load_weights_folder", "skip_nonfinite",
+})
+"""Options that say where a run's data and outputs are and how it is run and logged, never what it computes."""
+
+EXECUTION_OPTIONS = frozenset({"checkpoint_sam", "optimized", "compile", "compile_backend", "sam_attention"})
+"""Exact-math execution switches: the same numbers by another route (docs/benchmarks.md)."""
+
+RESUME_MAY_CHANGE = BOOKKEEPING_OPTIONS | EXECUTION_OPTIONS | {"num_epochs", "max_steps", "mask_dir"}
+"""Options a ``--resume`` may change (where the data is, how long to train, how often to log or save, exact-math
+execution switches); any other option that differs from the run's ``opts.json`` is refused."""
+
+GROUPING_IGNORES = BOOKKEEPING_OPTIONS | {"seed"}
+"""Options that grouping runs by their ``opts.json`` ignores (seeds of one recipe form one group)."""
 
 
 def list_options(groups: Iterable[str] = GROUPS.keys()) -> List[str]:

@@ -31,12 +31,13 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from .errors import EndoUFMError, atomic_write
+from .errors import EndoUFMError
+from .io.atomic import atomic_write
+from .io.images import IMAGE_EXTENSIONS, read_rgb, resize_image
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "CAMERA_PRESETS", "PredictError", "add_predict_options",
            "iterate_frames", "resolve_intrinsics", "Predictor", "run_predict"]
 
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
 
 
@@ -91,8 +92,6 @@ def add_predict_options(p: argparse.ArgumentParser) -> None:
 
 
 def _read_image(path: str) -> np.ndarray:
-    from .datasets.base import read_rgb
-
     image = read_rgb(path)
     if image is None:
         raise PredictError(f"cannot read image {path}")
@@ -199,14 +198,6 @@ def resolve_intrinsics(intrinsics: Optional[Sequence[float]], normalized: bool, 
 # --------------------------------------------------------------------------------------------------
 
 
-def _resize(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """As the datasets resize frames: INTER_AREA when shrinking, bilinear when enlarging."""
-    if image.shape[1] == width and image.shape[0] == height:
-        return image
-    shrink = image.shape[1] > width or image.shape[0] > height
-    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-
-
 class Predictor:
     """A checkpoint's depth (and decomposition) network on RGB frames of any size."""
 
@@ -229,7 +220,7 @@ class Predictor:
 
         from .geometry import disp_to_depth
 
-        small = _resize(np.asarray(image, np.float32), self.width, self.height)
+        small = resize_image(np.asarray(image, np.float32), self.width, self.height)
         x = torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))).unsqueeze(0).to(self.device)
         out: Dict[str, np.ndarray] = {"image": small}
         with torch.no_grad():

@@ -29,11 +29,13 @@ import math
 import os
 import re
 import shlex
-import sys
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from .errors import EndoUFMError, atomic_write
+from .errors import EndoUFMError
+from .io.atomic import atomic_write
+from .options import GROUPING_IGNORES
+from .training.run_folder import best_weights_folder
 
 __all__ = [
     "Column",
@@ -54,7 +56,6 @@ __all__ = [
     "aggregate",
     "render_table",
     "render_runs_table",
-    "best_weights_folder",
     "train_command",
     "evaluation_commands",
     "render_experiments_doc",
@@ -428,11 +429,6 @@ def experiment_evaluations(name: str) -> List[str]:
 # ==================================================================================================
 
 SEED_PATTERN = re.compile(r"^(?P<name>.+?)_seed(?P<seed>\d+)$")
-# options that do not change what a run computes (grouping by opts.json ignores them)
-BOOKKEEPING_OPTIONS = frozenset({
-    "seed", "model_name", "log_dir", "data_path", "num_workers", "device", "num_threads", "config", "resume",
-    "log_frequency", "save_frequency", "skip_nonfinite", "load_weights_folder", "overwrite", "debug",
-})
 PATH_OPTIONS = frozenset({"depth_anything_ckpt", "medsam_ckpt", "pose_ckpt", "mask_dir"})
 
 
@@ -539,7 +535,7 @@ def find_runs(runs_dirs: Sequence[str] = (), run_dirs: Sequence[str] = (),
 def _opts_key(opts: Mapping[str, Any]) -> str:
     key = {}
     for k, v in opts.items():
-        if k in BOOKKEEPING_OPTIONS:
+        if k in GROUPING_IGNORES:
             continue
         if k in PATH_OPTIONS:
             v = os.path.basename(str(v)) if v else None
@@ -550,7 +546,7 @@ def _opts_key(opts: Mapping[str, Any]) -> str:
 def group_runs(runs: Sequence[RunResults], by: str = "name") -> Dict[str, List[RunResults]]:
     """Group repeated runs: ``by="name"``: ``<name>_seed<k>`` → ``<name>`` (other names are their own group);
     ``by="opts"``: runs whose ``opts.json`` agree apart from the seed and the bookkeeping options
-    (``BOOKKEEPING_OPTIONS``; checkpoint and mask paths compared by file name). Groups are named after their
+    (``options.GROUPING_IGNORES``; checkpoint and mask paths compared by file name). Groups are named after their
     first run's name without the seed suffix."""
     groups: Dict[str, List[RunResults]] = {}
     if by == "name":
@@ -743,27 +739,6 @@ def render_runs_table(groups: Mapping[str, Sequence[RunResults]], stem: str, fmt
 # ==================================================================================================
 # commands and the experiments document
 # ==================================================================================================
-
-
-def best_weights_folder(run_dir: str) -> str:
-    """The selected ``weights_N`` of a run: ``models/best.json`` (val-split selection by the Trainer), else
-    ``models/weights_last`` (with a warning on stderr). An error names what is missing."""
-    models = os.path.join(run_dir, "models")
-    best = os.path.join(models, "best.json")
-    if os.path.isfile(best):
-        with open(best) as f:
-            info = json.load(f)
-        if "weights" not in info:
-            raise ResultsError(f"{best}: expected a 'weights' entry (e.g. \"weights_23\"), got {sorted(info)}")
-        folder = os.path.join(models, info["weights"])
-        if not os.path.isdir(folder):
-            raise ResultsError(f"{best} selects {info['weights']}, but {folder} does not exist")
-        return folder
-    last = os.path.join(models, "weights_last")
-    if os.path.isdir(last):
-        print(f"warning: {best} not found (no val selection); using {last}", file=sys.stderr)
-        return last
-    raise ResultsError(f"{run_dir}: neither models/best.json nor models/weights_last exists (not a finished run?)")
 
 
 def _join(args: Sequence[str], indent: str = "    ", width: int = 100) -> str:

@@ -20,7 +20,6 @@ import json
 import math
 import os
 import random
-import shutil
 import time
 from typing import Any, Dict, Iterator, List, Optional, Tuple
 
@@ -34,7 +33,6 @@ from . import devices, geometry, losses
 from .checkpoints import (
     NETWORK_NAMES,
     build_seeded,
-    complete_folder,
     load_network_state,
     load_torch_file,
     rng_state,
@@ -43,26 +41,16 @@ from .checkpoints import (
 )
 from .datasets.splits import DatasetError
 from .distributed import convert_to_global_batchnorm
-from .errors import CheckpointNotFoundError, EndoUFMError, NonFiniteError, atomic_write, disk_error
-from .options import OptionsError, load_options, resolve_device, save_options
+from .errors import CheckpointNotFoundError, NonFiniteError, disk_error
+from .options import RESUME_MAY_CHANGE, OptionsError, load_options, resolve_device, save_options
+from .training.run_folder import RunFolder, RunFolderError, epoch_name
 
 
 class NonFiniteLossError(NonFiniteError):
     """A loss term became NaN or infinite; the message names the step and the terms."""
 
 
-class RunFolderError(EndoUFMError):
-    """The run folder holds another run (rerun without --resume), or --resume changes what trains."""
 
-
-RESUME_MAY_CHANGE = frozenset({
-    "resume", "overwrite", "debug", "config", "num_epochs", "max_steps", "log_frequency", "save_frequency",
-    "num_workers", "num_threads", "device", "data_path", "mask_dir", "log_dir", "model_name",
-    "load_weights_folder", "skip_nonfinite", "checkpoint_sam", "optimized", "compile", "compile_backend",
-    "sam_attention",
-})
-"""Options a ``--resume`` may change (where the data is, how long to train, how often to log or save, exact-math
-execution switches); any other option that differs from the run's ``opts.json`` is refused."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -263,7 +251,7 @@ def endoufm_losses(nets: Dict[str, nn.Module], inputs: Dict, outputs: Dict, opts
         if opts.lambda_mes > 0:
             l_mes = losses.mask_guided_smoothness(out[("disp", 0)], target, inputs[("mask", 0)],
                                                   variant=opts.mes_variant, min_pixels=opts.mes_min_pixels)
-        return losses.total_loss(per_scale, l_ds, l_mes, opts)
+        return losses.total_loss(per_scale, l_ds, l_mes, losses.LossWeights.from_options(opts))
 
 
 def format_val_line(epoch: int, result: Dict[str, float]) -> str:
@@ -393,8 +381,8 @@ class Trainer:
         torch.set_flush_denormal(True)  # saturated sigmoids make denormals that slow CPU steps 2-3x
         seed_everything(opts.seed)
 
-        self.run_dir = os.path.join(opts.log_dir, opts.model_name)
-        self.models_dir = os.path.join(self.run_dir, "models")
+        self.folder = RunFolder.of(opts.log_dir, opts.model_name)
+        self.run_dir, self.models_dir = self.folder.run_dir, self.folder.models_dir
         self.is_main = self.rank == 0
         self._prepare_run_folder()
 
@@ -484,12 +472,12 @@ class Trainer:
             if self.is_main:
                 is_best = self._select(epoch, val)
                 if (epoch + 1) % opts.save_frequency == 0 or is_best:  # the selected epoch is always kept
-                    self.save_checkpoint(os.path.join(self.models_dir, f"weights_{epoch}"))
+                    self.save_checkpoint(self.folder.epoch(epoch))
                 if is_best:  # the record after the checkpoint it names
                     self._write_best()
-                self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
+                self.save_checkpoint(self.folder.last)
         if done and self.is_main:
-            self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
+            self.save_checkpoint(self.folder.last)
         if self.is_main:
             skipped = f" ({self.skipped} more skipped: non-finite loss)" if self.skipped else ""
             print(f"training finished: {self.step - self.skipped} optimiser steps{skipped} in "
@@ -546,7 +534,7 @@ class Trainer:
                     self.skipped += 1
                     continue
                 if self.is_main:
-                    self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
+                    self.save_checkpoint(self.folder.last)
                 raise NonFiniteLossError(msg + f"; the weights before this step are in {self.models_dir}/weights_last "
                                          "(--skip_nonfinite skips such steps)")
             lr = self.optimizer.param_groups[0]["lr"]  # the rate this step used
@@ -556,7 +544,7 @@ class Trainer:
             record = self._reduce_terms(dict(terms, total=total.detach()))
             self.history.append(record)
             if self.is_main:
-                log_path = os.path.join(self.run_dir, "losses.jsonl")
+                log_path = self.folder.losses_log
                 try:
                     with open(log_path, "a") as f:
                         f.write(json.dumps(dict(record, step=self.step, epoch=self.epoch, lr=lr)) + "\n")
@@ -663,16 +651,14 @@ class Trainer:
         if key not in val or not math.isfinite(val[key]) or val.get("nonfinite_batches", 0):
             return False  # a value from non-finite outputs is never selected
         if self.best is None or val[key] < self.best["value"]:
-            self.best = {"epoch": epoch, "weights": f"weights_{epoch}", "criterion": f"val {key}",
+            self.best = {"epoch": epoch, "weights": epoch_name(epoch), "criterion": f"val {key}",
                          "value": val[key]}
             return True
         return False
 
     def _write_best(self) -> None:
         """``models/best.json`` (atomically), written after the checkpoint it names."""
-        with atomic_write(os.path.join(self.models_dir, "best.json")) as tmp:
-            with open(tmp, "w") as f:
-                json.dump(self.best, f, indent=2)
+        self.folder.write_best(self.best)
 
     def _selection_key(self, val: Dict[str, float]) -> str:
         """The val entry ``--selection_metric`` names: ``depth/abs_rel``, ``photometric``, ``depth_consistency``,
@@ -722,8 +708,8 @@ class Trainer:
                       training_state=self.training_state())
 
     def _resume(self, which: str) -> None:
-        requested = os.path.join(self.models_dir, "weights_last") if which == "last" else which
-        folder = complete_folder(requested)
+        requested = self.folder.last if which == "last" else which
+        folder = self.folder.resume_folder(which)
         if folder is None:
             raise CheckpointNotFoundError(f"--resume: {os.path.join(requested, 'training_state.pth')} not found "
                                           "(a training checkpoint has models/weights_last/training_state.pth)")
@@ -754,19 +740,10 @@ class Trainer:
         opts = self.opts
         if opts.resume:
             return
-        markers = [n for n in ("opts.json", "losses.jsonl", "models") if os.path.exists(os.path.join(self.run_dir, n))]
+        markers = self.folder.run_markers()
         if self.distributed:
             dist.barrier()  # every rank has looked before anything is deleted or written: they all decide alike
-        if markers and not getattr(opts, "overwrite", False):
-            raise RunFolderError(f"run folder {self.run_dir} already holds a run ({', '.join(markers)}): continue "
-                                 "it with --resume, start another with a new --model_name, or pass --overwrite to "
-                                 "delete it first")
-        if markers and "opts.json" not in markers:
-            raise RunFolderError(f"--overwrite: {self.run_dir} has no opts.json, so it does not look like an "
-                                 "EndoUFM run folder: not deleted (give another --model_name)")
-        if markers and self.is_main:
-            shutil.rmtree(self.run_dir)
-            print(f"--overwrite: deleted the previous run in {self.run_dir}")
+        self.folder.refuse_or_clear(markers, bool(getattr(opts, "overwrite", False)), delete=self.is_main)
         if self.distributed:
             dist.barrier()  # no rank writes into the folder before it is cleared
 
@@ -791,21 +768,7 @@ class Trainer:
     def _trim_losses_log(self) -> None:
         """Cut ``losses.jsonl`` back to the resumed step (the steps redone are logged again; a line cut by a
         kill is dropped)."""
-        path = os.path.join(self.run_dir, "losses.jsonl")
-        if not os.path.isfile(path):
-            return
-        kept = []
-        with open(path) as f:
-            for line in f:
-                try:
-                    record = json.loads(line)
-                except ValueError:
-                    continue
-                if isinstance(record, dict) and record.get("step", 0) <= self.step:
-                    kept.append(line if line.endswith("\n") else line + "\n")
-        with atomic_write(path) as tmp:
-            with open(tmp, "w") as f:
-                f.writelines(kept)
+        self.folder.trim_losses_log(self.step)
 
     def _snapshot_buffers(self) -> List[Tuple[torch.Tensor, torch.Tensor]]:
         """(buffer, copy) of every buffer of every network (BatchNorm statistics: ~10k numbers at paper size)."""
@@ -843,6 +806,6 @@ class Trainer:
                 text = text.rsplit("DatasetError: ", 1)[1].strip()
             saved = ""
             if self.is_main:
-                self.save_checkpoint(os.path.join(self.models_dir, "weights_last"))
+                self.save_checkpoint(self.folder.last)
                 saved = f"; weights_last saved after step {self.step}: fix the file, then continue with --resume"
             raise DatasetError(text + saved) from None

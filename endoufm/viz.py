@@ -139,7 +139,7 @@ def save_png(path: str, rgb: np.ndarray) -> str:
 
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    from .errors import atomic_write
+    from .io.atomic import atomic_write
 
     img = np.asarray(rgb)
     if img.ndim == 3:
@@ -293,11 +293,10 @@ def decomposition_figure(image: np.ndarray, reflectance: np.ndarray, shading: np
 
 def save_figure(fig, path: str, dpi: int = 100) -> str:
     """Write a matplotlib Figure as PNG atomically (temporary file, then rename); creates the folder."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp")
-    fig.savefig(tmp, dpi=dpi, format="png")
-    os.replace(tmp, path)
+    from .io.atomic import atomic_write
+
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
     return path
 
 
@@ -389,7 +388,7 @@ def write_ply(path: str, points: np.ndarray, colors: Optional[np.ndarray] = None
         "ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", "comment written by endoufm",
         f"element vertex {pts.shape[0]}", "property float x", "property float y", "property float z",
         "property uchar red", "property uchar green", "property uchar blue", "end_header"]) + "\n"
-    from .errors import atomic_write
+    from .io.atomic import atomic_write
 
     with atomic_write(path) as tmp, open(tmp, "wb") as f:
         f.write(header.encode("ascii"))

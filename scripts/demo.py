@@ -36,6 +36,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+from endoufm.io.atomic import write_text  # noqa: E402  (no torch: --help stays fast)
 
 STAGE_SECONDS: dict = {}
 """Wall-clock seconds of each stage of this demo run (``run(..., stage=...)``), in the order they ran."""
@@ -106,7 +107,7 @@ def main(argv=None) -> dict:
     # which a rerun of the demo replaces)
     from endoufm.checkpoints import NETWORK_NAMES, build_seeded, save_networks
     from endoufm.options import apply_num_threads, parse_options
-    from endoufm.results import best_weights_folder
+    from endoufm.training.run_folder import best_weights_folder
 
     opts = parse_options(common + ["--log_dir", runs, "--model_name", model])
     apply_num_threads(opts)
@@ -201,11 +202,7 @@ def write_summary(out: str, evaluated, labels, results, pose, selected: str, tra
         lines += [f"### {title}", "", f"![{title}]({os.path.relpath(path, out)})", ""]
     lines += ["Every visualised frame: `vis_<weights>/NNNNN_montage.png` (and `vis_<weights>/summary.md`); the "
               "untrained model's for comparison in `vis_weights_init/`."]
-    path = os.path.join(out, "summary.md")
-    with open(path + ".tmp", "w") as f:
-        f.write("\n".join(lines) + "\n")
-    os.replace(path + ".tmp", path)
-    return path
+    return write_text(os.path.join(out, "summary.md"), "\n".join(lines) + "\n")
 
 
 def _picked_montages(vis: str):

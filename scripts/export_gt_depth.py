@@ -2,7 +2,7 @@
 """Export the depth GT of a test split to one ``gt_depths.npz`` (key ``data``, N×h×w float32 mm, 0 = invalid).
 
 The maps are streamed into an uncompressed ``.npz`` one frame at a time (SCARED's 551 test frames are
-551×1024×1280 float32 = 2.9 GB, never held in memory); ``endoufm.npz_stream.NpzStreamReader`` and
+551×1024×1280 float32 = 2.9 GB, never held in memory); ``endoufm.io.npz_stream.NpzStreamReader`` and
 ``np.load`` read it. Each frame is read as the dataset's ``get_depth`` reads it (SCARED: ``scene_points``
 TIFF channel 0, left rows 0:1024, NaN → 0; Hamlyn: uint16 PNG mm; SERV-CT: uint16 / 256 mm, occlusions 0;
 EndoNeRF: see docs/datasets.md). Default output: ``gt_depths.npz`` beside the split file.

@@ -33,6 +33,7 @@ if ROOT not in sys.path:
 
 import cv2  # noqa: E402
 
+from endoufm.io.atomic import atomic_write  # noqa: E402
 from endoufm.options import new_parser, unify_booleans  # noqa: E402
 
 # the repository's splits/ folder (endoufm.datasets.splits.SPLITS_ROOT; the datasets, which load torch, are
@@ -98,10 +99,9 @@ def extract_video(video: str, out_dir: str, overwrite: bool, progress: bool = Fa
             if not overwrite and os.path.isfile(path):
                 continue
             left = frame[: frame.shape[0] // 2]
-            tmp = path[:-4] + ".tmp.png"
-            if not cv2.imwrite(tmp, left):
-                raise OSError(f"could not write {tmp}")
-            os.replace(tmp, path)
+            with atomic_write(path) as tmp:
+                if not cv2.imwrite(tmp, left):
+                    raise OSError(f"could not write {path}")
             if progress and count % 200 == 0:
                 print(f"    {count} frames", flush=True)
     finally:
@@ -127,10 +127,8 @@ def extract_members(archive: str, out_dir: str, kind: str, overwrite: bool) -> i
                 if not overwrite and os.path.isfile(target):
                     continue
                 src = tar.extractfile(member)
-                tmp = target + ".tmp"
-                with open(tmp, "wb") as dst:
+                with atomic_write(target) as tmp, open(tmp, "wb") as dst:
                     shutil.copyfileobj(src, dst, 16 << 20)
-                os.replace(tmp, target)
     except tarfile.TarError as exc:
         raise _dataset_error(f"{archive}: not a readable tar archive ({exc})") from None
     return count

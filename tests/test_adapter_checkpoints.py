@@ -11,8 +11,8 @@ import torch
 
 from endoufm.checkpoints import NETWORK_NAMES, build_seeded, load_network_state, load_networks, save_networks
 from endoufm.networks.depth_net import DepthNet
+from endoufm.networks.pretrained.depth_anything import official_view
 from endoufm.networks.sam_encoder import SAMImageEncoder
-from endoufm.pretrained.depth_anything import official_view
 
 
 def _fake_pretrained_files(folder):

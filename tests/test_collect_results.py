@@ -12,7 +12,6 @@ from endoufm.results import (
     PAPER_TABLES,
     ResultsError,
     aggregate,
-    best_weights_folder,
     find_runs,
     group_runs,
     load_result_json,
@@ -144,21 +143,6 @@ def test_single_files_attributed_to_runs():
     assert "my_lora_seed7" in text and "**10.923**" in text
     with pytest.raises(ResultsError, match="no run has a result named 'depth_hamlyn'"):
         render_runs_table(groups, "depth_hamlyn")
-
-
-def test_best_weights_folder(tmp_path, capsys):
-    run = tmp_path / "run"
-    (run / "models" / "weights_last").mkdir(parents=True)
-    assert best_weights_folder(str(run)) == str(run / "models" / "weights_last")
-    assert "best.json not found" in capsys.readouterr().err
-    (run / "models" / "weights_7").mkdir()
-    (run / "models" / "best.json").write_text(json.dumps({"epoch": 7, "weights": "weights_7", "val_total": 0.1}))
-    assert best_weights_folder(str(run)) == str(run / "models" / "weights_7")
-    (run / "models" / "best.json").write_text(json.dumps({"epoch": 9, "weights": "weights_9"}))
-    with pytest.raises(ResultsError, match="selects weights_9"):
-        best_weights_folder(str(run))
-    with pytest.raises(ResultsError, match="neither models/best.json"):
-        best_weights_folder(str(tmp_path / "missing"))
 
 
 def test_command_line(tmp_path, capsys):

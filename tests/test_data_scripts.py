@@ -11,8 +11,8 @@ import pytest
 from data_fixtures import make_hamlyn, make_scared, write_split
 
 from endoufm.datasets.scared import read_scene_points_depth, relative_gt_pose
+from endoufm.io.npz_stream import NpzStreamError, NpzStreamReader, NpzStreamWriter
 from endoufm.masks import load_label_map
-from endoufm.npz_stream import NpzStreamError, NpzStreamReader, NpzStreamWriter
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

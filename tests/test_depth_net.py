@@ -13,15 +13,15 @@ from endoufm.networks import depth_net as depth_net_module
 from endoufm.networks.adapters import find_adapters, merge_adapters
 from endoufm.networks.build import build_depth_net
 from endoufm.networks.depth_net import ADAPTER_TARGETS, DepthNet, depth_taps
-from endoufm.networks.vit import VIT_PRESETS, Attention, DinoVisionTransformer, set_attention_impl
-from endoufm.options import GROUPS, build_parser, load_config_file, options_from_dict
-from endoufm.pretrained.common import CheckpointKeyError
-from endoufm.pretrained.depth_anything import (
+from endoufm.networks.pretrained.common import CheckpointKeyError
+from endoufm.networks.pretrained.depth_anything import (
     IGNORED_PREFIXES,
     load_depth_anything_checkpoint,
     load_depth_anything_state,
     official_view,
 )
+from endoufm.networks.vit import VIT_PRESETS, Attention, DinoVisionTransformer, set_attention_impl
+from endoufm.options import GROUPS, build_parser, load_config_file, options_from_dict
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KEY_DIRS = [os.path.join(ROOT, "tests", "data", "checkpoint_keys"),

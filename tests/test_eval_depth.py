@@ -262,8 +262,8 @@ def test_ext_disp_count_and_size_errors(tmp_path):
 def test_depth_anything_relative_loads_official_layout_strictly(tmp_path):
     import json as _json
 
-    from endoufm.evaluation.zero_shot import DepthAnythingRelative, load_depth_anything_relative
-    from endoufm.pretrained.common import CheckpointKeyError
+    from endoufm.networks.depth_anything import DepthAnythingRelative, load_depth_anything_relative
+    from endoufm.networks.pretrained.common import CheckpointKeyError
 
     keys_file = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "checkpoint_keys",
                              "depth_anything_v1_vitb14.json")
@@ -317,7 +317,7 @@ def test_model_path_end_to_end(tmp_path, tiny_opts):
     from endoufm.checkpoints import load_networks
     from endoufm.datasets import build_dataset
     from endoufm.geometry import disp_to_depth
-    from endoufm.pretrained.common import CheckpointKeyError
+    from endoufm.networks.pretrained.common import CheckpointKeyError
 
     weights = _tiny_weights(tmp_path / "weights_0", tiny_opts)
     data = _tiny_scared(str(tmp_path / "data"), range(1, 4))
@@ -368,7 +368,7 @@ def test_model_path_end_to_end(tmp_path, tiny_opts):
 
 
 def test_baseline_path_end_to_end(tmp_path):
-    from endoufm.evaluation.zero_shot import DepthAnythingRelative
+    from endoufm.networks.depth_anything import DepthAnythingRelative
 
     data = _tiny_scared(str(tmp_path / "data"), range(1, 3))
     split = tmp_path / "test_files.txt"

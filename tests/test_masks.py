@@ -172,7 +172,7 @@ def test_build_sam_generator_loads_strictly(tmp_path):
     from segment_anything import SamAutomaticMaskGenerator
 
     from endoufm.masks import build_sam_generator
-    from endoufm.pretrained.common import CheckpointKeyError
+    from endoufm.networks.pretrained.common import CheckpointKeyError
 
     bad = str(tmp_path / "bad.pth")
     torch.save({"image_encoder.nope": torch.zeros(1)}, bad)

@@ -9,8 +9,8 @@ import torch
 from endoufm.networks.adjust import ShadingAdjustNet
 from endoufm.networks.build import build_adjust_net, build_pose_net
 from endoufm.networks.pose import POSE_PRESETS, PoseNet
-from endoufm.pretrained.common import CheckpointKeyError
-from endoufm.pretrained.resnet import load_resnet_pose_encoder
+from endoufm.networks.pretrained.common import CheckpointKeyError
+from endoufm.networks.pretrained.resnet import load_resnet_pose_encoder
 
 KEYS = os.path.join(os.path.dirname(__file__), "data", "checkpoint_keys", "torchvision_resnet18.json")
 

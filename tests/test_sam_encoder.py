@@ -13,9 +13,9 @@ from torch import nn
 
 from endoufm.networks import sam_encoder
 from endoufm.networks.adapters import attach_adapters, find_adapters
+from endoufm.networks.pretrained.common import CheckpointKeyError
+from endoufm.networks.pretrained.sam import load_sam_encoder
 from endoufm.networks.sam_encoder import SAM_PRESETS, SAMEncoderConfig, SAMImageEncoder, attention_fused
-from endoufm.pretrained.common import CheckpointKeyError
-from endoufm.pretrained.sam import load_sam_encoder
 
 KEYS = os.path.join(os.path.dirname(__file__), "data", "checkpoint_keys", "sam_vit_b__medsam_vit_b.json")
 

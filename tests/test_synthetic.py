@@ -9,7 +9,7 @@ from endoufm.datasets import build_dataset
 from endoufm.datasets.scared import SCARED_K, read_frame_pose, read_scene_points_depth, relative_gt_pose
 from endoufm.datasets.splits import read_split_file
 from endoufm.datasets.synthetic import make_synthetic_dataset
-from endoufm.npz_stream import NpzStreamReader
+from endoufm.io.npz_stream import NpzStreamReader
 from endoufm.options import options_from_dict
 
 

@@ -117,7 +117,7 @@ def export_gt_depths(dataset: MonoDataset, out_path: str, progress: bool = True)
     """
     from tqdm import tqdm
 
-    from endoufm.npz_stream import NpzStreamWriter
+    from endoufm.io.npz_stream import NpzStreamWriter
 
     first = dataset.get_depth(0)
     with NpzStreamWriter(out_path, "data", first.shape, np.float32, num_frames=len(dataset)) as writer:

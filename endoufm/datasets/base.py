@@ -21,11 +21,12 @@ import torchvision.transforms.functional as TF
 from torch.utils.data import Dataset
 from torchvision.transforms import ColorJitter
 
-from endoufm.datasets.splits import DatasetError, SplitLine
-from endoufm.image_headers import HeaderProblem, image_header, label_map_header
-from endoufm.masks import MaskError, find_label_map, load_label_map, mask_stem
+from ..io.image_headers import HeaderProblem, image_header, label_map_header
+from ..io.images import read_rgb, resize_image
+from ..masks import MaskError, find_label_map, load_label_map, mask_stem
+from .splits import DatasetError, SplitLine
 
-__all__ = ["MonoDataset", "DatasetError", "NUM_SCALES", "JITTER", "read_rgb", "normalised_K_to_scale",
+__all__ = ["MonoDataset", "DatasetError", "NUM_SCALES", "JITTER", "normalised_K_to_scale",
            "MAX_LISTED_PROBLEMS"]
 
 NUM_SCALES = 4
@@ -37,15 +38,6 @@ FLIP_PROB = 0.5
 MAX_LISTED_PROBLEMS = 10
 PROGRESS_MIN_FILES = 3000
 """The start-up check shows a progress bar on splits with at least this many frame files."""
-
-
-def read_rgb(path: str) -> Optional[np.ndarray]:
-    """Read an image as RGB float32 [0, 1] ``H×W×3`` (8- or 16-bit files); ``None`` if unreadable."""
-    image = cv2.imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
-    if image is None:
-        return None
-    scale = 65535.0 if image.dtype == np.uint16 else 255.0
-    return np.ascontiguousarray(image[:, :, ::-1], dtype=np.float32) / np.float32(scale)
 
 
 def normalised_K_to_scale(K: np.ndarray, width: int, height: int, scale: int) -> np.ndarray:
@@ -66,13 +58,6 @@ def _to_4x4(K: np.ndarray) -> np.ndarray:
     else:
         raise ValueError(f"intrinsics must be 3×3 or 4×4, got {K.shape}")
     return out
-
-
-def _resize(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    if image.shape[1] == width and image.shape[0] == height:
-        return image
-    shrink = image.shape[1] > width or image.shape[0] > height
-    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
 class MonoDataset(Dataset):
@@ -223,7 +208,7 @@ class MonoDataset(Dataset):
             raise DatasetError(f"{line.where()} ('{line.text()}'), frame {offset:+d}: {path} holds non-finite "
                                "pixel values (NaN or inf; a floating-point image?): frames must be 8- or 16-bit")
         image = self.crop(image, line)
-        return _resize(image, self.width, self.height)
+        return resize_image(image, self.width, self.height)
 
     def _load_mask(self, line: SplitLine, offset: int) -> np.ndarray:
         frame = self.frame_path(line, offset)
@@ -299,7 +284,7 @@ class MonoDataset(Dataset):
         """Verify, before any training step, that every file the split needs exists and is readable.
 
         Walks every line: all ``frame_ids`` frames and their label maps (if masks are enabled) — each read
-        from its header (``endoufm.image_headers``: readable, not truncated, not a float image, the size of
+        from its header (``endoufm.io.image_headers``: readable, not truncated, not a float image, the size of
         the other files of its folder, a size ``image_size_problem`` accepts; no full decode), the depth GT
         (if ``check_depth``), the intrinsics; then decodes the first frame and checks its size. Raises one
         ``DatasetError`` listing up to 10 problems (split file and line number, the missing path, the

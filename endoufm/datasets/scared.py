@@ -31,8 +31,9 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from endoufm.datasets.base import MonoDataset
-from endoufm.datasets.splits import DatasetError, SplitLine
+from ..io.atomic import atomic_write
+from .base import MonoDataset
+from .splits import DatasetError, SplitLine
 
 __all__ = [
     "LAYOUT_PRESETS",
@@ -295,8 +296,6 @@ def export_gt_poses(dataset: SCAREDDataset, out_path: str) -> str:
     """Write the GT relative poses of a pose-sequence split (``N×4×4`` float32, key ``data``, mm) as
     ``np.savez`` does, atomically; returns the path (``scripts/export_gt_pose.py``)."""
     poses = dataset.gt_poses()
-    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
-    tmp = out_path + ".tmp.npz"
-    np.savez(tmp, data=poses)
-    os.replace(tmp, out_path)
+    with atomic_write(out_path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, data=poses)
     return out_path

@@ -21,7 +21,8 @@ import re
 from dataclasses import dataclass
 from typing import List, Optional
 
-from endoufm.errors import EndoUFMError
+from ..errors import EndoUFMError
+from ..io.atomic import write_text
 
 __all__ = [
     "DatasetError",
@@ -109,16 +110,11 @@ def read_split_file(path: str) -> List[SplitLine]:
 
 def write_split_file(path: str, lines) -> None:
     """Write ``(folder, frame, side)`` tuples (or ``SplitLine`` s) tab-separated, LF endings, atomically."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="\n") as f:
-        for item in lines:
-            if isinstance(item, SplitLine):
-                folder, frame, side = item.folder, item.frame, item.side
-            else:
-                folder, frame, side = item
-            f.write(f"{folder}\t{int(frame)}\t{side}\n")
-    os.replace(tmp, path)
+    rows = []
+    for item in lines:
+        folder, frame, side = (item.folder, item.frame, item.side) if isinstance(item, SplitLine) else item
+        rows.append(f"{folder}\t{int(frame)}\t{side}\n")
+    write_text(path, "".join(rows), newline="\n")
 
 
 def resolve_split_folder(value: str, splits_root: str = SPLITS_ROOT) -> str:

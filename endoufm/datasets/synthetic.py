@@ -25,7 +25,6 @@ convention of the loader: pixel (u, v) looks along K⁻¹[u, v, 1]).
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass
@@ -34,8 +33,9 @@ from typing import Any, Dict, List, Optional, Tuple
 import cv2
 import numpy as np
 
-from endoufm.datasets.scared import SCARED_K
-from endoufm.datasets.splits import write_split_file
+from ..io.atomic import atomic_write, write_json
+from .scared import SCARED_K
+from .splits import write_split_file
 
 __all__ = ["make_synthetic_dataset", "SurfaceScene", "make_texture", "render_view", "camera_path"]
 
@@ -328,20 +328,12 @@ def _write_tiff_points(path: str, points: np.ndarray) -> None:
     h = points.shape[0]
     stacked = np.full((2 * h,) + points.shape[1:], np.nan, np.float32)
     stacked[:h] = points
-    tmp = path[:-5] + ".tmp.tiff"
     # OpenCV stores BGR order: reverse so the file holds X, Y, Z (channel 0 = Z when OpenCV reads it back)
-    ok = cv2.imwrite(tmp, np.ascontiguousarray(stacked[..., ::-1]),
-                     [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_ADOBE_DEFLATE])
-    if not ok:
-        raise OSError(f"could not write {tmp}")
-    os.replace(tmp, path)
-
-
-def _write_json(path: str, data: Dict[str, Any]) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(data, f)
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        ok = cv2.imwrite(tmp, np.ascontiguousarray(stacked[..., ::-1]),
+                         [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_ADOBE_DEFLATE])
+        if not ok:
+            raise OSError(f"could not write {path}")
 
 
 def make_synthetic_dataset(out_dir: str, num_sequences: int, frames_per_sequence: int, height: int = 256,
@@ -409,14 +401,13 @@ def make_synthetic_dataset(out_dir: str, num_sequences: int, frames_per_sequence
             noise_rng = np.random.default_rng([int(seed), s_index, k, 1])
             image, points = render_view(scene, cam_to_scene[k], rays, noise_rng, lighting)
             frame = k + 1
-            tmp = os.path.join(image_dir, f"{frame:010d}.tmp.png")
-            if not cv2.imwrite(tmp, image[:, :, ::-1]):
-                raise OSError(f"could not write {tmp}")
-            os.replace(tmp, os.path.join(image_dir, f"{frame:010d}.png"))
+            with atomic_write(os.path.join(image_dir, f"{frame:010d}.png")) as tmp:
+                if not cv2.imwrite(tmp, image[:, :, ::-1]):
+                    raise OSError(f"could not write frame {frame} in {image_dir}")
             if frame in want_points:
                 _write_tiff_points(os.path.join(points_dir, f"scene_points{k:06d}.tiff"), points)
             world_to_cam = np.linalg.inv(cam_to_scene[k]) @ world
-            _write_json(os.path.join(pose_dir, f"frame_data{k:06d}.json"),
+            write_json(os.path.join(pose_dir, f"frame_data{k:06d}.json"),
                         {"camera-pose": world_to_cam.tolist(), "camera-calibration": calibration})
             frames_total += 1
         if progress:

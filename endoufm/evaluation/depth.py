@@ -33,7 +33,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ..errors import EndoUFMError, atomic_write, disk_error
+from ..errors import EndoUFMError, disk_error
+from ..io.atomic import atomic_write, write_text
 
 __all__ = [
     "METRIC_NAMES",
@@ -505,7 +506,7 @@ class _NpyFrames:
             raise DepthEvalError(f"--ext_disp_to_eval: file not found: {path}")
         self.path = path
         if path.endswith(".npz"):
-            from ..npz_stream import NpzStreamReader
+            from ..io.npz_stream import NpzStreamReader
 
             self._arr = NpzStreamReader(path, key="data")
             shape = tuple(self._arr.shape)
@@ -641,13 +642,7 @@ def write_visualization_summary(folder: str, summary: Dict[str, Optional[float]]
     lines += ["Per frame in this folder: `NNNNN_montage.png`, `NNNNN_depth.png`, `NNNNN_gt.png`, `NNNNN_abs_rel.png`, "
               "`NNNNN_input.png`, and the raw arrays `NNNNN_depth.npy` (aligned prediction), `NNNNN_gt.npy`, "
               "`NNNNN_abs_rel.npy` (float32, GT size, NaN = no GT)."]
-    os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, "summary.md")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write("\n".join(lines) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text(os.path.join(folder, "summary.md"), "\n".join(lines) + "\n")
 
 
 def _predictions(cli, opts, dataset, device):
@@ -663,7 +658,7 @@ def _predictions(cli, opts, dataset, device):
     from ..geometry import disp_to_depth
 
     if cli.baseline:
-        from .zero_shot import load_depth_anything_relative, preprocess_for_depth_anything
+        from ..networks.depth_anything import load_depth_anything_relative, preprocess_for_depth_anything
 
         if not opts.depth_anything_ckpt:
             raise DepthEvalError("--baseline depth_anything needs --depth_anything_ckpt (an official "
@@ -737,7 +732,7 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
     names = [ln.text() for ln in lines] if lines is not None else None
 
     if gt_file is not None:
-        from ..npz_stream import NpzStreamReader
+        from ..io.npz_stream import NpzStreamReader
 
         gt_reader = NpzStreamReader(gt_file, key="data")
         num_gt = len(gt_reader)

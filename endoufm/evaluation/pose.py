@@ -26,7 +26,8 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from ..errors import EndoUFMError, atomic_write
+from ..errors import EndoUFMError
+from ..io.atomic import atomic_write
 
 __all__ = [
     "POSE_SUMMARY_KEYS",

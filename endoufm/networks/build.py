@@ -74,7 +74,7 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
                    train_dpt=bool(opts.train_dpt), imagenet_normalize=bool(opts.depth_imagenet_normalize),
                    train_encoder=bool(opts.train_depth_encoder), head_padding=opts.disp_head_padding)
     if opts.depth_anything_ckpt:
-        from ..pretrained.depth_anything import load_depth_anything_checkpoint
+        from .pretrained.depth_anything import load_depth_anything_checkpoint
 
         load_depth_anything_checkpoint(net, opts.depth_anything_ckpt)
     net.attach_adapters(opts.depth_adapter, rank=opts.adapter_rank, alpha=opts.adapter_alpha,
@@ -108,7 +108,7 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
     if len(size) != 2 or any(s <= 0 or s % 16 for s in size):
         raise ValueError(f"option sam_input_size: expected two positive multiples of 16 (H W), got {size}")
     if opts.medsam_ckpt:
-        from endoufm.pretrained.sam import load_sam_encoder
+        from endoufm.networks.pretrained.sam import load_sam_encoder
 
         load_sam_encoder(encoder, opts.medsam_ckpt)
     net = DecompositionNet(
@@ -131,7 +131,7 @@ def build_pose_net(opts: argparse.Namespace) -> nn.Module:
         raise ValueError(f"option pose_encoder: {opts.pose_encoder!r} is not one of {sorted(POSE_PRESETS)}")
     net = PoseNet(opts.pose_encoder)
     if opts.pose_ckpt:
-        from endoufm.pretrained.resnet import load_resnet_pose_encoder
+        from endoufm.networks.pretrained.resnet import load_resnet_pose_encoder
 
         load_resnet_pose_encoder(net, opts.pose_ckpt)
     return freeze_for_training(net)

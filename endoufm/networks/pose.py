@@ -3,7 +3,7 @@
 The encoder is torchvision's ResNet (built as monodepth2's ``ResNetMultiImageInput``), so it has its key
 layout (``conv1``, ``bn1``, ``layer1..4.N.{conv1,bn1,conv2,bn2,downsample.0,downsample.1}``), with a 6-channel
 ``conv1`` so that an ImageNet ``resnet18-*.pth`` loads
-(``endoufm.pretrained.resnet``: conv1 duplicated along the input channels and halved). No input
+(``endoufm.networks.pretrained.resnet``: conv1 duplicated along the input channels and halved). No input
 normalisation (as the authors' IID-SfMLearner lineage).
 
 Decoder (monodepth2 ``PoseDecoder`` with ``num_input_features=1, num_frames_to_predict_for=2``, the way

@@ -17,7 +17,7 @@ from typing import IO, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .errors import EndoUFMError
+from ..errors import EndoUFMError
 
 __all__ = ["NpzStreamWriter", "NpzStreamReader", "NpzStreamError"]
 

@@ -2,7 +2,7 @@
 
 The files are plain SAM state dicts: ``image_encoder.*`` (loaded, prefix removed), ``prompt_encoder.*`` and
 ``mask_decoder.*`` (ignored by name). Any other key, any missing encoder key and any shape mismatch is an
-error listing them (``endoufm.pretrained.common.load_strict``). The position embedding and the
+error listing them (``endoufm.networks.pretrained.common.load_strict``). The position embedding and the
 relative-position tables are loaded at their pretraining sizes; the encoder resizes them on the fly.
 An encoder that already carries adapters loads too: a checkpoint ``X.weight`` goes to the adapter's
 ``X.base.weight`` and the adapter's own tensors keep their initialisation.

@@ -3,7 +3,7 @@
 ``conv1.weight`` (64×3×7×7) is duplicated along the input channels and halved (64×6×7×7), so that the
 encoder on ``[x, x]`` equals the ImageNet trunk on ``x``. ``fc.*`` is ignored by name; ``*.num_batches_tracked``
 may be absent (torchvision's older releases lack them; the module keeps its own). Everything else must fit
-exactly (``endoufm.pretrained.common.load_strict``).
+exactly (``endoufm.networks.pretrained.common.load_strict``).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ from typing import Dict, Iterable, Mapping, Optional
 import torch
 from torch import nn
 
-from ..errors import CheckpointError, CheckpointNotFoundError
+from ...errors import CheckpointError, CheckpointNotFoundError
 
 
 class CheckpointKeyError(CheckpointError):

@@ -21,7 +21,7 @@ from typing import Dict, List, Mapping, Set, Tuple, Union
 import torch
 from torch import nn
 
-from ..networks.adapters import Adapter
+from ..adapters import Adapter
 from .common import CheckpointKeyError, load_checkpoint_file, load_strict
 
 __all__ = ["IGNORED_PREFIXES", "official_view", "load_depth_anything_state", "load_depth_anything_checkpoint"]

@@ -20,10 +20,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..networks.depth_net import IMAGENET_MEAN, IMAGENET_STD, depth_taps
-from ..networks.dpt import DPT_PRESETS, DPTReassembleFusion
-from ..networks.vit import VIT_PRESETS, DinoVisionTransformer
-from ..pretrained.common import CheckpointKeyError, load_checkpoint_file, load_strict
+from .depth_net import IMAGENET_MEAN, IMAGENET_STD, depth_taps
+from .dpt import DPT_PRESETS, DPTReassembleFusion
+from .pretrained.common import CheckpointKeyError, load_checkpoint_file, load_strict
+from .vit import VIT_PRESETS, DinoVisionTransformer
 
 __all__ = ["DepthAnythingRelative", "depth_anything_input_size", "preprocess_for_depth_anything",
            "load_depth_anything_relative"]
