@@ -1,4 +1,4 @@
-"""Camera geometry for view synthesis (monodepth2 conventions, REFERENCE §4).
+"""Camera geometry for view synthesis (monodepth2 conventions, paper §III-C; docs/architecture.md).
 
 Everything here works for any batch size, image size, device and dtype; nothing is precomputed for a fixed
 batch. Conventions:
@@ -35,7 +35,7 @@ __all__ = [
 
 
 def disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Sigmoid disparity → (scaled disparity, depth) (monodepth2, REFERENCE §2).
+    """Sigmoid disparity → (scaled disparity, depth) (monodepth2; paper §III-A).
 
     ``scaled = 1/max_depth + (1/min_depth − 1/max_depth)·disp``, ``depth = 1/scaled``.
     ``disp``: any shape, values in [0, 1]; returns two tensors of the same shape (depth in [min, max]).
@@ -135,7 +135,7 @@ def get_translation_matrix(translation: torch.Tensor) -> torch.Tensor:
 
 def transformation_from_parameters(axisangle: torch.Tensor, translation: torch.Tensor,
                                    invert: bool = False) -> torch.Tensor:
-    """Pose-net output → ``B×4×4`` transform (monodepth2 semantics, REFERENCE §4).
+    """Pose-net output → ``B×4×4`` transform (monodepth2 semantics, paper §III-C).
 
     ``invert=False``: ``M = T(t) · R(a)``; ``invert=True``: ``M = R(a)ᵀ · T(−t)``, the exact inverse of the
     former. The caller inverts for sources f < 0 (pair [I_f, I_0]) and not for f > 0 (pair [I_0, I_f]), so
@@ -157,7 +157,7 @@ def warp(image: torch.Tensor, grid: torch.Tensor, padding_mode: str = "border") 
 
 
 def valid_mask(grid: torch.Tensor) -> torch.Tensor:
-    """Valid-projection mask ``B×1×H×W`` float {0, 1}, detached (REFERENCE §4, as ref computes it).
+    """Valid-projection mask ``B×1×H×W`` float {0, 1}, detached (as the authors' code computes it: docs/paper_vs_code.md).
 
     ``M = mean_c(grid_sample(ones, grid, padding "zeros", bilinear, align_corners=True)) > 0``: a pixel is
     valid when any of its four bilinear neighbours lies inside the source image, i.e. for a source position
@@ -183,7 +183,7 @@ def source_grid(disp: torch.Tensor, K: torch.Tensor, inv_K: torch.Tensor, T: tor
                 min_depth: float, max_depth: float, height: int, width: int) -> Tuple[torch.Tensor, torch.Tensor]:
     """Target disparity at any scale → (sampling grid into the source ``B×H×W×2``, depth ``B×1×H×W``).
 
-    REFERENCE §4: upsample ``disp`` (``B×1×h×w``) to the full ``height×width`` (bilinear, align_corners=True),
+    As the authors' code (docs/paper_vs_code.md): upsample ``disp`` (``B×1×h×w``) to the full ``height×width`` (bilinear, align_corners=True),
     depth = disp_to_depth, then ``project(backproject(depth, inv_K), K, T)``. ``K``, ``inv_K`` are the
     full-resolution intrinsics (``("K", 0)``), ``T`` the target→source transform.
     """

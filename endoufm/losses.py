@@ -1,10 +1,10 @@
-"""Every loss term of EndoUFM, named after the paper's symbols (paper §III-D, eqs. (3)–(7); REFERENCE §4–5).
+"""Every loss term of EndoUFM, named after the paper's symbols (paper §III-C, eqs. (3)–(7)).
 
 Symbols: I_t target frame, I_s source frame, R / S reflectance (``B×3×H×W``) / shading (``B×1×H×W``) from the
 decomposition net, M_s the valid-projection mask of a source (``B×1×H×W`` float {0, 1}, detached), Φ_L the
 shading adjustment net. All terms are computed at full resolution; a scalar is a 0-dim tensor.
 
-The total as the authors' code computes it (REFERENCE §5), with S scales and the sources s ∈ {−1, +1}::
+The total as the authors' code computes it (docs/paper_vs_code.md), with S scales and the sources s ∈ {−1, +1}::
 
     total = (1/S) Σ_scale [λ_ms·L_ms(scale) + λ_a·L_a(scale) + λ_ds·L_ds] + c·λ_mes·L_mes,
     c = 1/S if mes_scale_by_num_scales else 1,
@@ -64,7 +64,7 @@ AUTOMASK_NOISE_STD = 1e-5  # monodepth2: identity errors + N(0, 1e-5²) break ti
 def ssim_loss(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Per-pixel SSIM dissimilarity ``clamp((1 − SSIM(x, y))/2, 0, 1)``, ``B×C×H×W`` → ``B×C×H×W``.
 
-    monodepth2's SSIM (REFERENCE §5): local statistics by 3×3 mean pooling on reflection-padded inputs
+    monodepth2's SSIM: local statistics by 3×3 mean pooling on reflection-padded inputs
     (population variances), C1 = 0.01², C2 = 0.03² (images in [0, 1]). The ``(1 − SSIM)/2`` term of paper
     eqs. (4), (5).
     """
@@ -85,7 +85,7 @@ def ssim_loss(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 def photometric_error(pred: torch.Tensor, target: torch.Tensor, ssim_weight: float = 0.85) -> torch.Tensor:
     """pe(pred, target) ``B×1×H×W`` = α·mean_c SSIM_loss + (1 − α)·mean_c |pred − target|, α = ``ssim_weight``.
 
-    The per-pixel form of paper eqs. (4), (5) (α = 0.85); REFERENCE §5 ``pe``. Inputs ``B×C×H×W``.
+    The per-pixel form of paper eqs. (4), (5) (α = 0.85): ``pe``. Inputs ``B×C×H×W``.
     """
     l1 = (pred - target).abs().mean(1, keepdim=True)
     if ssim_weight == 0:
@@ -107,7 +107,7 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 def decomposition_loss(image: torch.Tensor, reflectance: torch.Tensor, shading: torch.Tensor,
                        ssim_weight: float = 0.85) -> torch.Tensor:
-    """L_ds of one frame (paper eq. (4)): ``mean(pe(I, R·S))``, unmasked (REFERENCE §5).
+    """L_ds of one frame (paper eq. (4)): ``mean(pe(I, R·S))``, unmasked (as the authors' code).
 
     ``image``, ``reflectance``: ``B×3×H×W``; ``shading``: ``B×1×H×W`` (broadcast over channels). Scalar.
     """
@@ -126,7 +126,7 @@ def decomposition_loss_frames(images: Sequence[torch.Tensor], reflectances: Sequ
 
 
 def reflectance_alignment_loss(R_t: torch.Tensor, R_s_warped: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """L_a for one source (paper eq. (3), ‖R_t − R_{s→t}‖₁): ``Σ(mean_c|R_t − R̂_s|·M_s)/ΣM_s`` (REFERENCE §5).
+    """L_a for one source (paper eq. (3), ‖R_t − R_{s→t}‖₁): ``Σ(mean_c|R_t − R̂_s|·M_s)/ΣM_s``.
 
     ``R_t``, ``R_s_warped``: ``B×3×H×W``; ``valid``: ``B×1×H×W``. Scalar (sums over the whole batch).
     """
@@ -135,7 +135,7 @@ def reflectance_alignment_loss(R_t: torch.Tensor, R_s_warped: torch.Tensor, vali
 
 def synthesis_loss(I_t: torch.Tensor, I_hat: torch.Tensor, valid: torch.Tensor,
                    ssim_weight: float = 0.85) -> torch.Tensor:
-    """L_ms for one source (paper eq. (5)): ``Σ(pe(I_t, Î_{s→t})·M_s)/ΣM_s`` (REFERENCE §5).
+    """L_ms for one source (paper eq. (5)): ``Σ(pe(I_t, Î_{s→t})·M_s)/ΣM_s``.
 
     ``I_t``, ``I_hat``: ``B×3×H×W``; ``valid``: ``B×1×H×W``. Scalar (sums over the whole batch).
     """
@@ -146,7 +146,7 @@ def synthesize_target(R_s_warped: torch.Tensor, S_s_warped: torch.Tensor, I_t: t
                       I_s_warped: torch.Tensor, valid: torch.Tensor,
                       adjust_net: Callable[[torch.Tensor], torch.Tensor],
                       detach_adjust_input: bool = False) -> Dict[str, torch.Tensor]:
-    """Î_{s→t} through the shading adjustment Φ_L (REFERENCE §4, IID-SfMLearner's mapping synthesis).
+    """Î_{s→t} through the shading adjustment Φ_L (paper §III-C, IID-SfMLearner's mapping synthesis).
 
     ``ΔS = Φ_L(|I_t − Î_s| ⊙ M_s)``, ``S' = clamp(Ŝ_s + ΔS, 0, 1)``, ``Î_{s→t} = R̂_s ⊙ S'`` (S broadcast over
     channels), with R̂_s, Ŝ_s, Î_s the source reflectance ``B×3×H×W``, shading ``B×1×H×W`` and image
@@ -172,7 +172,7 @@ def source_terms(disp: torch.Tensor, K: torch.Tensor, inv_K: torch.Tensor, T: to
                  I_t: torch.Tensor, R_t: torch.Tensor, I_s: torch.Tensor, R_s: torch.Tensor, S_s: torch.Tensor,
                  adjust_net: Callable[[torch.Tensor], torch.Tensor], min_depth: float, max_depth: float,
                  ssim_weight: float = 0.85, detach_adjust_input: bool = False) -> Dict[str, torch.Tensor]:
-    """One source at one scale, end to end (REFERENCE §4–5): warp, valid mask, synthesis, L_ms, L_a.
+    """One source at one scale, end to end (paper §III-C, eqs. (3), (5)): warp, valid mask, synthesis, L_ms, L_a.
 
     ``disp``: target disparity at the scale (``B×1×h×w``); ``K``, ``inv_K``: full-resolution ``B×4×4``;
     ``T``: target→source ``B×4×4``; ``I_t``, ``R_t``, ``I_s``, ``R_s``: ``B×3×H×W``; ``S_s``: ``B×1×H×W``.
@@ -218,7 +218,7 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tens
     """monodepth2's ``get_smooth_loss``: mean(|∂x d|e^{−|∂x I|}) + mean(|∂y d|e^{−|∂y I|}), scalar.
 
     ``disp`` ``B×1×H×W`` as given (monodepth2 passes disp / per-image mean), ``image`` ``B×3×H×W``. Ref computes
-    it but does not add it to the total (REFERENCE §5); kept for comparison and diagnostics.
+    it but does not add it to the total (docs/paper_vs_code.md); kept for comparison and diagnostics.
     """
     term_x, term_y = _gradient_terms(disp, image)
     return term_x.mean() + term_y.mean()
@@ -226,7 +226,7 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tens
 
 def mask_guided_smoothness(disp: torch.Tensor, image: torch.Tensor, labels: torch.Tensor,
                            variant: str = "reference", min_pixels: int = 10) -> torch.Tensor:
-    """L_mes, the mask-guided edge-aware smoothness (paper eq. (6); REFERENCE §5). Scalar.
+    """L_mes, the mask-guided edge-aware smoothness (paper eq. (6)). Scalar.
 
     Inputs: ``disp`` ``B×1×H×W`` (the finest disparity, scale 0), ``image`` ``B×3×H×W`` (I_t), ``labels``
     ``B×H×W`` int64 label map (≥ 0; one region per value; from SAM's automatic mask generator).
@@ -304,7 +304,7 @@ class LossWeights:
 
 def total_loss(per_scale: Sequence[Mapping[str, torch.Tensor]], ds: torch.Tensor, mes: Optional[torch.Tensor],
                weights: LossWeights) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
-    """The training objective (paper eq. (7), as the authors' code weights it, REFERENCE §5).
+    """The training objective (paper eq. (7), as the authors' code weights it: docs/paper_vs_code.md).
 
     ``per_scale``: one ``dict(ms=L_ms(scale), a=L_a(scale))`` per scale (each the mean over the sources);
     ``ds``: L_ds (computed once; scale-independent); ``mes``: L_mes, or None when ``weights.lambda_mes == 0``

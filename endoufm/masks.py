@@ -23,7 +23,6 @@ from __future__ import annotations
 import os
 import zlib
 from typing import (
-    TYPE_CHECKING,
     Any,
     Callable,
     Dict,
@@ -38,13 +37,15 @@ from typing import (
 
 import cv2
 import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
 
 from .errors import EndoUFMError
 from .io.atomic import atomic_write
+from .io.image_headers import HeaderProblem, label_map_header
 from .io.images import read_rgb_uint8, resize_image
-
-if TYPE_CHECKING:  # torch is imported where the online perturbation runs
-    import torch
+from .networks.pretrained.common import load_checkpoint_file, load_strict
 
 __all__ = [
     "MaskError",
@@ -89,7 +90,7 @@ def _segmentation(mask: Mapping[str, Any], index: int) -> np.ndarray:
         if isinstance(counts, (str, bytes)):
             raise MaskError(f"mask {index}: compressed COCO RLE is not supported; run the generator with "
                             f"output_mode='binary_mask' or 'uncompressed_rle'")
-        from segment_anything.utils.amg import rle_to_mask
+        from segment_anything.utils.amg import rle_to_mask  # optional package (.[sam])
 
         return rle_to_mask(dict(seg)).astype(bool)
     seg = np.asarray(seg)
@@ -254,14 +255,12 @@ MASK_PERTURBATIONS = ("none", "online")
 
 def dilate_labels(ids: torch.Tensor, kernel: int) -> torch.Tensor:
     """Max-pool of the label ids (``k×k``, stride 1, padding ``k//2``): ``B×H×W`` int64 → ``B×H×W`` int64."""
-    import torch.nn.functional as F
 
     return F.max_pool2d(ids[:, None].double(), kernel, stride=1, padding=kernel // 2)[:, 0].to(ids.dtype)
 
 
 def erode_labels(ids: torch.Tensor, kernel: int) -> torch.Tensor:
     """``−max-pool(−ids)`` (a min-pool of the label ids), same window as ``dilate_labels``."""
-    import torch.nn.functional as F
 
     return (-F.max_pool2d(-ids[:, None].double(), kernel, stride=1, padding=kernel // 2))[:, 0].to(ids.dtype)
 
@@ -280,13 +279,11 @@ class MaskPerturbation(NamedTuple):
 
 def _randint(low: int, high: int, generator: Any) -> int:
     """An integer in ``low .. high-1`` (``random.randint(low, high-1)``; torch RNG)."""
-    import torch
 
     return int(torch.randint(low, high, (1,), generator=generator))
 
 
 def _rand(generator: Any) -> float:
-    import torch
 
     return float(torch.rand((), generator=generator))
 
@@ -317,7 +314,6 @@ def draw_mask_perturbation(height: int, width: int, generator: Any = None) -> Ma
 def apply_mask_perturbation(labels: torch.Tensor, op: MaskPerturbation) -> torch.Tensor:
     """``labels`` ``B×H×W`` int64 → perturbed copy: dilate/erode every map with ``op.kernel``, then paint each
     block into every map with id ``max(labels of the whole batch so far) + id_offset`` (a new region)."""
-    import torch
 
     with torch.no_grad():
         out = labels
@@ -361,7 +357,7 @@ class SLICMaskGenerator:
         self.n_segments, self.compactness, self.seed = int(n_segments), float(compactness), int(seed)
 
     def generate(self, rgb: np.ndarray) -> List[Dict[str, Any]]:
-        from skimage.segmentation import slic
+        from skimage.segmentation import slic  # heavy import (~0.5 s): only the SLIC stand-in needs it
 
         segments = slic(rgb, n_segments=self.n_segments, compactness=self.compactness, start_label=1,
                         channel_axis=-1)
@@ -388,12 +384,8 @@ def generate_label_maps(frames: Sequence[str], data_path: str, mask_dir: str, ge
     set). Frames whose map exists and is a readable, complete label map (header check, no full decode) are
     skipped unless ``overwrite``; a broken one (empty, truncated, not a label map) is made again (``redone``).
     """
-    from tqdm import tqdm
-
     if generator is None and source_mask_dir is None:
         raise MaskError("generate_label_maps needs a SAM generator or a source_mask_dir")
-    from .io.image_headers import HeaderProblem, label_map_header
-
     counts = {"written": 0, "skipped": 0, "redone": 0, "max_label": 0}
     unique = list(dict.fromkeys(os.path.abspath(f) for f in frames))
     for frame in tqdm(unique, desc="label maps", unit="frame", disable=not progress):
@@ -434,7 +426,7 @@ SAM_INSTALL_HINT = 'segment-anything is not installed; SAM mask generation needs
 def require_segment_anything() -> None:
     """Raise ``MaskError`` (one line, with the install command) when ``segment_anything`` cannot be imported."""
     try:
-        import segment_anything  # noqa: F401
+        import segment_anything  # noqa: F401  (optional package: is it installed?)
     except ImportError as exc:
         raise MaskError(SAM_INSTALL_HINT) from exc
 
@@ -446,10 +438,7 @@ def build_sam_generator(checkpoint: Optional[str], model_type: str = "vit_b", de
     ``checkpoint=None`` builds random weights (only useful for testing the pipeline).
     """
     require_segment_anything()
-    import torch
-    from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
-
-    from endoufm.networks.pretrained.common import load_checkpoint_file, load_strict
+    from segment_anything import SamAutomaticMaskGenerator, sam_model_registry  # optional package (.[sam])
 
     if model_type not in sam_model_registry:
         raise MaskError(f"--model_type must be one of {sorted(sam_model_registry)}, got {model_type!r}")

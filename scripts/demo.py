@@ -8,7 +8,7 @@ clone, training 721–848 s of it; see the README):
    as no SAM checkpoint ships with the code; ``scripts/generate_masks.py --method slic``);
 3. train the tiny configuration (``configs/tiny.yaml``: the paper's code paths at test size) with ``train.py``,
    with the whole depth network trainable (``--train_depth_encoder true --train_dpt true``) at lr 3e-4
-   (×0.1 after epoch 7, ``--lr_decay_epoch``): the
+   (×0.1 after epoch 7, ``--lr_milestones``): the
    tiny ViT has random weights, so there are no pretrained features for the adapters alone to adapt (with
    the frozen random ViT the depth stays at the constant-depth level after 300 steps, docs/training.md), and
    with reflection-padded disparity heads (``--disp_head_padding reflect``: no line along the image border);
@@ -36,7 +36,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.io.atomic import write_text  # noqa: E402  (no torch: --help stays fast)
+from endoufm.io.atomic import write_json, write_text  # noqa: E402  (no torch: --help stays fast)
+from endoufm.training.run_folder import best_weights_folder  # noqa: E402  (no torch either)
 
 STAGE_SECONDS: dict = {}
 """Wall-clock seconds of each stage of this demo run (``run(..., stage=...)``), in the order they ran."""
@@ -70,9 +71,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--summary_json", default=None, help="write the numbers to this JSON file")
     p.add_argument("--num_threads", type=int, default=0,
                    help="torch CPU threads of every step (train.py's --num_threads; 0 = torch's default)")
-    p.add_argument("--lr_decay_epoch", type=int, default=7,
-                   help="the learning rate is multiplied by 0.1 after this many epochs (39 steps each; train.py's "
-                        "--lr_milestones): at a constant 3e-4 the depth formed by epoch 6 and then degraded "
+    p.add_argument("--lr_milestones", type=int, nargs="+", default=[7],
+                   help="train.py's --lr_milestones: the learning rate is multiplied by 0.1 after each of these "
+                        "epochs (39 steps each): at a constant 3e-4 the depth formed by epoch 6 and then degraded "
                         "(docs/training.md)")
     p.add_argument("--visualize_every", type=int, default=5,
                    help="pictures of every N-th test frame (evaluate_depth.py --visualize_every)")
@@ -81,68 +82,94 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    py = sys.executable
     out = os.path.abspath(os.path.join(ROOT, args.out) if not os.path.isabs(args.out) else args.out)
-    data, runs = os.path.join(out, "data"), os.path.join(out, "runs")
     if args.fresh and os.path.isdir(out):
         shutil.rmtree(out)
     start = time.time()
-    split = os.path.join(data, "splits")
-    if not os.path.isfile(os.path.join(split, "gt_depths.npz")):
-        run([py, "scripts/make_synthetic.py", "--out", data, "--num_sequences", str(args.sequences),
-             "--frames", str(args.frames), "--seed", str(args.seed)], stage="1 synthetic data")
-    run([py, "scripts/generate_masks.py", "--data_path", data, "--split", split, "--method", "slic",
-         "--quiet"], stage="2 label maps")
-
+    data = make_data(args, out)
     threads = ["--num_threads", str(args.num_threads)] if args.num_threads > 0 else []
-    common = ["--config", "configs/tiny.yaml", "--data_path", data, "--split", split, "--eval_split", split,
+    common = ["--config", "configs/tiny.yaml", "--data_path", data, "--split", os.path.join(data, "splits"),
+              "--eval_split", os.path.join(data, "splits"),
               # random-weight tiny ViT: train it whole (the paper configs keep the pretrained ViT frozen)
               "--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4",
               # reflection-padded disparity heads: no 1-3 px line along the image border (docs/training.md)
               "--disp_head_padding", "reflect", *threads]
-    model = "tiny"
-    run_dir = os.path.join(runs, model)
-    models = os.path.join(run_dir, "models")
-    # the untrained weights: the same seeded initialisation the Trainer starts from (outside the run folder,
-    # which a rerun of the demo replaces)
-    from endoufm.checkpoints import NETWORK_NAMES, build_seeded, save_networks
-    from endoufm.options import apply_num_threads, parse_options
-    from endoufm.training.run_folder import best_weights_folder
-
-    opts = parse_options(common + ["--log_dir", runs, "--model_name", model])
-    apply_num_threads(opts)
-    weights = {"weights_init": os.path.join(out, "weights_init")}
-    save_networks(weights["weights_init"], build_seeded(opts, NETWORK_NAMES), opts)
-
-    epochs = 1000  # --max_steps ends the run
-    run([py, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps", str(args.steps),
-         "--num_epochs", str(epochs), "--lr_milestones", str(args.lr_decay_epoch), "--overwrite"],  # a rerun starts afresh
-        stage="3 training")
-
+    run_dir, weights = train(args, out, common)
     selected = os.path.basename(best_weights_folder(run_dir))  # models/best.json: the val split's choice
     evaluated = ["weights_init", selected] + (["weights_last"] if selected != "weights_last" else [])
     labels = {"weights_init": "untrained (seeded initialisation)",
               selected: f"selected on val ({selected}, models/best.json)", "weights_last": "last (after all steps)"}
     if selected == "weights_last":
         labels[selected] = "selected on val = last (weights_last)"
-    results = {}
-    for name in evaluated:
-        js = os.path.join(out, f"depth_{name}.json")
-        folder = weights.get(name, os.path.join(models, name))
-        run([py, "evaluate_depth.py", "--load_weights_folder", folder, "--output_json", js,
-             "--visualize_dir", os.path.join(out, f"vis_{name}"), "--visualize_every", str(args.visualize_every),
-             *threads], quiet=name == "weights_init", stage="4 depth evaluation")
-        with open(js) as f:
-            results[name] = json.load(f)
-    pose_js = os.path.join(out, f"pose_{selected}.json")
+    results = {name: evaluate_depth(args, out, weights.get(name, os.path.join(run_dir, "models", name)), name,
+                                    threads) for name in evaluated}
     trajectory = os.path.join(out, "trajectory.png")
-    run([py, "evaluate_pose.py", "--load_weights_folder", os.path.join(models, selected),
+    pose = evaluate_pose(out, data, os.path.join(run_dir, "models", selected), selected, trajectory, threads)
+    summary = summarize(args, results, pose, selected, start)
+    md = write_summary(out, evaluated, labels, results, pose, selected, trajectory, args.steps, summary["seconds"])
+    report(args, out, evaluated, labels, results, pose, selected, summary, md, trajectory)
+    if args.summary_json:
+        write_json(args.summary_json, summary, indent=2)
+    return summary
+
+
+def make_data(args: argparse.Namespace, out: str) -> str:
+    """Stages 1 and 2: the synthetic dataset (unless already there) and its SLIC label maps; returns its folder."""
+    data = os.path.join(out, "data")
+    split = os.path.join(data, "splits")
+    if not os.path.isfile(os.path.join(split, "gt_depths.npz")):
+        run([sys.executable, "scripts/make_synthetic.py", "--out", data, "--num_sequences", str(args.sequences),
+             "--frames", str(args.frames), "--seed", str(args.seed)], stage="1 synthetic data")
+    run([sys.executable, "scripts/generate_masks.py", "--data_path", data, "--split", split, "--method", "slic",
+         "--quiet"], stage="2 label maps")
+    return data
+
+
+def train(args: argparse.Namespace, out: str, common: list):
+    """Stage 3: the untrained weights (the Trainer's seeded initialisation, kept outside the run folder, which a
+    rerun of the demo replaces), then ``train.py``. Returns (run folder, {"weights_init": its folder})."""
+    runs, model = os.path.join(out, "runs"), "tiny"
+    # torch loads here, after the options are parsed (--help stays fast)
+    from endoufm.checkpoints import NETWORK_NAMES, build_seeded, save_networks  # torch after parsing
+    from endoufm.options import apply_num_threads, parse_options
+
+    opts = parse_options(common + ["--log_dir", runs, "--model_name", model])
+    apply_num_threads(opts)
+    weights = {"weights_init": os.path.join(out, "weights_init")}
+    save_networks(weights["weights_init"], build_seeded(opts, NETWORK_NAMES), opts)
+    epochs = 1000  # --max_steps ends the run
+    run([sys.executable, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps",
+         str(args.steps), "--num_epochs", str(epochs), "--lr_milestones", *map(str, args.lr_milestones),
+         "--overwrite"],  # a rerun starts afresh
+        stage="3 training")
+    return os.path.join(runs, model), weights
+
+
+def evaluate_depth(args: argparse.Namespace, out: str, folder: str, name: str, threads: list) -> dict:
+    """Stage 4 for one weights folder: ``evaluate_depth.py`` with pictures; returns its summary JSON."""
+    js = os.path.join(out, f"depth_{name}.json")
+    run([sys.executable, "evaluate_depth.py", "--load_weights_folder", folder, "--output_json", js,
+         "--visualize_dir", os.path.join(out, f"vis_{name}"), "--visualize_every", str(args.visualize_every),
+         *threads], quiet=name == "weights_init", stage="4 depth evaluation")
+    with open(js) as f:
+        return json.load(f)
+
+
+def evaluate_pose(out: str, data: str, folder: str, selected: str, trajectory: str, threads: list) -> dict:
+    """Stage 5: ``evaluate_pose.py`` of the selected weights on the test sequence, with the trajectory plot."""
+    split = os.path.join(data, "splits")
+    pose_js = os.path.join(out, f"pose_{selected}.json")
+    run([sys.executable, "evaluate_pose.py", "--load_weights_folder", folder,
          "--eval_split", os.path.join(split, "test_files_sequence1.txt"),
          "--gt_poses_file", os.path.join(split, "gt_poses_sequence1.npz"), "--output_json", pose_js,
          "--plot", trajectory, *threads], stage="5 pose evaluation")
     with open(pose_js) as f:
-        pose = json.load(f)
-    summary = {
+        return json.load(f)
+
+
+def summarize(args: argparse.Namespace, results: dict, pose: dict, selected: str, start: float) -> dict:
+    """The demo's numbers (``--summary_json``)."""
+    return {
         "steps": args.steps,
         "selected_weights": selected,
         "abs_rel_untrained": results["weights_init"]["abs_rel"],
@@ -159,7 +186,10 @@ def main(argv=None) -> dict:
         "seconds": round(time.time() - start, 1),
         "stage_seconds": dict(STAGE_SECONDS),
     }
-    md = write_summary(out, evaluated, labels, results, pose, selected, trajectory, args.steps, summary["seconds"])
+
+
+def report(args, out, evaluated, labels, results, pose, selected, summary, md, trajectory) -> None:
+    """The numbers on the terminal, each labelled with the weights it belongs to, and where to look."""
     print("\n== EndoUFM demo (synthetic data, configs/tiny.yaml) ==")
     print(f"median-scaled AbsRel / delta<1.25 on the synthetic test split after {args.steps} steps:")
     for name in evaluated:
@@ -171,10 +201,6 @@ def main(argv=None) -> dict:
     print(f"outputs in {out} ({summary['seconds']} s). Open {md} first (the tables, montages of the best / median "
           f"/ worst test frames, the trajectory); then {os.path.join(out, 'vis_' + selected)}/summary.md and its "
           f"NNNNN_montage.png per frame, and {trajectory}")
-    if args.summary_json:
-        with open(args.summary_json, "w") as f:
-            json.dump(summary, f, indent=2)
-    return summary
 
 
 def write_summary(out: str, evaluated, labels, results, pose, selected: str, trajectory: str, steps: int,

@@ -4,7 +4,7 @@ N×4×4 float32, translation in mm).
 
 For the line with split frame f: T = P(f) · pinv(P(f−1)), P(k) = the "camera-pose" (world-to-camera) of
 ``frame_data{k:06d}.json`` (k 0-based = split frame k+1): the motion from split frame f to f+1, mapping
-frame-f camera points into frame f+1 (REFERENCE §7; the published ``gt_poses_sequence{1,2}.npz``).
+frame-f camera points into frame f+1 (docs/datasets.md; the published ``gt_poses_sequence{1,2}.npz``).
 ``--eval_split`` takes ``sequence1``, ``sequence2`` or a split file (several allowed). Default output:
 ``gt_poses_<name>.npz`` beside each split file (``name`` = the file name without ``test_files_``).
 

@@ -136,7 +136,7 @@ def test_a_new_boolean_of_a_script_group_is_converted_too():
     def extra(p):
         g = p.add_argument_group("x")
         g.add_argument("--flag", action="store_true", help="a flag")
-        from endoufm.options import _bool
+        from endoufm.options import parse_bool as _bool
         g.add_argument("--switch", type=_bool, default=True, help="a switch")
 
     parser = build_parser(("general",), extra=extra)

@@ -39,7 +39,7 @@ def np_pe(pred: np.ndarray, target: np.ndarray, alpha: float = 0.85) -> np.ndarr
 
 
 def loop_mes(disp: np.ndarray, image: np.ndarray, labels: np.ndarray, variant: str, min_pixels: int) -> float:
-    """L_mes by a direct per-label, per-pixel loop (REFERENCE §5 description); d̄ = disp / (mean of that
+    """L_mes by a direct per-label, per-pixel loop (the paper's eq. (6) description); d̄ = disp / (mean of that
     image's disparity + 1e-7), as the authors' code."""
     disp = disp.astype(np.float64)
     image = image.astype(np.float64)

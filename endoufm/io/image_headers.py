@@ -12,7 +12,9 @@ from __future__ import annotations
 import os
 from typing import Tuple
 
+import cv2
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 __all__ = ["HeaderProblem", "image_header", "label_map_header"]
 
@@ -38,8 +40,6 @@ def _tail_problem(path: str, fmt: str) -> None:
 
 def _decode_fallback(path: str):
     """A file PIL does not know (e.g. a multi-channel float TIFF): decoded once with OpenCV, as the loader would."""
-    import cv2
-
     image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise HeaderProblem("not an image file (unrecognised content)")
@@ -50,8 +50,6 @@ def _decode_fallback(path: str):
 
 
 def _open(path: str):
-    from PIL import Image, UnidentifiedImageError
-
     if not os.path.isfile(path):
         raise HeaderProblem("missing")
     if os.path.getsize(path) == 0:

@@ -1,57 +1,20 @@
-"""Every command-line option of EndoUFM, defined once.
+"""Every option of EndoUFM, defined once, in named groups (``GROUPS``), and the groups each command shows.
 
-Options come from three places, later ones winning:
-
-1. the defaults below (the paper's SCARED settings where the paper has one),
-2. ``--config FILE`` (YAML, keys are option names without the leading dashes),
-3. options given on the command line.
-
-Each entry point composes the option groups it needs (``build_parser(groups)``); the resolved options
-are saved with every run (``save_options``) and a ``weights_N`` folder carries them so evaluation can
-rebuild the model (``load_options``).
+Each entry point composes the groups it needs (``TRAIN_GROUPS`` for ``train.py``, ``count_params.py`` and the
+benchmarks, ``EVAL_DEPTH_GROUPS``, ``EVAL_POSE_GROUPS``, ``MASK_GROUPS``) plus its own command group; its
+``--help`` lists exactly those (docs/architecture.md, "Options and command lines").
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import re
-from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
+from typing import Callable, Dict
 
-import yaml
-
-from .errors import EndoUFMError
-from .io.atomic import write_json
-
-__all__ = [
-    "GROUPS",
-    "TRAIN_GROUPS",
-    "EVAL_DEPTH_GROUPS",
-    "EVAL_POSE_GROUPS",
-    "HelpFormatter",
-    "build_parser",
-    "new_parser",
-    "unify_booleans",
-    "parse_options",
-    "options_from_dict",
-    "save_options",
-    "load_options",
-    "load_config_file",
-    "OptionsError",
-    "check_options",
-    "BOOKKEEPING_OPTIONS",
-    "EXECUTION_OPTIONS",
-    "RESUME_MAY_CHANGE",
-    "GROUPING_IGNORES",
-]
+__all__ = ["parse_bool", "GROUPS", "TRAIN_GROUPS", "EVAL_DEPTH_GROUPS", "EVAL_POSE_GROUPS", "MASK_GROUPS"]
 
 
-class OptionsError(EndoUFMError, ValueError):
-    """A configuration file or an option value is not what EndoUFM expects."""
-
-
-def _bool(text: str) -> bool:
+def parse_bool(text: str) -> bool:
+    """An option's boolean value: true/false, yes/no, 1/0, on/off (any case); a bool stays as it is."""
     if isinstance(text, bool):
         return text
     low = str(text).strip().lower()
@@ -105,7 +68,7 @@ def add_data_options(p: argparse.ArgumentParser) -> None:
                    help="Hamlyn K: each sequence's intrinsics.txt, or the authors' single K for 288x256")
     g.add_argument("--endonerf_depth_scaling", type=str, default="max150", choices=["max150", "raw"],
                    help="EndoNeRF GT depth: rescaled to max 150 per frame (the authors) or as stored")
-    g.add_argument("--endonerf_mask_tools", type=_bool, default=False,
+    g.add_argument("--endonerf_mask_tools", type=parse_bool, default=False,
                    help="EndoNeRF: exclude tool pixels (masks/) from the evaluation (the authors keep them)")
 
 
@@ -141,7 +104,7 @@ def add_depth_options(p: argparse.ArgumentParser) -> None:
                    help="linear layers adapted in every ViT block: mlp (fc1, fc2), attn (qkv) or both")
     g.add_argument("--res_dsc_blocks", type=int, nargs="*", default=[2, 5, 8, 11],
                    help="0-based ViT blocks followed by a Res-DSC module (none: empty list)")
-    g.add_argument("--depth_imagenet_normalize", type=_bool, default=False,
+    g.add_argument("--depth_imagenet_normalize", type=parse_bool, default=False,
                    help="normalise the depth net's input with ImageNet mean/std as Depth Anything was trained "
                         "(ref: false, [0,1] input)")
     g.add_argument("--min_depth", type=float, default=0.1, help="disparity-to-depth minimum depth")
@@ -159,9 +122,9 @@ def add_finetuning_options(p: argparse.ArgumentParser) -> None:
                    help="initialisation of the a/b (u/v) vectors of RVLoRA / DV-LoRA")
     g.add_argument("--dvlora_warmup_steps", type=int, default=20000,
                    help="DV-LoRA: steps training A,B before they freeze and u,v train (ref: 20000)")
-    g.add_argument("--train_dpt", type=_bool, default=False,
+    g.add_argument("--train_dpt", type=parse_bool, default=False,
                    help="train the DPT reassemble/fusion layers (ref: false, frozen)")
-    g.add_argument("--train_depth_encoder", type=_bool, default=False,
+    g.add_argument("--train_depth_encoder", type=parse_bool, default=False,
                    help="train every weight of the depth ViT as well (full fine-tuning; ref: false, frozen "
                         "except the adapters' own tensors)")
 
@@ -212,7 +175,7 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
                    help="weight of L_mes (mask-guided smoothness; 0 disables it and no masks are loaded)")
     g.add_argument("--mes_variant", type=str, default="reference", choices=["reference", "paper"],
                    help="L_mes as the authors' code computes it, or the paper's no-smoothing-across-regions")
-    g.add_argument("--mes_scale_by_num_scales", type=_bool, default=True,
+    g.add_argument("--mes_scale_by_num_scales", type=parse_bool, default=True,
                    help="divide L_mes by the number of scales as ref does (effective 0.00075 at 0.003)")
     g.add_argument("--mes_min_pixels", type=int, default=10, help="L_mes ignores regions smaller than this")
     g.add_argument("--mask_perturbation", type=str, default="none", choices=["none", "online"],
@@ -226,11 +189,11 @@ def add_loss_options(p: argparse.ArgumentParser) -> None:
                         "'monodepth2': the plain photometric control on the raw frames (per-pixel minimum "
                         "reprojection, auto-masking, SSIM+L1, smoothness --disparity_smoothness / 2^s); the "
                         "decomposition and adjustment nets are not run (docs/training.md)")
-    g.add_argument("--detach_adjust_input", type=_bool, default=False,
+    g.add_argument("--detach_adjust_input", type=parse_bool, default=False,
                    help="detach Phi_L's input |I_0 - warp(I_f)|*M from the depth and pose, so the geometry "
                         "learns only through the warped R, S and not through the error map Phi_L cancels "
                         "(ref: false)")
-    g.add_argument("--automask", type=_bool, default=True,
+    g.add_argument("--automask", type=parse_bool, default=True,
                    help="--loss_variant monodepth2: monodepth2's auto-masking (a pixel whose unwarped source "
                         "matches better than every reprojection takes the identity error; false: plain "
                         "minimum reprojection)")
@@ -280,7 +243,7 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--overwrite", action="store_true",
                    help="start afresh in an existing run folder: delete its contents first (without it, a run "
                         "folder that holds a run is refused unless --resume)")
-    g.add_argument("--save_trainable_only", type=_bool, default=False,
+    g.add_argument("--save_trainable_only", type=parse_bool, default=False,
                    help="checkpoints leave out the frozen tensors the pretrained files provide (rebuilt from "
                         "them on load) and hold every other tensor (trained, frozen random, statistics)")
     g.add_argument("--skip_nonfinite", action="store_true",
@@ -288,17 +251,17 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--amp", action="store_true",
                    help="bf16 autocast of the networks on every device (CUDA, and the CPU); losses and geometry "
                         "stay fp32")
-    g.add_argument("--sync_bn", type=_bool, default=True,
+    g.add_argument("--sync_bn", type=parse_bool, default=True,
                    help="DDP: the pose net's BatchNorm normalises with the global batch's statistics, so N "
                         "processes compute what one process would (SyncBatchNorm on CUDA, GlobalBatchNorm2d on "
                         "CPU/gloo); false: per-process statistics")
     g.add_argument("--checkpoint_sam", action="store_true",
                    help="activation checkpointing of the trainable SAM blocks")
-    g.add_argument("--optimized", type=_bool, default=True,
+    g.add_argument("--optimized", type=parse_bool, default=True,
                    help="exact-math speed-ups: fused DINOv2 attention, SAM attention without N×N bias tensors "
                         "(blocked kernel on CPU, augmented q/k on CUDA), no SAM neck, MLP activation recompute "
                         "in the SAM blocks, channels-last Res-DSC; false = the authors' execution (same outputs)")
-    g.add_argument("--compile", type=_bool, default=False,
+    g.add_argument("--compile", type=parse_bool, default=False,
                    help="torch.compile every network (in place: the same parameters and checkpoints; the first "
                         "steps compile); the blocked SAM attention runs outside the compiled graphs")
     g.add_argument("--compile_backend", type=str, default="inductor",
@@ -330,361 +293,8 @@ GROUPS: Dict[str, Callable[[argparse.ArgumentParser], None]] = {
 }
 
 # the groups each entry point shows (its --help lists exactly these, plus its own script group)
-MODEL_GROUPS = ("backbone", "depth", "finetuning", "decomposition", "pose")
 TRAIN_GROUPS = ("general", "data", "train_data", "backbone", "depth", "finetuning", "decomposition", "pose", "loss",
                 "training")
 EVAL_DEPTH_GROUPS = ("general", "data", "backbone", "eval")  # backbone: the zero-shot baseline's model
 EVAL_POSE_GROUPS = ("general", "data")
 MASK_GROUPS = ("general", "data", "train_data")  # scripts/generate_masks.py: the frames of the training split
-
-
-# --------------------------------------------------------------------------------------------------
-# parsing
-# --------------------------------------------------------------------------------------------------
-
-
-class HelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """``--help`` of every EndoUFM command: the description as written (usage examples one per line) and
-    ``(default: X)`` after an option's help, except where the help already states its default, the option is
-    required, or there is no default (``None``). Booleans and lists print as they are typed
-    (``true``/``false``, ``0 -1 1``)."""
-
-    def _format_usage(self, usage, actions, groups, prefix) -> str:
-        # the required options and positionals only, then "[options]": the groups below list the others
-        if usage is not None:
-            return super()._format_usage(usage, actions, groups, prefix)
-        shown = [a for a in actions if a.required or not a.option_strings]
-        text = super()._format_usage(None, shown, [], prefix).rstrip("\n")
-        return text + " [options]\n\n"
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        default = action.default
-        if (action.required or default is None or default is argparse.SUPPRESS or not action.option_strings
-                or _STATES_DEFAULT.search(text)):
-            return text
-        if isinstance(default, bool):
-            shown = "true" if default else "false"
-        elif isinstance(default, (list, tuple)):
-            if not default:
-                return text
-            shown = " ".join(str(v) for v in default)
-        else:
-            shown = str(default)
-        return f"{text} (default: {shown.replace('%', '%%')})"
-
-
-BOOL_METAVAR = "true|false"
-# a help text that already says what the default is ("default: ...", "(default per dataset ...", "%(default)s")
-_STATES_DEFAULT = re.compile(r"default\s*[:=]|\(default|%\(default\)|default per|default \(", re.IGNORECASE)
-
-
-def unify_booleans(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """One boolean style everywhere: every ``type=_bool`` option and every ``store_true`` flag accepts both
-    ``--x`` (= true) and ``--x true|false`` (also yes/no, 1/0, on/off), so a config's ``x: true`` and a bare
-    flag both work. Applied by ``build_parser`` to every group and script option; scripts with a plain
-    argparse parser call it themselves. Returns ``parser``."""
-    for action in parser._actions:
-        if isinstance(action, argparse._StoreTrueAction):
-            # a store_true flag becomes the same optional-value boolean (its default stays False)
-            action.__class__ = argparse._StoreAction
-            action.type = _bool
-        if action.type is _bool and action.option_strings:
-            action.nargs = "?"
-            action.const = True
-            action.metavar = BOOL_METAVAR
-    return parser
-
-
-def new_parser(description: Optional[str] = None) -> argparse.ArgumentParser:
-    """An empty parser with EndoUFM's help layout (``HelpFormatter``); call ``unify_booleans`` after adding
-    the options (``build_parser`` does both)."""
-    return argparse.ArgumentParser(description=description, formatter_class=HelpFormatter)
-
-
-def build_parser(groups: Iterable[str] = TRAIN_GROUPS, description: Optional[str] = None,
-                 extra: Optional[Callable[[argparse.ArgumentParser], None]] = None) -> argparse.ArgumentParser:
-    """An argparse parser holding the named option groups (and ``extra`` options of one script)."""
-    p = new_parser(description)
-    groups = list(groups)
-    if "general" not in groups:
-        groups.insert(0, "general")
-    for name in groups:
-        GROUPS[name](p)
-    if extra is not None:
-        extra(p)
-    return unify_booleans(p)
-
-
-def _actions(parser: argparse.ArgumentParser) -> Dict[str, argparse.Action]:
-    return {a.dest: a for a in parser._actions if a.dest not in ("help",)}
-
-
-def _convert(action: argparse.Action, value: Any, where: str) -> Any:
-    """Convert a YAML value with the option's own type and check its choices."""
-    if value is None:
-        return None
-
-    def one(v: Any) -> Any:
-        if action.type in (int, float) and isinstance(v, bool):
-            raise OptionsError(f"{where}: expected a number, got {v!r}")
-        if action.type is int and isinstance(v, float) and not v.is_integer():
-            raise OptionsError(f"{where}: expected an integer, got {v!r}")
-        if action.type is not None and not (isinstance(v, bool) and action.type is not _bool):
-            try:
-                v = action.type(v)
-            except (TypeError, ValueError, argparse.ArgumentTypeError) as exc:
-                raise OptionsError(f"{where}: {exc}") from None
-        if action.choices is not None and v not in action.choices:
-            raise OptionsError(f"{where}: {v!r} is not one of {list(action.choices)}")
-        return v
-
-    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
-        if not isinstance(value, bool):
-            raise OptionsError(f"{where}: expected true or false, got {value!r}")
-        return value
-    if isinstance(action, argparse._AppendAction):
-        return [one(v) for v in (value if isinstance(value, (list, tuple)) else [value])]
-    if action.nargs in ("+", "*") or isinstance(action.nargs, int) and action.nargs > 1:
-        if not isinstance(value, (list, tuple)):
-            value = [value]
-        if action.nargs == "+" and len(value) == 0:
-            raise OptionsError(f"{where}: expected at least one value")
-        if isinstance(action.nargs, int) and len(value) != action.nargs:
-            raise OptionsError(f"{where}: expected {action.nargs} values, got {len(value)}")
-        return [one(v) for v in value]
-    if isinstance(value, (list, dict)):
-        raise OptionsError(f"{where}: expected a single value, got {value!r}")
-    return one(value)
-
-
-def load_config_file(path: str, parser: argparse.ArgumentParser) -> Dict[str, Any]:
-    """Read a YAML config and check every key against ``parser``'s options.
-
-    Raises ``OptionsError`` naming the file and the key for an unknown key or a bad value. A config may
-    hold options of groups the parser does not have (a training config read by an evaluation script):
-    those are returned under the key ``"__other__"`` and not applied.
-    """
-    if not os.path.isfile(path):
-        raise OptionsError(f"config file not found: {path}")
-    with open(path, "r") as f:
-        try:
-            data = yaml.safe_load(f) or {}
-        except yaml.YAMLError as exc:
-            raise OptionsError(f"{path}: not valid YAML: {exc}") from None
-    if not isinstance(data, dict):
-        raise OptionsError(f"{path}: expected a mapping of option names to values, got {type(data).__name__}")
-    known = _actions(parser)
-    all_known = _actions(build_parser(GROUPS.keys()))
-    out: Dict[str, Any] = {}
-    other: Dict[str, Any] = {}
-    for key, value in data.items():
-        key = str(key).lstrip("-").replace("-", "_")
-        if key == "config":
-            raise OptionsError(f"{path}: a config file cannot name another config (key 'config')")
-        if key in known:
-            out[key] = _convert(known[key], value, f"{path}: option '{key}'")
-        elif key in all_known:
-            other[key] = _convert(all_known[key], value, f"{path}: option '{key}'")
-        else:
-            raise OptionsError(f"{path}: unknown option '{key}' (see --help for the option names)")
-    out["__other__"] = other
-    return out
-
-
-def parse_options(argv: Optional[Sequence[str]] = None, groups: Iterable[str] = TRAIN_GROUPS,
-                  description: Optional[str] = None,
-                  extra: Optional[Callable[[argparse.ArgumentParser], None]] = None) -> argparse.Namespace:
-    """Defaults, then ``--config FILE``, then the command line."""
-    parser = build_parser(groups, description, extra)
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--config", type=str, action="append", default=None)
-    known, _ = pre.parse_known_args(argv)
-    for path in known.config or []:
-        values = load_config_file(path, parser)
-        values.pop("__other__")
-        parser.set_defaults(**values)
-    opts = parser.parse_args(argv)
-    check_options(opts)
-    return opts
-
-
-def options_from_dict(values: Dict[str, Any], groups: Iterable[str] = GROUPS.keys(),
-                      strict: bool = True) -> argparse.Namespace:
-    """Defaults of ``groups`` updated with ``values`` (for tests and for stored run options).
-
-    With ``strict`` an unknown key raises ``OptionsError``.
-    """
-    parser = build_parser(groups)
-    opts = parser.parse_args([])
-    known = _actions(parser)
-    for key, value in values.items():
-        if key not in known:
-            if strict:
-                raise OptionsError(f"unknown option '{key}'")
-            continue
-        setattr(opts, key, _convert(known[key], value, f"option '{key}'"))
-    return opts
-
-
-def save_options(opts: argparse.Namespace, folder: str, name: str = "opts.json") -> str:
-    """Write the resolved options as JSON (atomically) and return the file path."""
-    return write_json(os.path.join(folder, name), vars(opts), indent=2, sort_keys=True)
-
-
-# options older versions stored in opts.json that no longer exist and do not change a network: ignored on load
-# (option -> what replaced it)
-RETIRED_OPTIONS: Dict[str, str] = {
-    "scheduler_step_size": "lr_milestones (its decay every N epochs was not the authors' single decay)",
-}
-
-
-def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> argparse.Namespace:
-    """Options saved by ``save_options`` (a run folder, a weights_N folder or the JSON file itself).
-
-    Options unknown to this version are an error naming them (a checkpoint of another architecture).
-    """
-    path = folder_or_file
-    if os.path.isdir(path):
-        path = os.path.join(path, "opts.json")
-    if not os.path.isfile(path):
-        raise OptionsError(f"no stored options: {path} not found")
-    try:
-        with open(path) as f:
-            values = json.load(f)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise OptionsError(f"{path} is corrupt or truncated (not valid JSON: {exc}); it holds the options that "
-                           "rebuild the model") from None
-    if not isinstance(values, dict):
-        raise OptionsError(f"{path}: expected a JSON object of option values, got {type(values).__name__}")
-    known = _actions(build_parser(groups))
-    values = {k: v for k, v in values.items() if k not in RETIRED_OPTIONS}
-    unknown = sorted(k for k in values if k not in known)
-    if unknown:
-        raise OptionsError(f"{path}: options unknown to this version of EndoUFM: {unknown}")
-    return options_from_dict(values, groups)
-
-
-def apply_num_threads(opts: argparse.Namespace) -> None:
-    """``--num_threads N`` (N > 0): torch's intra-op CPU threads for this process."""
-    if int(getattr(opts, "num_threads", 0) or 0) > 0:
-        import torch
-
-        torch.set_num_threads(int(opts.num_threads))
-
-
-def resolve_device(opts: argparse.Namespace):
-    import torch
-
-    if opts.device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(opts.device)
-
-
-BOOKKEEPING_OPTIONS = frozenset({
-    "resume", "overwrite", "debug", "config", "log_frequency", "save_frequency", "num_workers", "num_threads",
-    "device", "data_path", "log_dir", "model_name", "load_weights_folder", "skip_nonfinite",
-})
-"""Options that say where a run's data and outputs are and how it is run and logged, never what it computes."""
-
-EXECUTION_OPTIONS = frozenset({"checkpoint_sam", "optimized", "compile", "compile_backend", "sam_attention"})
-"""Exact-math execution switches: the same numbers by another route (docs/benchmarks.md)."""
-
-RESUME_MAY_CHANGE = BOOKKEEPING_OPTIONS | EXECUTION_OPTIONS | {"num_epochs", "max_steps", "mask_dir"}
-"""Options a ``--resume`` may change (where the data is, how long to train, how often to log or save, exact-math
-execution switches); any other option that differs from the run's ``opts.json`` is refused."""
-
-GROUPING_IGNORES = BOOKKEEPING_OPTIONS | {"seed"}
-"""Options that grouping runs by their ``opts.json`` ignores (seeds of one recipe form one group)."""
-
-
-def list_options(groups: Iterable[str] = GROUPS.keys()) -> List[str]:
-    return sorted(_actions(build_parser(groups)).keys())
-
-
-# --------------------------------------------------------------------------------------------------
-# value checks at parse time (one message naming the option)
-# --------------------------------------------------------------------------------------------------
-
-NUM_OUTPUT_SCALES = 4
-"""The depth network predicts disparities at 4 scales (0..3); ``--scales`` picks among them."""
-
-# option -> (smallest allowed value, whether the bound itself is allowed); checked when the option exists
-_LOWER_BOUNDS: Dict[str, Any] = {
-    "batch_size": (1, True), "num_epochs": (1, True), "learning_rate": (0, False), "max_steps": (0, True),
-    "log_frequency": (1, True), "save_frequency": (1, True),
-    "scheduler_gamma": (0, False), "num_workers": (0, True), "num_threads": (0, True),
-    "min_depth": (0, False), "adapter_rank": (1, True), "decomp_adapter_rank": (1, True),
-    "decomp_adapter_blocks": (0, True), "dvlora_warmup_steps": (0, True), "mes_min_pixels": (0, True),
-    "lambda_ms": (0, True), "lambda_a": (0, True), "lambda_ds": (0, True), "lambda_mes": (0, True),
-    "lambda_gc": (0, True), "gc_start_epoch": (0, True),
-    "visualize_every": (1, True), "min_valid_pixels": (0, True),
-}
-
-
-def _check_device(value: str) -> None:
-    if value in ("auto", "cpu"):
-        return
-    if not (value == "cuda" or value.startswith("cuda:")):
-        if value == "mps":
-            return
-        raise OptionsError(f"--device: expected 'auto', 'cpu', 'cuda' or 'cuda:N', got {value!r}")
-    index = value[5:]
-    if index and not index.isdigit():
-        raise OptionsError(f"--device: expected 'cuda:N' with N a GPU number, got {value!r}")
-    import torch
-
-    if not torch.cuda.is_available():
-        raise OptionsError(f"--device {value}: no CUDA GPU is available here (torch.cuda.is_available() is "
-                           "False); use --device cpu or --device auto")
-    if index and int(index) >= torch.cuda.device_count():
-        raise OptionsError(f"--device {value}: this machine has {torch.cuda.device_count()} CUDA GPU(s) "
-                           f"(cuda:0 .. cuda:{torch.cuda.device_count() - 1})")
-
-
-def check_options(opts: argparse.Namespace) -> argparse.Namespace:
-    """Check option values once parsed (defaults, configs and command line together); raises
-    ``OptionsError`` naming the first bad option and what it expects. Only the options ``opts`` has are
-    checked (each entry point holds its own groups)."""
-    values = vars(opts)
-    for name, (low, inclusive) in _LOWER_BOUNDS.items():
-        value = values.get(name)
-        if value is None or isinstance(value, bool):
-            continue
-        if value < low or (value == low and not inclusive):
-            expect = f">= {low}" if inclusive else f"> {low}"
-            raise OptionsError(f"--{name}: expected a value {expect}, got {value}")
-    for name in ("height", "width"):
-        value = values.get(name)
-        if value is not None and (value <= 0 or value % 16):
-            raise OptionsError(f"--{name}: expected a positive multiple of 16 (the depth net's token grid is "
-                               f"H/16 x W/16), got {value}")
-    if values.get("max_depth") is not None and values.get("min_depth") is not None \
-            and values["max_depth"] <= values["min_depth"]:
-        raise OptionsError(f"--max_depth: expected a value > --min_depth {values['min_depth']}, "
-                           f"got {values['max_depth']}")
-    frame_ids = values.get("frame_ids")
-    if frame_ids is not None:
-        if not frame_ids or frame_ids[0] != 0:
-            raise OptionsError(f"--frame_ids: expected the target frame 0 first, got {list(frame_ids)}")
-        if len(set(frame_ids)) != len(frame_ids):
-            raise OptionsError(f"--frame_ids: holds duplicates: {list(frame_ids)}")
-        if "learning_rate" in values and len(frame_ids) < 2:
-            raise OptionsError(f"--frame_ids: training needs at least one source frame besides 0 (e.g. 0 -1 1), "
-                               f"got {list(frame_ids)}")
-    milestones = values.get("lr_milestones")
-    if milestones and (min(milestones) < 1 or any(b <= a for a, b in zip(milestones, milestones[1:]))):
-        raise OptionsError(f"--lr_milestones: expected increasing epoch numbers >= 1, got {list(milestones)}")
-    scales = values.get("scales")
-    if scales is not None:
-        bad = [s for s in scales if not 0 <= s < NUM_OUTPUT_SCALES]
-        if not scales or bad or len(set(scales)) != len(scales):
-            raise OptionsError(f"--scales: expected distinct values among 0..{NUM_OUTPUT_SCALES - 1} (the depth "
-                               f"net's {NUM_OUTPUT_SCALES} output scales), got {list(scales)}")
-    if values.get("resume") is not None and values.get("overwrite"):
-        raise OptionsError("--overwrite: cannot be combined with --resume (one deletes what the other continues)")
-    if values.get("device") is not None:
-        _check_device(values["device"])
-    if "debug" in values:
-        opts.debug = bool(values["debug"]) or os.environ.get("ENDOUFM_DEBUG", "").strip() == "1"
-    return opts
