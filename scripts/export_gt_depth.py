@@ -20,7 +20,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.options import OptionsError, parse_options  # noqa: E402
+from endoufm.options import parse_options  # noqa: E402
 
 
 def _extra(p) -> None:
@@ -32,32 +32,18 @@ def _extra(p) -> None:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    try:
-        opts = parse_options(argv, groups=("data",), description=__doc__, extra=_extra)
-    except OptionsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    opts = parse_options(argv, groups=("data",), description=__doc__, extra=_extra)
     from endoufm.datasets import DatasetError, build_dataset, export_gt_depths  # after parsing (fast --help)
 
-    try:
-        dataset = build_dataset(opts, "test", is_train=False, frame_ids=[0], check_depth=True)
-    except (DatasetError, OptionsError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    dataset = build_dataset(opts, "test", is_train=False, frame_ids=[0], check_depth=True)
     output = opts.output
     if output is None:
         if dataset.split_file.startswith("<"):
-            print("error: the split has no file (--eval_split all): give --output", file=sys.stderr)
-            return 1
+            raise DatasetError("the split has no file (--eval_split all): give --output")
         output = os.path.join(os.path.dirname(dataset.split_file), "gt_depths.npz")
     if os.path.exists(output) and not opts.overwrite:
-        print(f"error: {output} exists: give --overwrite or another --output", file=sys.stderr)
-        return 1
-    try:
-        path = export_gt_depths(dataset, output, progress=not opts.quiet)
-    except DatasetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+        raise DatasetError(f"{output} exists: give --overwrite or another --output")
+    path = export_gt_depths(dataset, output, progress=not opts.quiet)
     print(f"-> {len(dataset)} GT depth maps of {dataset.split_file} written to {path}")
     return 0
 

@@ -41,22 +41,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from endoufm.datasets.scared import SCAREDDataset, export_gt_poses  # after parsing (fast --help)
     from endoufm.datasets.splits import DatasetError, read_split_file, split_file_path
 
-    for value in args.eval_split:
-        try:
-            split_file = split_file_path(value, "test")
-            if split_file is None:
-                raise DatasetError("--eval_split all has no pose lines")
-            lines = read_split_file(split_file)
-            dataset = SCAREDDataset(args.data_path, lines, split_file, 32, 32, [0], False, layout=args.layout)
-            folder = args.output_dir or os.path.dirname(split_file)
-            target = os.path.join(folder, f"gt_poses_{pose_split_name(split_file)}.npz")
-            if os.path.exists(target) and not args.overwrite:
-                raise DatasetError(f"{target} exists (splits/endovis ships the published ones): give "
-                                   f"--output_dir, or --overwrite")
-            out = export_gt_poses(dataset, target)
-        except DatasetError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
+    for value in args.eval_split:  # a DatasetError is the one error line (endoufm.cli.run_cli)
+        split_file = split_file_path(value, "test")
+        if split_file is None:
+            raise DatasetError("--eval_split all has no pose lines")
+        lines = read_split_file(split_file)
+        dataset = SCAREDDataset(args.data_path, lines, split_file, 32, 32, [0], False, layout=args.layout)
+        folder = args.output_dir or os.path.dirname(split_file)
+        target = os.path.join(folder, f"gt_poses_{pose_split_name(split_file)}.npz")
+        if os.path.exists(target) and not args.overwrite:
+            raise DatasetError(f"{target} exists (splits/endovis ships the published ones): give "
+                               f"--output_dir, or --overwrite")
+        out = export_gt_poses(dataset, target)
         print(f"-> {len(lines)} GT relative poses of {split_file} written to {out}")
     return 0
 

@@ -60,15 +60,10 @@ def _extra(p) -> None:
 
 def main(argv: Optional[Sequence[str]] = None, generator: Any = None) -> int:
     """``generator``: an object with ``generate(rgb)`` used instead of SAM (tests)."""
-    try:
-        opts = parse_options(argv, groups=MASK_GROUPS, description=__doc__, extra=_extra)
-    except OptionsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    opts = parse_options(argv, groups=MASK_GROUPS, description=__doc__, extra=_extra)
     # after parsing: --help does not load torch
-    from endoufm.datasets import DatasetError, dataset_from_lines, split_lines
+    from endoufm.datasets import dataset_from_lines, split_lines
     from endoufm.masks import (
-        MaskError,
         SLICMaskGenerator,
         build_sam_generator,
         frames_of_lines,
@@ -76,37 +71,27 @@ def main(argv: Optional[Sequence[str]] = None, generator: Any = None) -> int:
         require_segment_anything,
     )
 
+    # an OptionsError / DatasetError / MaskError is the one error line (endoufm.cli.run_cli)
     if opts.data_path is None:
-        print("error: give --data_path", file=sys.stderr)
-        return 1
+        raise OptionsError("give --data_path")
     if opts.method == "sam" and opts.source_mask_dir is None and generator is None:
-        try:  # before any long work: SAM is an optional extra
-            require_segment_anything()
-        except MaskError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
+        require_segment_anything()  # before any long work: SAM is an optional extra
     mask_dir = opts.mask_dir or os.path.join(opts.data_path, "sam_masks")
     if opts.source_mask_dir and os.path.abspath(opts.source_mask_dir) == os.path.abspath(mask_dir):
-        print("error: --source_mask_dir and --mask_dir must differ", file=sys.stderr)
-        return 1
+        raise OptionsError("--source_mask_dir and --mask_dir must differ")
     frames = []
-    try:
-        for which in opts.splits:
-            path, lines = split_lines(opts, which)
-            ids = [0] if which == "test" else list(opts.frame_ids)
-            ds = dataset_from_lines(opts, lines, path, False, frame_ids=ids)
-            ds.check()
-            frames += frames_of_lines(ds.frame_path, lines, ids)
-    except DatasetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    for which in opts.splits:
+        path, lines = split_lines(opts, which)
+        ids = [0] if which == "test" else list(opts.frame_ids)
+        ds = dataset_from_lines(opts, lines, path, False, frame_ids=ids)
+        ds.check()
+        frames += frames_of_lines(ds.frame_path, lines, ids)
     frames = list(dict.fromkeys(frames))
     if generator is None and opts.source_mask_dir is None and opts.method == "slic":
         generator = SLICMaskGenerator(n_segments=opts.slic_segments, seed=opts.seed)
     if generator is None and opts.source_mask_dir is None:
         if opts.checkpoint is None:
-            print("error: give --checkpoint (MedSAM / SAM .pth) or --source_mask_dir", file=sys.stderr)
-            return 1
+            raise OptionsError("give --checkpoint (MedSAM / SAM .pth) or --source_mask_dir")
         generator = build_sam_generator(
             opts.checkpoint, opts.model_type, str(resolve_device(opts)), points_per_side=opts.points_per_side,
             points_per_batch=opts.points_per_batch, pred_iou_thresh=opts.pred_iou_thresh,
@@ -116,14 +101,10 @@ def main(argv: Optional[Sequence[str]] = None, generator: Any = None) -> int:
         degrade = {"morph_prob": opts.degrade_morph_prob, "max_radius": opts.degrade_max_radius,
                    "block_fraction": opts.degrade_block_fraction, "block_size": opts.degrade_block_size}
     print(f"{len(frames)} frames of split(s) {', '.join(opts.splits)} -> {mask_dir}", flush=True)
-    try:
-        counts = generate_label_maps(frames, opts.data_path, mask_dir, generator,
-                                     size=tuple(opts.size) if opts.size else None, degrade=degrade,
-                                     seed=opts.seed, source_mask_dir=opts.source_mask_dir,
-                                     overwrite=opts.overwrite, progress=not opts.quiet)
-    except MaskError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    counts = generate_label_maps(frames, opts.data_path, mask_dir, generator,
+                                 size=tuple(opts.size) if opts.size else None, degrade=degrade,
+                                 seed=opts.seed, source_mask_dir=opts.source_mask_dir,
+                                 overwrite=opts.overwrite, progress=not opts.quiet)
     redone = f" (of them {counts['redone']} broken maps redone)" if counts.get("redone") else ""
     print(f"-> {counts['written']} maps written{redone}, {counts['skipped']} already there; largest label "
           f"{counts['max_label']}")

@@ -89,22 +89,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     overlap = set(args.test_sequences) & set(args.val_sequences)
     if overlap:
         p.error(f"sequences {sorted(overlap)} are both test and val")
-    try:
-        split = make_split(args.data_path, args.test_sequences, args.val_sequences, args.exclude,
-                           args.frame_ids, args.step, args.test_step)
-    except DatasetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    # a DatasetError is the one error line (endoufm.cli.run_cli)
+    split = make_split(args.data_path, args.test_sequences, args.val_sequences, args.exclude,
+                       args.frame_ids, args.step, args.test_step)
     targets = {k: os.path.join(args.out, f"{k}_files.txt") for k in split}
     existing = [t for t in targets.values() if os.path.exists(t)]
     if existing and not args.overwrite:
-        print(f"error: {', '.join(existing)} exist: give --overwrite", file=sys.stderr)
-        return 1
+        raise DatasetError(f"{', '.join(existing)} exist: give --overwrite")
     for name, lines in split.items():
         if not lines:
-            print(f"error: the {name} split is empty (sequences found: "
-                  f"{', '.join(find_sequences(args.data_path))})", file=sys.stderr)
-            return 1
+            raise DatasetError(f"the {name} split is empty (sequences found: "
+                               f"{', '.join(find_sequences(args.data_path))})")
     for name, lines in split.items():
         write_split_file(targets[name], lines)
         per_seq: Dict[str, int] = {}

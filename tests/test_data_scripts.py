@@ -24,6 +24,16 @@ def _script(name):
     return module
 
 
+def _exit_code(main, argv, **kwargs):
+    """A script's exit code as its command line gives it (``endoufm.cli.run_cli``: an expected error is one
+    ``error:`` line on stderr and code 1)."""
+    from endoufm.cli import run_cli
+
+    with pytest.raises(SystemExit) as exit_info:
+        run_cli(lambda args: main(args, **kwargs), argv)
+    return exit_info.value.code
+
+
 # ------------------------------------------------------------------------------------------ npz streaming
 
 
@@ -170,7 +180,7 @@ def test_export_gt_depth_and_pose_scripts(tmp_path, capsys):
     with NpzStreamReader(os.path.join(split, "gt_depths.npz")) as gt:
         assert gt.shape == (2, 32, 40)
         assert np.all(gt[0] == 31.0) and np.all(gt[1] == 34.0)  # split frames 2, 5 -> scene_points 1, 4
-    assert export_depth.main(["--data_path", out, "--eval_split", split]) == 1  # exists: not overwritten
+    assert _exit_code(export_depth.main, ["--data_path", out, "--eval_split", split]) == 1  # exists: not overwritten
     assert "--overwrite" in capsys.readouterr().err
     export_pose = _script("export_gt_pose")
     seq = os.path.join(split, "test_files_sequence1.txt")
@@ -182,9 +192,9 @@ def test_export_gt_depth_and_pose_scripts(tmp_path, capsys):
         P[i][:3, 3] = (i, 2 * i, 0)
     np.testing.assert_allclose(poses[2], relative_gt_pose(P[2], P[3]))  # line f=3 -> P(3)·pinv(P(2))
     np.testing.assert_allclose(poses[2][:3, 3], [1, 2, 0])
-    assert export_pose.main(["--data_path", out, "--eval_split", seq]) == 1
-    assert export_pose.main(["--data_path", out, "--eval_split", "sequence1", "--output_dir",
-                             str(tmp_path / "p")]) == 1  # the real sequence's frame_data are not here
+    assert _exit_code(export_pose.main, ["--data_path", out, "--eval_split", seq]) == 1
+    assert _exit_code(export_pose.main, ["--data_path", out, "--eval_split", "sequence1", "--output_dir",
+                                         str(tmp_path / "p")]) == 1  # the real sequence's frame_data are not here
     assert "frame_data file not found" in capsys.readouterr().err
 
 
@@ -207,7 +217,7 @@ def test_make_hamlyn_split_leaves_sequences_out(tmp_path, capsys):
     test = read_split_file(os.path.join(out, "test_files.txt"))
     assert {ln.folder for ln in train} == {"rectified01", "rectified02"} and {ln.frame for ln in train} == {1, 2, 3, 4}
     assert {ln.folder for ln in test} == {"rectified03"} and 4 not in {ln.frame for ln in test}
-    assert script.main(["--data_path", data, "--out", out]) == 1  # exists
+    assert _exit_code(script.main, ["--data_path", data, "--out", out]) == 1  # exists
     with pytest.raises(SystemExit):
         script.main(["--data_path", data, "--out", out, "--test_sequences", "4", "--val_sequences", "4"])
 
@@ -232,10 +242,10 @@ def test_generate_masks_script_with_an_injected_generator(tmp_path, capsys):
                         "4", "--source_mask_dir", os.path.join(data, "sam_masks"), "--mask_dir", degraded]) == 0
     a = load_label_map(os.path.join(degraded, "dataset1", "keyframe1", "image_02", "data", "0000000003.png"))
     assert a.shape == (16, 20)
-    assert script.main(["--data_path", data, "--split", str(split), "--quiet"]) == 1  # no checkpoint
+    assert _exit_code(script.main, ["--data_path", data, "--split", str(split), "--quiet"]) == 1  # no checkpoint
     assert "--checkpoint" in capsys.readouterr().err
     write_split(str(split / "train_files.txt"), [("dataset1/keyframe1", 9, "l")])
-    assert script.main(["--data_path", data, "--split", str(split), "--quiet"], generator=gen) == 1
+    assert _exit_code(script.main, ["--data_path", data, "--split", str(split), "--quiet"], generator=gen) == 1
     assert "0000000009.png" in capsys.readouterr().err
 
 

@@ -5,7 +5,13 @@ import json
 
 import pytest
 
-from endoufm.training.run_folder import RunFolder, RunFolderError, best_weights_folder, epoch_folders, weights_folders
+from endoufm.training.run_folder import (
+    RunFolder,
+    RunFolderError,
+    best_weights_folder,
+    epoch_folders,
+    weights_folders,
+)
 
 
 def test_best_weights_folder(tmp_path, capsys):
