@@ -9,7 +9,7 @@
 A run folder ``<log_dir>/<model_name>/`` is read from ``eval/<stem>.json``: ``depth_<dataset>.json``
 (evaluate_depth.py --output_json), ``pose_<sequence>.json`` (evaluate_pose.py --output_json) and
 ``params.json`` (scripts/count_params.py --output_json). Runs named ``<name>_seed<k>`` are averaged
-(mean ± std; ``--group_by opts`` groups by opts.json instead). The logic: ``endoufm/results.py``;
+(mean ± std; ``--group_by opts`` groups by opts.json instead). The logic: ``endoufm/experiments/``;
 the experiments and their commands: ``docs/experiments.md``.
 """
 
@@ -20,9 +20,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.results import main  # noqa: E402
+from endoufm.experiments.cli import collect_main  # noqa: E402
 
 if __name__ == "__main__":
     from endoufm.cli import run_cli
 
-    run_cli(main)
+    run_cli(collect_main)

@@ -8,7 +8,7 @@
 For every frame and scale s, the mean-pooled tapped ViT features of the frame and of its variants
 (resized to s and back; centre crop of s, enlarged) are compared by cosine distance; the JSON holds the
 mean per mode and scale, and the drift relative to the distance between different frames. The logic:
-``endoufm/analysis.py``.
+``endoufm/experiments/scale_robustness.py``.
 """
 
 import os
@@ -18,9 +18,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.analysis import main  # noqa: E402
+from endoufm.experiments.cli import scale_robustness_main  # noqa: E402
 
 if __name__ == "__main__":
     from endoufm.cli import run_cli
 
-    run_cli(main)
+    run_cli(scale_robustness_main)

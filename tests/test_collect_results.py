@@ -1,4 +1,4 @@
-"""scripts/collect_results.py (endoufm.results) on small JSON fixtures (tests/data/results/)."""
+"""scripts/collect_results.py (endoufm.experiments) on small JSON fixtures (tests/data/results/)."""
 
 import json
 import math
@@ -8,17 +8,10 @@ import shutil
 
 import pytest
 
-from endoufm.results import (
-    PAPER_TABLES,
-    ResultsError,
-    aggregate,
-    find_runs,
-    group_runs,
-    load_result_json,
-    main,
-    render_runs_table,
-    render_table,
-)
+from endoufm.experiments.cli import collect_main as main
+from endoufm.experiments.collect import ResultsError, aggregate, find_runs, group_runs, load_result_json
+from endoufm.experiments.registry import PAPER_TABLES
+from endoufm.experiments.render import render_runs_table, render_table
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data", "results")

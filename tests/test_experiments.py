@@ -8,6 +8,15 @@ import os
 
 import pytest
 
+from endoufm.experiments.commands import evaluation_commands, train_command
+from endoufm.experiments.registry import (
+    ALL_CKPTS,
+    EVALUATIONS,
+    EXPERIMENTS,
+    PAPER_TABLES,
+    experiment_evaluations,
+)
+from endoufm.experiments.render import render_experiments_doc
 from endoufm.networks.adapters import find_adapters
 from endoufm.networks.build import build_networks
 from endoufm.options import (
@@ -18,16 +27,6 @@ from endoufm.options import (
     TRAIN_GROUPS,
     build_parser,
     parse_options,
-)
-from endoufm.results import (
-    ALL_CKPTS,
-    EVALUATIONS,
-    EXPERIMENTS,
-    PAPER_TABLES,
-    evaluation_commands,
-    experiment_evaluations,
-    render_experiments_doc,
-    train_command,
 )
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -1,4 +1,4 @@
-"""The encoder-feature drift metric (endoufm.analysis) and scripts/scale_robustness.py."""
+"""The encoder-feature drift metric (endoufm.experiments.scale_robustness) and scripts/scale_robustness.py."""
 
 import copy
 import json
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from endoufm.analysis import (
+from endoufm.experiments.cli import scale_robustness_main as main
+from endoufm.experiments.scale_robustness import (
     compute_features,
     feature_drift,
-    main,
     mean_pairwise_distance,
     pca_2d,
     pooled_encoder_features,

@@ -1,4 +1,4 @@
-"""Scale robustness of the depth encoder: the paper's Discussion (Fig. "feature manifold") as a number.
+"""The scale-robustness study: the paper's Discussion (Fig. ``figtsne``, "feature manifold") as a number.
 
 The paper rescales SCARED test frames by (1) interpolation resizing and (2) centre cropping and shows in a
 t-SNE plot that RVLoRA keeps the variants of a frame close in feature space while LoRA lets them drift. Here:
@@ -16,31 +16,31 @@ t-SNE plot that RVLoRA keeps the variants of a frame close in feature space whil
   otherwise look perfectly robust). ``center=True`` subtracts the mean feature of the original frames first
   (pooled ViT features share a large common component that compresses all cosine distances).
 
-``main`` (``scripts/scale_robustness.py``) runs this for one or more checkpoints (e.g. a LoRA and an RVLoRA
-run) on a folder of frames, writes JSON and optionally a 2-D PCA embedding plot (each frame joined to its
-variants by grey dashed lines, like the paper's figure).
+``drift_report`` (``scripts/scale_robustness.py``; its command line: ``experiments.cli``) runs this for one or
+more checkpoints (e.g. a LoRA and an RVLoRA run) on a folder of frames, writes JSON and optionally a 2-D PCA
+embedding plot (each frame joined to its variants by grey dashed lines, like the paper's figure). The scales
+here are *variant scales* (floats in (0, 1], ``--scales`` of that script only), unrelated to training's
+``--scales`` (the integer output scales of the depth decoder).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-from typing import TYPE_CHECKING, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
 
-# torch is imported inside the functions, so that ``scripts/scale_robustness.py --help`` does not load it
-if TYPE_CHECKING:
-    import torch
-    from torch import nn
-
-from .errors import InputNotFoundError
-from .io.images import IMAGE_EXTENSIONS, read_rgb_uint8, resize_image
+from ..checkpoints import load_networks
+from ..errors import InputNotFoundError
+from ..io.atomic import write_json
+from ..io.images import IMAGE_EXTENSIONS, read_rgb_uint8, resize_image
+from .registry import VARIANT_MODES
 
 __all__ = [
-    "MODES",
-    "DEFAULT_SCALES",
     "cosine_distance",
     "feature_drift",
     "mean_pairwise_distance",
@@ -51,11 +51,8 @@ __all__ = [
     "load_frames",
     "pca_2d",
     "plot_embedding",
-    "main",
+    "drift_report",
 ]
-
-MODES = ("resize", "crop")
-DEFAULT_SCALES = (0.5, 0.625, 0.75, 0.875)
 
 
 # ==================================================================================================
@@ -65,8 +62,6 @@ DEFAULT_SCALES = (0.5, 0.625, 0.75, 0.875)
 
 def cosine_distance(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     """1 − cos(a, b) along the last dimension (broadcasting); in [0, 2]."""
-    import torch.nn.functional as F
-
     return 1.0 - F.cosine_similarity(a, b, dim=-1, eps=eps)
 
 
@@ -92,8 +87,6 @@ def feature_drift(reference: torch.Tensor, variants: torch.Tensor,
 
 def mean_pairwise_distance(features: torch.Tensor, center: Optional[torch.Tensor] = None) -> float:
     """Mean cosine distance between different rows of N×D ``features`` (N ≥ 2)."""
-    import torch.nn.functional as F
-
     if features.dim() != 2 or features.shape[0] < 2:
         raise ValueError(f"mean_pairwise_distance needs N×D features with N ≥ 2, got {tuple(features.shape)}")
     if center is not None:
@@ -105,29 +98,27 @@ def mean_pairwise_distance(features: torch.Tensor, center: Optional[torch.Tensor
     return float(1.0 - off / (n * (n - 1)))
 
 
-def summarize_drift(reference: torch.Tensor, variants: Mapping[str, torch.Tensor], scales: Sequence[float],
-                    center: bool = False) -> Dict[str, object]:
-    """Drift statistics of features ``reference`` (N×D) and ``variants[mode]`` (N×len(scales)×D).
+def summarize_drift(reference: torch.Tensor, variants: Mapping[str, torch.Tensor],
+                    variant_scales: Sequence[float], center: bool = False) -> Dict[str, object]:
+    """Drift statistics of features ``reference`` (N×D) and ``variants[mode]`` (N×len(variant_scales)×D).
 
     Returns ``{"num_frames", "feature_dim", "centered", "inter_frame_distance", "drift_mean",
     "relative_drift", "modes": {mode: {"scales", "drift_mean", "drift_std", "mean", "relative"}}}``:
     per-scale mean / std over frames, the mode's mean over scales, and drift / inter-frame distance.
     """
-    import torch
-
     ref = reference.double()
     mean_vec = ref.mean(dim=0) if center else None
     inter = mean_pairwise_distance(ref, mean_vec) if ref.shape[0] >= 2 else float("nan")
     out_modes: Dict[str, object] = {}
     all_d = []
     for mode, feats in variants.items():
-        if feats.shape[1] != len(scales):
-            raise ValueError(f"variants[{mode!r}] has {feats.shape[1]} variants for {len(scales)} scales")
+        if feats.shape[1] != len(variant_scales):
+            raise ValueError(f"variants[{mode!r}] has {feats.shape[1]} variants for {len(variant_scales)} scales")
         d = feature_drift(ref, feats.double(), mean_vec)
         all_d.append(d.flatten())
         m = float(d.mean())
         out_modes[mode] = {
-            "scales": [float(s) for s in scales],
+            "scales": [float(s) for s in variant_scales],
             "drift_mean": [float(x) for x in d.mean(dim=0)],
             "drift_std": [float(x) for x in (d.std(dim=0, unbiased=False))],
             "mean": m,
@@ -152,10 +143,8 @@ def summarize_drift(reference: torch.Tensor, variants: Mapping[str, torch.Tensor
 
 def scale_variant(images: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
     """A rescaled variant of B×3×H×W ``images`` at the same size (see the module docstring)."""
-    import torch.nn.functional as F
-
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode not in VARIANT_MODES:
+        raise ValueError(f"mode must be one of {VARIANT_MODES}, got {mode!r}")
     if not 0.0 < scale <= 1.0:
         raise ValueError(f"scale must lie in (0, 1], got {scale}")
     if images.dim() != 4:
@@ -180,9 +169,6 @@ def pooled_encoder_features(depth_net: nn.Module, images: torch.Tensor, level: s
     network's own preprocessing, adapters and Res-DSC apply). Returns B×dim (``level="last"``) or B×4·dim
     (``"all"``), float32 on the CPU.
     """
-    import torch
-    from torch import nn
-
     if level not in ("last", "all"):
         raise ValueError(f"level must be 'last' or 'all', got {level!r}")
     head = getattr(depth_net, "depth_head", None)
@@ -213,17 +199,15 @@ def pooled_encoder_features(depth_net: nn.Module, images: torch.Tensor, level: s
     return torch.cat(out, dim=0)
 
 
-def compute_features(depth_net: nn.Module, images: torch.Tensor, scales: Sequence[float],
-                     modes: Sequence[str] = MODES, level: str = "last", batch_size: int = 8
+def compute_features(depth_net: nn.Module, images: torch.Tensor, variant_scales: Sequence[float],
+                     modes: Sequence[str] = VARIANT_MODES, level: str = "last", batch_size: int = 8
                      ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
-    """Features of the frames (N×D) and of their variants ({mode: N×len(scales)×D})."""
-    import torch
-
+    """Features of the frames (N×D) and of their variants ({mode: N×len(variant_scales)×D})."""
     reference = pooled_encoder_features(depth_net, images, level, batch_size)
     variants = {}
     for mode in modes:
         per_scale = [pooled_encoder_features(depth_net, scale_variant(images, s, mode), level, batch_size)
-                     for s in scales]
+                     for s in variant_scales]
         variants[mode] = torch.stack(per_scale, dim=1)
     return reference, variants
 
@@ -232,8 +216,6 @@ def load_frames(folder: str, height: int, width: int, max_frames: Optional[int] 
                 every: int = 1) -> Tuple[torch.Tensor, List[str]]:
     """Every ``every``-th image of ``folder`` (sorted by name; at most ``max_frames``), RGB in [0, 1], resized
     to height×width (cv2 INTER_AREA): (N×3×H×W float32, file names)."""
-    import torch
-
     if not os.path.isdir(folder):
         raise InputNotFoundError(f"frames folder not found: {folder}")
     names = sorted(n for n in os.listdir(folder) if n.lower().endswith(IMAGE_EXTENSIONS))
@@ -274,10 +256,10 @@ def pca_2d(x: np.ndarray) -> np.ndarray:
 def plot_embedding(entries: Sequence[Tuple[str, torch.Tensor, Mapping[str, torch.Tensor]]], path: str) -> str:
     """One panel per (label, reference N×D, variants {mode: N×V×D}): 2-D PCA of all features, originals in
     black, variants coloured by mode, grey dashed lines from each frame to its variants."""
-    import matplotlib
+    import matplotlib  # matplotlib: only --plot needs it, and choosing its backend must not happen on import
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: as above
 
     fig, axes = plt.subplots(1, len(entries), figsize=(5 * len(entries), 4.5), squeeze=False)
     colours = {"resize": "tab:blue", "crop": "tab:orange"}
@@ -307,62 +289,33 @@ def plot_embedding(entries: Sequence[Tuple[str, torch.Tensor, Mapping[str, torch
 
 
 # ==================================================================================================
-# command line
+# the report of scripts/scale_robustness.py
 # ==================================================================================================
 
 
-def build_arg_parser() -> argparse.ArgumentParser:
-    from .options import new_parser
-
-    p = new_parser("Encoder-feature drift of depth checkpoints under resizing and centre cropping.")
-    p.add_argument("--weights", type=str, nargs="+", required=True,
-                   help="weights_N folders (opts.json + depth.pth), e.g. a LoRA and an RVLoRA run")
-    p.add_argument("--labels", type=str, nargs="+", default=None, help="one label per weights folder")
-    p.add_argument("--frames", type=str, required=True, help="folder of frames (png/jpg), e.g. SCARED test frames")
-    p.add_argument("--max_frames", type=int, default=64, help="use at most this many frames (0 = all)")
-    p.add_argument("--every", type=int, default=1,
-                   help="take every N-th image of the folder (consecutive video frames are nearly identical)")
-    p.add_argument("--scales", type=float, nargs="+", default=list(DEFAULT_SCALES), help="scales in (0, 1]")
-    p.add_argument("--modes", type=str, nargs="+", default=list(MODES), choices=list(MODES),
-                   help="variants: resize (shrink and enlarge back) and/or crop (centre crop, enlarged)")
-    p.add_argument("--level", type=str, default="last", choices=["last", "all"],
-                   help="pool the last tapped block, or the four tapped blocks concatenated")
-    p.add_argument("--center", action="store_true", help="subtract the mean original feature before cosines")
-    p.add_argument("--height", type=int, default=None, help="input height (default: the checkpoint's --height)")
-    p.add_argument("--width", type=int, default=None, help="input width (default: the checkpoint's --width)")
-    p.add_argument("--batch_size", type=int, default=8, help="frames per forward pass")
-    p.add_argument("--device", type=str, default="auto", help="'auto', 'cpu', 'cuda' or 'cuda:N'")
-    p.add_argument("--output_json", type=str, default=None, help="write the drift statistics here")
-    p.add_argument("--plot", type=str, default=None, metavar="FILE.png", help="2-D PCA embedding plot")
-    from .options import unify_booleans
-
-    return unify_booleans(p)
-
-
-def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
-    args = build_arg_parser().parse_args(argv)
-    import torch
-
-    from .checkpoints import load_networks
-
+def drift_report(args: argparse.Namespace) -> Dict[str, object]:
+    """The drift of every ``args.weights`` checkpoint (parsed by ``experiments.cli``; its variant scales in
+    ``args.variant_scales``): prints a summary per checkpoint, writes ``--output_json`` / ``--plot``."""
     labels = args.labels or [os.path.basename(os.path.dirname(os.path.dirname(os.path.normpath(w)))) or w
                              for w in args.weights]
     if len(labels) != len(args.weights):
         raise SystemExit(f"--labels: {len(labels)} labels for {len(args.weights)} weights folders")
-    for s in args.scales:
+    variant_scales = list(args.variant_scales)
+    for s in variant_scales:
         if not 0.0 < s <= 1.0:
             raise SystemExit(f"--scales: {s} is not in (0, 1]")
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           "cpu" if args.device == "auto" else args.device)
-    report: Dict[str, object] = {"frames": os.path.abspath(args.frames), "scales": list(args.scales),
+    report: Dict[str, object] = {"frames": os.path.abspath(args.frames), "scales": variant_scales,
                                  "modes": list(args.modes), "level": args.level, "checkpoints": []}
     entries = []
     for label, folder in zip(labels, args.weights):
         opts, nets = load_networks(folder, ("depth",), device=device)
         height, width = args.height or opts.height, args.width or opts.width
         images, names = load_frames(args.frames, height, width, args.max_frames or None, args.every)
-        ref, variants = compute_features(nets["depth"], images, args.scales, args.modes, args.level, args.batch_size)
-        summary = summarize_drift(ref, variants, args.scales, center=args.center)
+        ref, variants = compute_features(nets["depth"], images, variant_scales, args.modes, args.level,
+                                         args.batch_size)
+        summary = summarize_drift(ref, variants, variant_scales, center=args.center)
         summary.update({"label": label, "weights": os.path.abspath(folder), "height": height, "width": width,
                         "depth_adapter": getattr(opts, "depth_adapter", None),
                         "adapter_rank": getattr(opts, "adapter_rank", None)})
@@ -374,9 +327,7 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, object]:
             per = ", ".join(f"{s:g}: {d:.5f}" for s, d in zip(m["scales"], m["drift_mean"]))
             print(f"    {mode:6s} {per}")
     if args.output_json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.output_json)), exist_ok=True)
-        with open(args.output_json, "w") as f:
-            json.dump(report, f, indent=2)
+        write_json(args.output_json, report, indent=2)
         print(f"wrote {args.output_json}")
     if args.plot:
         plot_embedding(entries, args.plot)
