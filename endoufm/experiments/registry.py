@@ -8,6 +8,8 @@
 - ``Evaluation`` (``EVALUATIONS``): the evaluation script and dataset arguments that write each result file;
 - the queries over them: ``table_stems`` (the files a row reads), ``experiment_evaluations`` (the files an
   experiment's rows need).
+- the Discussion's scale-robustness study (Fig. ``figtsne``): its variant modes and default variant scales
+  (``VARIANT_MODES``, ``DEFAULT_VARIANT_SCALES``; the study itself: ``scale_robustness``).
 
 Plain data, no I/O: ``commands`` turns an experiment into its command lines, ``render`` renders
 ``docs/experiments.md`` from this registry, so the commands and the paper's numbers cannot drift apart.
