@@ -13,9 +13,11 @@ Every check reads the files with ``ast``; nothing is imported.
 """
 
 import ast
+import io
 import os
 import re
 import sys
+import tokenize
 from collections import defaultdict
 from typing import Dict, List, Set, Tuple
 
@@ -199,13 +201,24 @@ def test_every_module_says_what_it_owns():
     assert not missing, f"modules without a docstring: {missing}"
 
 
+def _comments_and_docstrings(path: str) -> List[Tuple[int, str]]:
+    """(line, text) of every comment and docstring of a file (strings a program prints are not comments)."""
+    with open(path) as f:
+        text = f.read()
+    out = [(tok.start[0], tok.string) for tok in tokenize.generate_tokens(io.StringIO(text).readline)
+           if tok.type == tokenize.COMMENT]
+    for node in ast.walk(ast.parse(text)):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) \
+                    and isinstance(first.value.value, str):
+                out.append((first.lineno, first.value.value))
+    return out
+
+
 def test_no_comment_points_outside_the_repository():
-    bad = []
-    for path in _code_files():
-        with open(path) as f:
-            for i, line in enumerate(f, 1):
-                if re.search(r"REFERENCE(\.md)? ?§", line):
-                    bad.append(f"{os.path.relpath(path, ROOT)}:{i}")
+    bad = [f"{os.path.relpath(path, ROOT)}:{line}" for path in _code_files()
+           for line, text in _comments_and_docstrings(path) if re.search(r"REFERENCE(\.md)? ?§", text)]
     assert not bad, "cite the paper's section/equation or a docs/ page instead: " + ", ".join(bad)
 
 
