@@ -5,7 +5,7 @@
     python evaluate_depth.py --baseline depth_anything --depth_anything_ckpt depth_anything_vitb14.pth --data_path DATA
 """
 
-from endoufm.evaluation.depth import add_evaluate_depth_options, run_depth_evaluation
+from endoufm.evaluation.run_depth import add_evaluate_depth_options, run_depth_evaluation
 from endoufm.options import EVAL_DEPTH_GROUPS, parse_options
 
 

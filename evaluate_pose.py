@@ -4,7 +4,7 @@
     python evaluate_pose.py --pred_poses_file pred_poses_sequence1.npz --eval_split sequence1 --output_json ate.json
 """
 
-from endoufm.evaluation.pose import add_evaluate_pose_options, run_pose_evaluation
+from endoufm.evaluation.run_pose import add_evaluate_pose_options, run_pose_evaluation
 from endoufm.options import EVAL_POSE_GROUPS, parse_options
 
 

@@ -9,8 +9,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from endoufm.inference.predict import add_predict_options, run_predict  # noqa: E402
 from endoufm.options import parse_options  # noqa: E402
-from endoufm.predict import add_predict_options, run_predict  # noqa: E402
 
 
 def main(argv=None):

@@ -6,7 +6,8 @@ import os
 
 import numpy as np
 
-from endoufm.evaluation.depth import FrameEvaluation, compute_depth_metrics, write_visualization_summary
+from endoufm.evaluation.depth import FrameEvaluation, compute_depth_metrics
+from endoufm.evaluation.figures import write_visualization_summary
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -158,7 +158,7 @@ def _write_split(folder, n):
 
 
 def _reference_abs_rel(gt, disp, lo, hi):
-    """Direct numpy computation of REFERENCE §8 on one full-resolution frame."""
+    """Direct numpy computation of the protocol (paper §IV-A) on one full-resolution frame."""
     mask = (gt > lo) & (gt < hi)
     g = gt[mask].astype(np.float64)
     p = 1.0 / disp[mask].astype(np.float64)

@@ -116,7 +116,7 @@ def test_save_and_load_roundtrip(tmp_path):
 
 @pytest.mark.parametrize("sequence,published", [(1, 0.078), (2, 0.049)])
 def test_endodac_reference_predictions_reproduce_published_ate(tmp_path, sequence, published):
-    """EndoDAC's published predictions vs the shipped GT give the published 5-frame ATE (REFERENCE §8)."""
+    """EndoDAC's published predictions vs the shipped GT give the published 5-frame ATE (paper §IV-E)."""
     out = tmp_path / "ate.json"
     plot = tmp_path / "traj.png"
     metrics = evaluate_pose.main([

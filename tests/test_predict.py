@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from endoufm import viz
-from endoufm.predict import PredictError, Predictor, iterate_frames, resolve_intrinsics
+from endoufm.inference.point_cloud import read_ply
+from endoufm.inference.predict import PredictError, Predictor, iterate_frames, resolve_intrinsics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _spec = importlib.util.spec_from_file_location("predict_script", os.path.join(ROOT, "scripts", "predict.py"))
@@ -57,7 +57,7 @@ def test_image_to_depth_png_decomposition_and_ply(tmp_path, tiny_weights):
         fig = cv2.imread(str(out / name))
         assert fig is not None and fig.shape[0] > 100 and fig.shape[1] > 125
     assert cv2.imread(str(out / "frame_shading.png")).shape == (100, 125, 3)  # the array itself
-    pts, cols = viz.read_ply(str(out / "frame.ply"))
+    pts, cols = read_ply(str(out / "frame.ply"))
     assert pts.shape == (100 * 125, 3)
     np.testing.assert_allclose(np.sort(pts[:, 2]), np.sort(depth.ravel()), rtol=1e-5)
     K = resolve_intrinsics(None, False, "scared", (100, 125), (100, 125))
@@ -80,7 +80,7 @@ def test_folder_scale_and_model_size(tmp_path, tiny_weights):
     b = np.load(tmp_path / "m" / "img1_depth.npy")
     assert a.shape == (128, 160)
     np.testing.assert_allclose(b, 2.5 * a, rtol=1e-6)
-    pts, _ = viz.read_ply(str(tmp_path / "m" / "img1.ply"))
+    pts, _ = read_ply(str(tmp_path / "m" / "img1.ply"))
     assert pts.shape == (32 * 40, 3)
     # pixel intrinsics of the 125×100 input, rescaled to the 160×128 output
     K = resolve_intrinsics([100, 80, 62.5, 50], False, None, (100, 125), (128, 160))

@@ -1,8 +1,12 @@
-"""Evaluation shared by ``evaluate_depth.py`` and ``evaluate_pose.py`` (REFERENCE §8; docs/evaluation.md).
+"""Evaluation shared by ``evaluate_depth.py`` and ``evaluate_pose.py`` (paper §IV-A; docs/evaluation.md).
 
-- ``depth``: the per-image depth protocol, named metrics, per-dataset ranges, alignments, the runner.
-- ``pose``: 5-frame-snippet ATE / RE, Sim(3)-aligned trajectory error, translation-direction cosine, the runner.
-- ``zero_shot``: a plain Depth Anything model (official head) for the zero-shot baseline.
+- ``depth``: the per-image depth protocol, named metrics, per-dataset ranges, alignments, a whole evaluation.
+- ``pose``: 5-frame-snippet ATE / RE, Sim(3)-aligned trajectory error, translation-direction cosine.
+- ``run_depth`` / ``run_pose``: the two commands (options, predictions, GT, outputs).
+- ``stored_options``: a checkpoint's options overlaid with the command line's, the default predictions file.
+- ``figures``: figures with colour bars, montages, trajectory plots, the pictures of ``--visualize_dir``.
+
+The zero-shot baseline's plain Depth Anything model is ``networks.depth_anything``.
 """
 
 from .depth import (

@@ -18,6 +18,7 @@ from typing import IO, Optional, Sequence, Tuple
 import numpy as np
 
 from ..errors import EndoUFMError
+from .atomic import atomic_write
 
 __all__ = ["NpzStreamWriter", "NpzStreamReader", "NpzStreamError"]
 
@@ -46,8 +47,8 @@ class NpzStreamWriter:
 
     ``num_frames`` known up front: rows go straight into the zip member. Unknown: rows are staged in a
     temporary raw file next to ``path`` and copied into the zip on ``close()`` (disk, not memory).
-    The ``.npz`` appears atomically on ``close()``; leaving a ``with`` block by an exception removes the
-    partial files.
+    The ``.npz`` is written to an ``io.atomic.atomic_write`` temporary file and renamed onto ``path`` on
+    ``close()``; leaving a ``with`` block by an exception removes the partial files.
     """
 
     def __init__(self, path: str, key: str = "data", shape_tail: Sequence[int] = (),
@@ -61,7 +62,8 @@ class NpzStreamWriter:
         self._closed = False
         folder = os.path.dirname(os.path.abspath(path))
         os.makedirs(folder, exist_ok=True)
-        self._tmp = path + ".tmp"
+        self._atomic = atomic_write(path)
+        self._tmp = self._atomic.__enter__()
         self._rows_path: Optional[str] = None
         self._zip: Optional[zipfile.ZipFile] = None
         self._stream: Optional[IO[bytes]] = None
@@ -115,7 +117,7 @@ class NpzStreamWriter:
             self._stream.close()
             self._zip.close()
             os.remove(self._rows_path)
-        os.replace(self._tmp, self.path)
+        self._atomic.__exit__(None, None, None)  # the rename onto path
         self._closed = True
         return self.path
 

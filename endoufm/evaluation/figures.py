@@ -1,7 +1,9 @@
-"""Pictures and 3-D outputs: colour maps, error maps, decomposition panels, trajectory plots, PLY clouds.
+"""The pictures of the evaluation and prediction commands: figures with colour bars, montages, trajectory plots,
+and the per-frame pictures and ``summary.md`` of ``evaluate_depth.py --visualize_dir`` (docs/evaluation.md).
 
 Images are ``H×W×3`` uint8 RGB arrays (``save_png`` writes them with OpenCV, converting to BGR). Matplotlib is
-used with the Agg backend only (no display needed).
+used with the Agg backend only (no display needed), imported where a figure is drawn (it is slow to import and
+the commands' ``--help`` must stay fast).
 
 Figures meant to be looked at (``depth_figure``, ``abs_rel_figure``, ``depth_montage``,
 ``decomposition_figure``, ``plot_trajectories``) carry a title and, for every colour-mapped panel, a colour
@@ -12,17 +14,16 @@ bar with units: depth in mm (near = bright, ``magma_r``), Abs Rel on the paper's
 from __future__ import annotations
 
 import os
-from typing import Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
+import cv2
 import numpy as np
+
+from ..io.atomic import atomic_write, write_text
+from .depth import METRIC_NAMES, EvalProtocol, FrameEvaluation
 
 __all__ = [
     "to_uint8_image",
-    "colorize",
-    "colorize_disparity",
-    "colorize_depth",
-    "error_map",
-    "decomposition_panel",
     "save_png",
     "ABS_REL_MAX",
     "depth_display_range",
@@ -33,23 +34,10 @@ __all__ = [
     "decomposition_figure",
     "save_figure",
     "plot_trajectories",
-    "intrinsics_matrix",
-    "depth_to_points",
-    "write_ply",
-    "read_ply",
+    "depth_units",
+    "visualize_frame",
+    "write_visualization_summary",
 ]
-
-
-def _colormap(name: str):
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    from matplotlib import colormaps
-
-    if name not in colormaps:
-        raise ValueError(f"unknown matplotlib colour map {name!r}")
-    return colormaps[name]
-
 
 def to_uint8_image(image: np.ndarray) -> np.ndarray:
     """``H×W×3`` (or ``3×H×W``, or ``H×W``) float in [0, 1] or uint8 → ``H×W×3`` uint8 RGB."""
@@ -67,80 +55,10 @@ def to_uint8_image(image: np.ndarray) -> np.ndarray:
     return (np.clip(img.astype(np.float64), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
-def colorize(values: np.ndarray, cmap: str = "magma", vmin: Optional[float] = None,
-             vmax: Optional[float] = None, mask: Optional[np.ndarray] = None,
-             invalid_color: Sequence[int] = (0, 0, 0)) -> np.ndarray:
-    """``H×W`` values → ``H×W×3`` uint8 through a matplotlib colour map on ``[vmin, vmax]``.
-
-    ``vmin`` / ``vmax`` default to the min / max of the valid values; pixels outside ``mask`` (or non-finite)
-    get ``invalid_color``.
-    """
-    v = np.asarray(values, dtype=np.float64)
-    if v.ndim != 2:
-        raise ValueError(f"colorize: expected an H×W map, got shape {v.shape}")
-    valid = np.isfinite(v) if mask is None else (np.asarray(mask, dtype=bool) & np.isfinite(v))
-    finite = v[valid]
-    lo = float(finite.min()) if vmin is None and finite.size else (0.0 if vmin is None else float(vmin))
-    hi = float(finite.max()) if vmax is None and finite.size else (1.0 if vmax is None else float(vmax))
-    if hi <= lo:
-        hi = lo + 1e-12
-    norm = np.clip((np.where(valid, v, lo) - lo) / (hi - lo), 0.0, 1.0)
-    rgb = (_colormap(cmap)(norm)[..., :3] * 255.0 + 0.5).astype(np.uint8)
-    rgb[~valid] = np.asarray(invalid_color, dtype=np.uint8)
-    return rgb
-
-
-def colorize_disparity(disp: np.ndarray, percentile: float = 95.0, cmap: str = "magma",
-                       mask: Optional[np.ndarray] = None) -> np.ndarray:
-    """Disparity (near = large) → colours, ``[min, percentile]`` normalisation (monodepth2's pictures)."""
-    d = np.asarray(disp, dtype=np.float64)
-    valid = np.isfinite(d) if mask is None else (np.asarray(mask, dtype=bool) & np.isfinite(d))
-    if not valid.any():
-        return colorize(d, cmap, 0.0, 1.0, mask=valid)
-    return colorize(d, cmap, float(d[valid].min()), float(np.percentile(d[valid], percentile)), mask=valid)
-
-
-def colorize_depth(depth: np.ndarray, percentile: float = 95.0, cmap: str = "magma",
-                   mask: Optional[np.ndarray] = None) -> np.ndarray:
-    """Depth → colours of its inverse (near bright, as the disparity pictures); ``depth <= 0`` is invalid."""
-    d = np.asarray(depth, dtype=np.float64)
-    valid = np.isfinite(d) & (d > 0)
-    if mask is not None:
-        valid &= np.asarray(mask, dtype=bool)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(valid, 1.0 / np.where(valid, d, 1.0), np.nan)
-    return colorize_disparity(inv, percentile, cmap, mask=valid)
-
-
-def error_map(error: np.ndarray, vmax: float = 0.2, vmin: float = 0.0, cmap: str = "jet",
-              mask: Optional[np.ndarray] = None) -> np.ndarray:
-    """An error map (e.g. Abs Rel per pixel) on a FIXED scale ``[vmin, vmax]`` (0–0.2 as the paper's figures),
-    so that pictures of different images and methods compare; pixels without GT (NaN or outside ``mask``) black."""
-    return colorize(error, cmap, vmin, vmax, mask=mask)
-
-
-def decomposition_panel(image: np.ndarray, reflectance: np.ndarray, shading: np.ndarray,
-                        reconstruction: bool = True) -> np.ndarray:
-    """Side-by-side ``[input | reflectance R | shading S | R·S]`` (each ``H×W×3``/``3×H×W`` in [0, 1])."""
-    img = to_uint8_image(image)
-    refl = np.asarray(to_uint8_image(reflectance), dtype=np.float64) / 255.0
-    shad = np.asarray(to_uint8_image(shading), dtype=np.float64) / 255.0
-    if not (img.shape == refl.shape == shad.shape):
-        raise ValueError(f"decomposition_panel: shapes differ: image {img.shape}, R {refl.shape}, S {shad.shape}")
-    tiles = [img, to_uint8_image(refl), to_uint8_image(shad)]
-    if reconstruction:
-        tiles.append(to_uint8_image(refl * shad))
-    return np.concatenate(tiles, axis=1)
-
-
 def save_png(path: str, rgb: np.ndarray) -> str:
     """Write an ``H×W×3`` uint8 RGB (or ``H×W``) image as PNG; creates the folder."""
-    import cv2
-
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    from .io.atomic import atomic_write
-
     img = np.asarray(rgb)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
@@ -164,10 +82,10 @@ NO_GT_COLOR = "0.55"     # grey: pixels without valid GT
 
 
 def _new_figure(ncols: int, aspect: float, panel_width: float = 3.6, extra_height: float = 0.7):
-    import matplotlib
+    import matplotlib  # matplotlib: slow to import, kept out of the commands' --help
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # matplotlib: as above
 
     return Figure(figsize=(panel_width * ncols, panel_width * aspect + extra_height), dpi=100)
 
@@ -175,7 +93,7 @@ def _new_figure(ncols: int, aspect: float, panel_width: float = 3.6, extra_heigh
 def _panel(fig, ax, data: np.ndarray, title: str, cmap: Optional[str] = None, vmin: Optional[float] = None,
            vmax: Optional[float] = None, label: Optional[str] = None, extend: str = "neither") -> None:
     """One panel: an RGB image (``cmap`` None) or an ``H×W`` map (NaN = grey) with a colour bar ``label``."""
-    from matplotlib import colormaps
+    from matplotlib import colormaps  # matplotlib: slow to import, kept out of the commands' --help
 
     ax.set_title(title, fontsize=9)
     ax.set_xticks([])
@@ -236,8 +154,6 @@ def depth_montage(image: Optional[np.ndarray], pred_depth: np.ndarray, gt_depth:
     depth panels on one colour scale (``depth_range``, default from the GT), Abs Rel on 0–``vmax``. Each map
     has its colour bar. ``image`` (``H×W×3`` / ``3×H×W``, [0, 1] or uint8; resized to the GT size) may be None
     (no input panel). Returns the Figure."""
-    import cv2
-
     gt = _valid_depth(gt_depth)
     h, w = gt.shape
     lo, hi = depth_range if depth_range is not None else depth_display_range(gt)
@@ -293,8 +209,6 @@ def decomposition_figure(image: np.ndarray, reflectance: np.ndarray, shading: np
 
 def save_figure(fig, path: str, dpi: int = 100) -> str:
     """Write a matplotlib Figure as PNG atomically (temporary file, then rename); creates the folder."""
-    from .io.atomic import atomic_write
-
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
     return path
@@ -303,10 +217,10 @@ def save_figure(fig, path: str, dpi: int = 100) -> str:
 def plot_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, path: str, title: str = "",
                       units: str = "mm") -> str:
     """Plot the GT and (aligned) predicted camera centres ``N×3``: a 3-D view and the x–z, x–y projections."""
-    import matplotlib
+    import matplotlib  # matplotlib: slow to import, kept out of the commands' --help
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # matplotlib: as above
 
     gt_xyz = np.asarray(gt_xyz, dtype=np.float64)
     pred_xyz = np.asarray(pred_xyz, dtype=np.float64)
@@ -334,98 +248,76 @@ def plot_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, path: str, title
     return save_figure(fig, path)
 
 
-def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float, width: int, height: int,
-                      normalized: bool = False) -> np.ndarray:
-    """3×3 pinhole matrix in pixels of a ``width×height`` image; ``normalized``: fx, cx are fractions of the
-    width and fy, cy of the height (monodepth2's / SCARED's normalised K)."""
-    if normalized:
-        fx, cx = fx * width, cx * width
-        fy, cy = fy * height, cy * height
-    if fx <= 0 or fy <= 0:
-        raise ValueError(f"focal lengths must be > 0, got fx={fx}, fy={fy}")
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+# --------------------------------------------------------------------------------------------------
+# the pictures of evaluate_depth.py --visualize_dir
+# --------------------------------------------------------------------------------------------------
 
 
-def depth_to_points(depth: np.ndarray, K: np.ndarray, image: Optional[np.ndarray] = None,
-                    mask: Optional[np.ndarray] = None, stride: int = 1) -> Tuple[np.ndarray, np.ndarray]:
-    """Back-project an ``H×W`` depth map with the 3×3 pixel intrinsics ``K``.
+def depth_units(protocol: EvalProtocol) -> str:
+    """Units of the pictures' depth colour bars: the GT's (mm), or rescaled units where GT is rescaled."""
+    return f"GT rescaled to max {protocol.gt_rescale_max:g}" if protocol.gt_rescale_max else "mm"
 
-    Pixel (u, v) (integer coordinates, pixel centres at integers as in ``geometry.backproject``) →
-    ``depth · K⁻¹ (u, v, 1)``. Returns points ``M×3`` (float32, depth units) and colours ``M×3`` uint8 (from
-    ``image`` ``H×W×3``, grey if none). Invalid depths (≤ 0, non-finite) and pixels outside ``mask`` are skipped.
-    """
-    d = np.asarray(depth, dtype=np.float64)
-    if d.ndim != 2:
-        raise ValueError(f"depth_to_points: expected an H×W depth map, got shape {d.shape}")
-    h, w = d.shape
-    vs, us = np.mgrid[0:h:stride, 0:w:stride]
-    z = d[vs, us]
-    valid = np.isfinite(z) & (z > 0)
-    if mask is not None:
-        valid &= np.asarray(mask, dtype=bool)[vs, us]
-    K = np.asarray(K, dtype=np.float64)
-    pix = np.stack([us[valid], vs[valid], np.ones(int(valid.sum()))]).astype(np.float64)
-    pts = (np.linalg.inv(K) @ pix) * z[valid][None, :]
+
+def visualize_frame(folder: str, index: int, result: FrameEvaluation, image: Optional[np.ndarray],
+                    protocol: EvalProtocol, alignment: str) -> Optional[str]:
+    """The pictures and raw arrays of one frame (docs/evaluation.md); returns the montage's path (None for a
+    frame without valid GT)."""
+    stem = os.path.join(folder, f"{index:05d}")
+    os.makedirs(folder, exist_ok=True)
+    img = None
+    gt = result.gt_depth
     if image is not None:
         img = to_uint8_image(image)
-        if img.shape[:2] != (h, w):
-            raise ValueError(f"depth_to_points: image {img.shape[:2]} and depth {(h, w)} sizes differ")
-        cols = img[vs, us][valid]
-    else:
-        cols = np.full((pts.shape[1], 3), 200, dtype=np.uint8)
-    return pts.T.astype(np.float32), cols.astype(np.uint8)
+        if img.shape[:2] != gt.shape:
+            img = cv2.resize(img, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
+        save_png(stem + "_input.png", img)
+    np.save(stem + "_gt.npy", gt.astype(np.float32))
+    if result.pred_depth is None:
+        return None
+    np.save(stem + "_depth.npy", result.pred_depth.astype(np.float32))
+    np.save(stem + "_abs_rel.npy", result.abs_rel_map.astype(np.float32))
+    units = depth_units(protocol)
+    lo, hi = depth_display_range(np.where(np.isfinite(result.abs_rel_map), gt, 0))  # the evaluated GT
+    label = f"frame {index}" + (f" ({result.name})" if result.name else "")
+    scaled = {"median": f", median-scaled ×{result.scale:.3g}", "lstsq": ", scale-and-shift aligned",
+              "none": ""}[alignment]
+    save_figure(depth_figure(result.pred_depth, f"{label}: predicted depth{scaled}", lo, hi, units),
+                    stem + "_depth.png")
+    save_figure(depth_figure(gt, f"{label}: GT depth", lo, hi, units), stem + "_gt.png")
+    save_figure(abs_rel_figure(result.abs_rel_map, f"{label}: Abs Rel {result.metrics.abs_rel:.4f}"),
+                    stem + "_abs_rel.png")
+    return save_figure(depth_montage(img, result.pred_depth, gt, result.abs_rel_map,
+                                             f"{label}: Abs Rel {result.metrics.abs_rel:.4f}{scaled}",
+                                             units, depth_range=(lo, hi)), stem + "_montage.png")
 
 
-def write_ply(path: str, points: np.ndarray, colors: Optional[np.ndarray] = None, binary: bool = True) -> str:
-    """PLY point cloud with ``x y z`` (float32) and ``red green blue`` (uint8); binary little-endian or ASCII."""
-    pts = np.asarray(points, dtype=np.float32)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"write_ply: expected points N×3, got shape {pts.shape}")
-    cols = np.full((pts.shape[0], 3), 200, np.uint8) if colors is None else np.asarray(colors, dtype=np.uint8)
-    if cols.shape != pts.shape:
-        raise ValueError(f"write_ply: colours {cols.shape} do not match points {pts.shape}")
-    header = "\n".join([
-        "ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", "comment written by endoufm",
-        f"element vertex {pts.shape[0]}", "property float x", "property float y", "property float z",
-        "property uchar red", "property uchar green", "property uchar blue", "end_header"]) + "\n"
-    from .io.atomic import atomic_write
-
-    with atomic_write(path) as tmp, open(tmp, "wb") as f:
-        f.write(header.encode("ascii"))
-        if binary:
-            rec = np.empty(pts.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                                ("r", "u1"), ("g", "u1"), ("b", "u1")])
-            rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-            rec["r"], rec["g"], rec["b"] = cols[:, 0], cols[:, 1], cols[:, 2]
-            f.write(rec.tobytes())
-        else:
-            for p, c in zip(pts, cols):
-                f.write(f"{p[0]:.6g} {p[1]:.6g} {p[2]:.6g} {c[0]} {c[1]} {c[2]}\n".encode("ascii"))
-    return path
-
-
-def read_ply(path: str) -> Tuple[np.ndarray, np.ndarray]:
-    """Read a PLY written by ``write_ply`` → (points N×3 float32, colours N×3 uint8)."""
-    with open(path, "rb") as f:
-        lines = []
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: no end_header")
-            line = line.decode("ascii").strip()
-            lines.append(line)
-            if line == "end_header":
-                break
-        count = next(int(t.split()[2]) for t in lines if t.startswith("element vertex"))
-        fmt = next(t.split()[1] for t in lines if t.startswith("format"))
-        if fmt == "binary_little_endian":
-            rec = np.frombuffer(f.read(), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                                 ("r", "u1"), ("g", "u1"), ("b", "u1")], count=count)
-            pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
-            cols = np.stack([rec["r"], rec["g"], rec["b"]], axis=1)
-        elif fmt == "ascii":
-            data = np.loadtxt(f, ndmin=2, max_rows=count)
-            pts, cols = data[:, :3].astype(np.float32), data[:, 3:6].astype(np.uint8)
-        else:
-            raise ValueError(f"{path}: unsupported PLY format {fmt!r}")
-    return pts.astype(np.float32), cols.astype(np.uint8)
+def write_visualization_summary(folder: str, summary: Dict[str, Optional[float]], montages: Dict[int, str],
+                                frames: Sequence[FrameEvaluation], context: str, max_frames: int = 3) -> str:
+    """``<folder>/summary.md``: what was evaluated, the metrics table and the montages of the best, median and
+    worst visualised frames (by Abs Rel), so the run can be judged without opening every file."""
+    by_error = sorted((f for f in frames if f.index in montages and f.metrics is not None),
+                      key=lambda f: f.metrics.abs_rel)
+    picks: List[Tuple[str, FrameEvaluation]] = []
+    if by_error:
+        candidates = [("best", by_error[0]), ("median", by_error[len(by_error) // 2]), ("worst", by_error[-1])]
+        seen = set()
+        for tag, fr in candidates[:max_frames]:
+            if fr.index not in seen:
+                seen.add(fr.index)
+                picks.append((tag, fr))
+    lines = ["# Depth evaluation", "", context, "", "| " + " | ".join(METRIC_NAMES) + " |",
+             "|" + "---|" * len(METRIC_NAMES), "| " + " | ".join(f"{summary[n]:.4f}" for n in METRIC_NAMES) + " |",
+             "", f"{summary['num_images']} images; Abs Rel, Sq Rel, RMSE, RMSE log and abs diff in GT units (mm) "
+             "after alignment; δ thresholds as fractions."]
+    if summary.get("ratio_median") is not None:
+        lines.append(f"Median-scaling ratios: median {summary['ratio_median']:.3f}, relative std "
+                     f"{summary['ratio_std']:.3f}.")
+    lines += ["", "Each montage: input | predicted depth | GT depth (one colour scale, mm, near = bright) | "
+              "Abs Rel per pixel on the fixed 0–0.2 scale (grey: no GT).", ""]
+    for tag, fr in picks:
+        rel = os.path.relpath(montages[fr.index], folder)
+        lines += [f"## {tag} frame: {fr.index} ({fr.name}), Abs Rel {fr.metrics.abs_rel:.4f}", "", f"![{tag}]({rel})", ""]
+    lines += ["Per frame in this folder: `NNNNN_montage.png`, `NNNNN_depth.png`, `NNNNN_gt.png`, `NNNNN_abs_rel.png`, "
+              "`NNNNN_input.png`, and the raw arrays `NNNNN_depth.npy` (aligned prediction), `NNNNN_gt.npy`, "
+              "`NNNNN_abs_rel.npy` (float32, GT size, NaN = no GT)."]
+    return write_text(os.path.join(folder, "summary.md"), "\n".join(lines) + "\n")

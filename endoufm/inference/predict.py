@@ -20,6 +20,12 @@ For each frame ``<stem>`` (a file's name without extension; ``frame_NNNNNN`` for
 
 Frames are read as RGB in [0, 1] and resized to the checkpoint's ``height×width`` like the datasets do
 (``cv2.INTER_AREA`` when shrinking, bilinear when enlarging).
+
+This module owns the command's options (``add_predict_options``), the inputs (``iterate_frames``), the
+intrinsics (``resolve_intrinsics``), the model (``Predictor``) and the loop (``run_predict``); the pictures come
+from ``evaluation.figures``, the point clouds from ``inference.point_cloud``. torch (and the checkpoints, the
+geometry and the datasets package, which import it) and tqdm are imported where the model is built or run, so that
+``scripts/predict.py --help`` stays fast.
 """
 
 from __future__ import annotations
@@ -31,9 +37,12 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from .errors import EndoUFMError
-from .io.atomic import atomic_write
-from .io.images import IMAGE_EXTENSIONS, read_rgb, resize_image
+from ..errors import EndoUFMError
+from ..evaluation.figures import decomposition_figure, disparity_figure, save_figure, save_png, to_uint8_image
+from ..io.atomic import atomic_write
+from ..io.images import IMAGE_EXTENSIONS, read_rgb, resize_image
+from ..options import apply_num_threads, resolve_device
+from .point_cloud import depth_to_points, intrinsics_matrix, write_ply
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "CAMERA_PRESETS", "PredictError", "add_predict_options",
            "iterate_frames", "resolve_intrinsics", "Predictor", "run_predict"]
@@ -42,8 +51,8 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".m
 
 
 def _camera_presets() -> Dict[str, np.ndarray]:
-    from .datasets.hamlyn import HAMLYN_REF_K
-    from .datasets.scared import SCARED_K
+    from ..datasets.hamlyn import HAMLYN_REF_K  # the datasets package imports torch: kept out of --help
+    from ..datasets.scared import SCARED_K  # as above
 
     return {"scared": np.asarray(SCARED_K, np.float64)[:3, :3], "hamlyn": np.asarray(HAMLYN_REF_K, np.float64)[:3, :3]}
 
@@ -176,8 +185,6 @@ def resolve_intrinsics(intrinsics: Optional[Sequence[float]], normalized: bool, 
     Pixel intrinsics refer to the input image (``input_size`` = (H, W)) and are rescaled to the output size;
     normalised ones (and the presets) are multiplied by the output width (fx, cx) and height (fy, cy).
     """
-    from .viz import intrinsics_matrix
-
     if (intrinsics is None) == (camera is None):
         raise PredictError("--ply needs the camera: give exactly one of --intrinsics FX FY CX CY or --camera "
                            f"{'|'.join(CAMERA_PRESETS)}")
@@ -202,9 +209,9 @@ class Predictor:
     """A checkpoint's depth (and decomposition) network on RGB frames of any size."""
 
     def __init__(self, weights_folder: str, decompose: bool = False, device=None) -> None:
-        import torch
+        import torch  # torch: kept out of --help
 
-        from .checkpoints import load_networks
+        from ..checkpoints import load_networks  # torch: as above
 
         names = ("depth", "decomposition") if decompose else ("depth",)
         device = torch.device("cpu") if device is None else torch.device(device)
@@ -216,9 +223,9 @@ class Predictor:
     def __call__(self, image: np.ndarray) -> Dict[str, np.ndarray]:
         """``H×W×3`` RGB float [0, 1] → {"disp": scaled disparity h×w, "image": the resized input h×w×3,
         and with decomposition "reflectance" h×w×3, "shading" h×w} at the network's size."""
-        import torch
+        import torch  # torch: kept out of --help
 
-        from .geometry import disp_to_depth
+        from ..geometry import disp_to_depth  # torch: as above
 
         small = resize_image(np.asarray(image, np.float32), self.width, self.height)
         x = torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))).unsqueeze(0).to(self.device)
@@ -236,10 +243,7 @@ class Predictor:
 
 def run_predict(opts: argparse.Namespace) -> List[str]:
     """``scripts/predict.py``: every frame of ``--input`` → the files of the module docstring; returns their paths."""
-    from tqdm import tqdm
-
-    from . import viz
-    from .options import apply_num_threads, resolve_device
+    from tqdm import tqdm  # tqdm: slow to import (0.3 s), kept out of --help
 
     if opts.ply:
         resolve_intrinsics(opts.intrinsics, opts.intrinsics_normalized, opts.camera, (1, 1), (1, 1))  # fail early
@@ -272,20 +276,20 @@ def run_predict(opts: argparse.Namespace) -> List[str]:
             np.save(tmp, depth)
         written.append(base + "_depth.npy")
         units = "mm" if opts.scale is not None else "network units, relative"
-        written.append(viz.save_figure(viz.disparity_figure(depth, f"{stem}: predicted depth", units, cmap=opts.cmap),
-                                       base + "_disp.png"))
+        written.append(save_figure(disparity_figure(depth, f"{stem}: predicted depth", units, cmap=opts.cmap),
+                                   base + "_disp.png"))
         if opts.decompose:
             R, S = pred["reflectance"], pred["shading"]
             if R.shape[:2] != size:
                 R = cv2.resize(R, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
                 S = cv2.resize(S, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
-            written.append(viz.save_png(base + "_reflectance.png", viz.to_uint8_image(R)))
-            written.append(viz.save_png(base + "_shading.png", viz.to_uint8_image(S)))
-            written.append(viz.save_figure(viz.decomposition_figure(shown, R, S, f"{stem}: decomposition"),
-                                           base + "_decomposition.png"))
+            written.append(save_png(base + "_reflectance.png", to_uint8_image(R)))
+            written.append(save_png(base + "_shading.png", to_uint8_image(S)))
+            written.append(save_figure(decomposition_figure(shown, R, S, f"{stem}: decomposition"),
+                                       base + "_decomposition.png"))
         if opts.ply:
             K = resolve_intrinsics(opts.intrinsics, opts.intrinsics_normalized, opts.camera, (in_h, in_w), size)
-            points, colors = viz.depth_to_points(depth, K, shown, stride=opts.ply_stride)
-            written.append(viz.write_ply(base + ".ply", points, colors, binary=not opts.ply_ascii))
+            points, colors = depth_to_points(depth, K, shown, stride=opts.ply_stride)
+            written.append(write_ply(base + ".ply", points, colors, binary=not opts.ply_ascii))
     print(f"-> wrote {len(written)} files to {out_dir}")
     return written
