@@ -5,12 +5,13 @@
     python evaluate_depth.py --baseline depth_anything --depth_anything_ckpt depth_anything_vitb14.pth --data_path DATA
 """
 
-from endoufm.evaluation.run_depth import add_evaluate_depth_options, run_depth_evaluation
-from endoufm.options import EVAL_DEPTH_GROUPS, parse_options
+from endoufm.options import EVAL_DEPTH_GROUPS, add_evaluate_depth_options, parse_options
 
 
 def main(argv=None):
     opts = parse_options(argv, groups=EVAL_DEPTH_GROUPS, description=__doc__, extra=add_evaluate_depth_options)
+    from endoufm.evaluation.run_depth import run_depth_evaluation  # after parsing: --help loads no torch
+
     return run_depth_evaluation(opts)
 
 

@@ -4,12 +4,13 @@
     python evaluate_pose.py --pred_poses_file pred_poses_sequence1.npz --eval_split sequence1 --output_json ate.json
 """
 
-from endoufm.evaluation.run_pose import add_evaluate_pose_options, run_pose_evaluation
-from endoufm.options import EVAL_POSE_GROUPS, parse_options
+from endoufm.options import EVAL_POSE_GROUPS, add_evaluate_pose_options, parse_options
 
 
 def main(argv=None):
     opts = parse_options(argv, groups=EVAL_POSE_GROUPS, description=__doc__, extra=add_evaluate_pose_options)
+    from endoufm.evaluation.run_pose import run_pose_evaluation  # after parsing: --help loads no torch
+
     return run_pose_evaluation(opts)
 
 

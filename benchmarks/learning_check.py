@@ -63,8 +63,8 @@ def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
 def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Optional[str],
                      names: Optional[List[str]] = None) -> Dict[str, Dict[str, float]]:
     """Median-scaled depth metrics of each weights folder (``evaluate_depth.py`` in-process)."""
-    from endoufm.evaluation.run_depth import add_evaluate_depth_options, run_depth_evaluation
-    from endoufm.options import parse_options
+    from endoufm.evaluation.run_depth import run_depth_evaluation
+    from endoufm.options import add_evaluate_depth_options, parse_options
 
     results = {}
     for name in names or weights_folders(models_dir):

@@ -9,12 +9,13 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from endoufm.inference.predict import add_predict_options, run_predict  # noqa: E402
-from endoufm.options import parse_options  # noqa: E402
+from endoufm.options import add_predict_options, parse_options  # noqa: E402
 
 
 def main(argv=None):
     opts = parse_options(argv, groups=("general",), description=__doc__, extra=add_predict_options)
+    from endoufm.inference.predict import run_predict  # after parsing: --help loads no torch
+
     return run_predict(opts)
 
 

@@ -185,8 +185,7 @@ def _load_script(path):
 
 @pytest.mark.parametrize("name", sorted(EXPERIMENTS))
 def test_evaluation_commands_parse_with_the_scripts_options(name):
-    from endoufm.evaluation.run_depth import add_evaluate_depth_options
-    from endoufm.evaluation.run_pose import add_evaluate_pose_options
+    from endoufm.options import add_evaluate_depth_options, add_evaluate_pose_options
 
     parsers = {
         "evaluate_depth.py": build_parser(EVAL_DEPTH_GROUPS, extra=add_evaluate_depth_options),

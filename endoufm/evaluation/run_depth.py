@@ -31,58 +31,9 @@ from .depth import (
     format_depth_table,
 )
 from .figures import visualize_frame, write_visualization_summary
-from .stored_options import add_data_defaults, default_predictions_path, overlay_options
+from .stored_options import default_predictions_path, overlay_options
 
-__all__ = ["add_evaluate_depth_options", "run_depth_evaluation"]
-
-
-def add_evaluate_depth_options(parser) -> None:
-    """The options of ``evaluate_depth.py`` beyond the general, data, depth and eval groups."""
-    add_data_defaults(parser)
-    g = parser.add_argument_group("evaluate_depth")
-    g.add_argument("--load_weights_folder", type=str, default=None,
-                   help="weights_N folder (opts.json + depth.pth); its options rebuild the model, and the data "
-                        "options not given here (--data_path, --dataset, --layout, --height, ...) default to its own")
-    g.add_argument("--gt_depths", type=str, default=None,
-                   help="GT depths .npz (key 'data', N×h×w, read frame by frame); default: gt_depths.npz beside "
-                        "the split file if it exists, else the dataset's GT files under --data_path")
-    g.add_argument("--ext_disp_to_eval", type=str, default=None,
-                   help="precomputed disparities (.npy N×h×w, or .npz key 'data') in split order; no model and no "
-                        "images are needed")
-    g.add_argument("--save_pred_disps", type=str, nargs="?", const="", default=None, metavar="FILE",
-                   help="save the evaluated disparities (N×h×w float32 .npy, the network's scaled disparities; "
-                        "written to a temporary file, renamed when complete); without a value: "
-                        "<folder of load_weights_folder>/predictions/<weights name>_pred_disps_<split>.npy "
-                        "(outside the weights folder, which a later save replaces)")
-    g.add_argument("--output_json", type=str, default=None,
-                   help="write the summary JSON here and the per-image CSV beside it (<name>_per_image.csv)")
-    g.add_argument("--visualize_dir", type=str, default=None,
-                   help="write per image a montage (input | predicted depth | GT | Abs Rel), the single "
-                        "pictures with colour bars (depth in mm, Abs Rel on 0–0.2), the raw .npy arrays, and "
-                        "summary.md (metrics and the best / median / worst frames)")
-    g.add_argument("--visualize_every", type=int, default=1, help="visualise every N-th image")
-    g.add_argument("--baseline", type=str, default=None, choices=["depth_anything"],
-                   help="zero-shot baseline: a plain Depth Anything checkpoint (--depth_anything_ckpt, "
-                        "--depth_encoder, --depth_anything_version), whose output is relative inverse depth")
-    g.add_argument("--baseline_alignment", type=str, default="median", choices=["median", "lstsq"],
-                   help="baseline alignment: median scaling of 1/output, or least-squares scale and shift "
-                        "in inverse depth")
-    g.add_argument("--baseline_size", type=int, default=518,
-                   help="baseline input: shorter side (multiples of 14), as Depth Anything's preprocessing")
-    g.add_argument("--gt_rescale_max", type=float, default=-1.0,
-                   help="rescale each GT frame to this maximum before masking (-1: the dataset default, 150 for "
-                        "EndoNeRF, none otherwise; 0: never)")
-    g.add_argument("--on_missing_gt", type=str, default="report", choices=["report", "error"],
-                   help="a frame without valid GT in the range: list it and leave it out of the means, or stop")
-    g.add_argument("--allow_aspect_change", action="store_true",
-                   help="accept predictions (--ext_disp_to_eval maps, or the frames the model sees) whose aspect "
-                        "ratio differs from the GT's (stretched)")
-    g.add_argument("--min_valid_pixels", type=int, default=10,
-                   help="a frame with fewer valid GT pixels (in the depth range) is reported and left out of the "
-                        "means, like a frame without GT (--on_missing_gt); 1 = every frame with any valid pixel, "
-                        "as the authors' code")
-    g.add_argument("--batch_size", type=int, default=8, help="images per forward pass")
-
+__all__ = ["run_depth_evaluation"]
 
 
 def _disparity_frames(path: str) -> NpyFrames:

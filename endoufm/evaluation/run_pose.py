@@ -26,36 +26,9 @@ from .pose import (
     load_relative_poses,
     save_relative_poses,
 )
-from .stored_options import add_data_defaults, default_predictions_path, overlay_options
+from .stored_options import default_predictions_path, overlay_options
 
-__all__ = ["add_evaluate_pose_options", "resolve_pose_files", "predict_relative_poses", "run_pose_evaluation"]
-
-
-def add_evaluate_pose_options(parser) -> None:
-    """The options of ``evaluate_pose.py`` beyond the general and data groups (``parse_options(extra=...)``).
-
-    Data options left unset (``--data_path``, ``--dataset``, ``--layout``, ``--img_ext``, ``--height``,
-    ``--width``, ``--num_workers``) take the checkpoint's stored values.
-    """
-    add_data_defaults(parser)
-    g = parser.add_argument_group("evaluate_pose")
-    g.add_argument("--load_weights_folder", type=str, default=None,
-                   help="weights_N folder with opts.json and pose.pth (the model path)")
-    g.add_argument("--gt_poses_file", type=str, default=None,
-                   help="GT relative poses (.npz, key 'data', N×4×4); default: gt_poses_<name>.npz beside the "
-                        "split file test_files_<name>.txt (the shipped splits/endovis/gt_poses_sequence{1,2}.npz)")
-    g.add_argument("--pred_poses_file", type=str, default=None,
-                   help="evaluate saved relative poses (.npz key 'data' or .npy, N×4×4, same convention as the "
-                        "GT: camera f → camera f+1) without a model")
-    g.add_argument("--save_pred_poses", type=str, nargs="?", const="", default=None, metavar="FILE",
-                   help="save the predicted relative poses (.npz, key 'data'); without a value: "
-                        "<load_weights_folder>/pred_poses_<split>.npz")
-    g.add_argument("--output_json", type=str, default=None, help="write the summary JSON here")
-    g.add_argument("--plot", type=str, default=None, metavar="FILE.png",
-                   help="draw the Sim(3)-aligned predicted and GT trajectories")
-    g.add_argument("--track_length", type=int, default=5, help="poses per ATE snippet (SfMLearner: 5)")
-    g.add_argument("--batch_size", type=int, default=8, help="frame pairs per forward pass (model path)")
-
+__all__ = ["resolve_pose_files", "predict_relative_poses", "run_pose_evaluation"]
 
 
 def _split_name(split_file: str) -> str:

@@ -1,8 +1,8 @@
 """The options an evaluation runs with: a weights folder's stored ``opts.json`` overlaid with the command line's
 data options (``evaluate_depth.py`` and ``evaluate_pose.py`` alike), and where saved predictions go by default.
 
-- ``DATA_KEYS``: the data options that, left unset on the command line, take the checkpoint's stored value
-  (``add_data_defaults`` makes their command-line default ``None`` so that "unset" can be seen);
+- the data options that, left unset on the command line, take the checkpoint's stored value, are
+  ``options.EVAL_STORED_DATA_KEYS`` (their command-line default is ``None``, so that "unset" can be seen);
 - ``overlay_options``: the stored options (or the defaults of every group) with those given on the command line;
 - ``default_predictions_path``: the two commands' defaults differ, and that difference is the ``beside_weights``
   parameter: depth (``--save_pred_disps``) writes ``<models>/predictions/<weights name>_<file>`` beside the
@@ -17,18 +17,9 @@ import copy
 import os
 from typing import Optional, Sequence
 
-from ..options import options_from_dict
+from ..options import EVAL_STORED_DATA_KEYS, options_from_dict
 
-__all__ = ["DATA_KEYS", "add_data_defaults", "overlay_options", "default_predictions_path"]
-
-DATA_KEYS = ("data_path", "dataset", "layout", "img_ext", "height", "width", "eval_split", "num_workers",
-             "hamlyn_crop", "hamlyn_intrinsics", "endonerf_depth_scaling", "endonerf_mask_tools")
-
-
-def add_data_defaults(parser: argparse.ArgumentParser) -> None:
-    """The data options' command-line default is ``None``: unset, they take the checkpoint's value."""
-    parser.set_defaults(**{k: None for k in DATA_KEYS})
-
+__all__ = ["overlay_options", "default_predictions_path"]
 
 def overlay_options(cli: argparse.Namespace, stored: Optional[argparse.Namespace],
                     frame_ids: Sequence[int]) -> argparse.Namespace:
@@ -37,7 +28,7 @@ def overlay_options(cli: argparse.Namespace, stored: Optional[argparse.Namespace
     maps are read (``lambda_mes`` 0) and the device is the command line's."""
     opts = copy.copy(stored if stored is not None else options_from_dict({}))
     defaults = options_from_dict({})
-    for key in DATA_KEYS:
+    for key in EVAL_STORED_DATA_KEYS:
         value = getattr(cli, key, None)
         if value is not None:
             setattr(opts, key, value)

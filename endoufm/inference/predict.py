@@ -41,10 +41,10 @@ from ..errors import EndoUFMError
 from ..evaluation.figures import decomposition_figure, disparity_figure, save_figure, save_png, to_uint8_image
 from ..io.atomic import atomic_write
 from ..io.images import IMAGE_EXTENSIONS, read_rgb, resize_image
-from ..options import apply_num_threads, resolve_device
+from ..options import CAMERA_PRESETS, apply_num_threads, resolve_device
 from .point_cloud import depth_to_points, intrinsics_matrix, write_ply
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "CAMERA_PRESETS", "PredictError", "add_predict_options",
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "PredictError",
            "iterate_frames", "resolve_intrinsics", "Predictor", "run_predict"]
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
@@ -57,42 +57,10 @@ def _camera_presets() -> Dict[str, np.ndarray]:
     return {"scared": np.asarray(SCARED_K, np.float64)[:3, :3], "hamlyn": np.asarray(HAMLYN_REF_K, np.float64)[:3, :3]}
 
 
-CAMERA_PRESETS = ("scared", "hamlyn")
-"""``--camera`` names: SCARED's normalised K (all of SCARED) and the authors' fixed Hamlyn K (288×256)."""
 
 
 class PredictError(EndoUFMError, ValueError):
     """Bad input for prediction (the message names the file or option)."""
-
-
-def add_predict_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("predict")
-    g.add_argument("--input", type=str, required=True, help="an image, a folder of images, or a video file")
-    g.add_argument("--load_weights_folder", type=str, required=True,
-                   help="weights_N folder (opts.json, depth.pth; decomposition.pth for --decompose)")
-    g.add_argument("--output_dir", type=str, default=None,
-                   help="where to write (default: <input without extension>_endoufm beside the input)")
-    g.add_argument("--scale", type=float, default=None,
-                   help="multiply depth by this factor (e.g. evaluate_depth's ratio_median → mm); "
-                        "default: the network's relative units")
-    g.add_argument("--output_size", type=str, default="input", choices=["input", "model"],
-                   help="size of the outputs: the input image's, or the network's height×width")
-    g.add_argument("--decompose", action="store_true", help="also write the reflectance / shading decomposition")
-    g.add_argument("--ply", action="store_true", help="also write a coloured point cloud (.ply) per frame")
-    g.add_argument("--intrinsics", type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"),
-                   help="pinhole intrinsics of the input images, in pixels (or fractions with "
-                        "--intrinsics_normalized)")
-    g.add_argument("--intrinsics_normalized", action="store_true",
-                   help="--intrinsics are fractions: fx, cx of the width; fy, cy of the height")
-    g.add_argument("--camera", type=str, default=None, choices=list(CAMERA_PRESETS),
-                   help="intrinsics preset instead of --intrinsics: scared (0.82, 1.02, 0.5, 0.5 normalised) or "
-                        "hamlyn (the authors' fixed K 1.45, 1.63, 0.55, 0.55 normalised)")
-    g.add_argument("--ply_stride", type=int, default=1, help="keep every N-th pixel in x and y in the cloud")
-    g.add_argument("--ply_ascii", action="store_true", help="ASCII instead of binary little-endian PLY")
-    g.add_argument("--video_stride", type=int, default=1, help="process every N-th frame of a video")
-    g.add_argument("--max_frames", type=int, default=0, help="stop after this many frames (0: all)")
-    g.add_argument("--cmap", type=str, default="magma_r",
-                   help="matplotlib colour map of the depth figure (<stem>_disp.png; magma_r: near bright)")
 
 
 # --------------------------------------------------------------------------------------------------

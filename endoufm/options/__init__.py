@@ -21,8 +21,7 @@ interface.
 from .checks import NUM_OUTPUT_SCALES, OptionsError, check_options
 from .commands import (
     CAMERA_PRESETS,
-    EVAL_DEPTH_STORED_KEYS,
-    EVAL_POSE_STORED_KEYS,
+    EVAL_STORED_DATA_KEYS,
     add_evaluate_depth_options,
     add_evaluate_pose_options,
     add_predict_options,
@@ -59,6 +58,6 @@ __all__ = [
     "save_options", "load_options", "RETIRED_OPTIONS",
     "BOOKKEEPING_OPTIONS", "EXECUTION_OPTIONS", "RESUME_MAY_CHANGE", "GROUPING_IGNORES",
     "apply_num_threads", "resolve_device",
-    "add_evaluate_depth_options", "add_evaluate_pose_options", "add_predict_options", "EVAL_DEPTH_STORED_KEYS",
-    "EVAL_POSE_STORED_KEYS", "CAMERA_PRESETS",
+    "add_evaluate_depth_options", "add_evaluate_pose_options", "add_predict_options", "EVAL_STORED_DATA_KEYS",
+    "CAMERA_PRESETS",
 ]

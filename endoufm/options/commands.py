@@ -6,16 +6,14 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["EVAL_DEPTH_STORED_KEYS", "EVAL_POSE_STORED_KEYS", "CAMERA_PRESETS", "add_evaluate_depth_options",
+__all__ = ["EVAL_STORED_DATA_KEYS", "CAMERA_PRESETS", "add_evaluate_depth_options",
            "add_evaluate_pose_options", "add_predict_options"]
 
-EVAL_DEPTH_STORED_KEYS = ("data_path", "dataset", "layout", "img_ext", "height", "width", "eval_split", "num_workers",
-                          "hamlyn_crop", "hamlyn_intrinsics", "endonerf_depth_scaling", "endonerf_mask_tools")
-"""``evaluate_depth.py``'s data options that, left unset on the command line, take the checkpoint's stored value."""
-
-EVAL_POSE_STORED_KEYS = ("eval_split", "data_path", "dataset", "layout", "img_ext", "height", "width", "num_workers",
+EVAL_STORED_DATA_KEYS = ("data_path", "dataset", "layout", "img_ext", "height", "width", "eval_split", "num_workers",
                          "hamlyn_crop", "hamlyn_intrinsics", "endonerf_depth_scaling", "endonerf_mask_tools")
-"""``evaluate_pose.py``'s data options that, left unset on the command line, take the checkpoint's stored value."""
+"""The data options of ``evaluate_depth.py`` and ``evaluate_pose.py`` that, left unset on the command line, take the
+checkpoint's stored value (their command-line default is ``None``, so that "unset" can be seen;
+``endoufm.evaluation.stored_options.overlay_options`` overlays them)."""
 
 CAMERA_PRESETS = ("scared", "hamlyn")
 """``--camera`` names: SCARED's normalised K (all of SCARED) and the authors' fixed Hamlyn K (288×256)."""
@@ -23,7 +21,7 @@ CAMERA_PRESETS = ("scared", "hamlyn")
 
 def add_evaluate_depth_options(parser) -> None:
     """The options of ``evaluate_depth.py`` beyond the general, data, depth and eval groups."""
-    parser.set_defaults(**{k: None for k in EVAL_DEPTH_STORED_KEYS})
+    parser.set_defaults(**{k: None for k in EVAL_STORED_DATA_KEYS})
     g = parser.add_argument_group("evaluate_depth")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder (opts.json + depth.pth); its options rebuild the model, and the data "
@@ -75,7 +73,7 @@ def add_evaluate_pose_options(parser) -> None:
     Data options left unset (``--data_path``, ``--dataset``, ``--layout``, ``--img_ext``, ``--height``,
     ``--width``, ``--num_workers``) take the checkpoint's stored values.
     """
-    parser.set_defaults(**{k: None for k in EVAL_POSE_STORED_KEYS})
+    parser.set_defaults(**{k: None for k in EVAL_STORED_DATA_KEYS})
     g = parser.add_argument_group("evaluate_pose")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder with opts.json and pose.pth (the model path)")
