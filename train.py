@@ -9,7 +9,7 @@ from endoufm.options import parse_options
 
 def main(argv=None):
     opts = parse_options(argv, description=__doc__)
-    from endoufm.trainer import Trainer  # after parsing: --help does not load torch
+    from endoufm.training.trainer import Trainer  # after parsing: --help does not load torch
 
     Trainer(opts).train()
 

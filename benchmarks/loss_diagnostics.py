@@ -50,7 +50,7 @@ def _import_heavy_modules() -> None:
 
     from endoufm import geometry, losses
     from endoufm.checkpoints import NETWORK_NAMES, load_networks
-    from endoufm.trainer import compute_losses, forward_networks, validation_photometric_error
+    from endoufm.training.step import compute_losses, forward_networks, validation_photometric_error
 
 
 def frame_pose(data_path: str, folder: str, frame: int) -> np.ndarray:
@@ -143,7 +143,7 @@ def gradient_norms(nets, batch: Dict, opts) -> Dict[str, float]:
     result["grad/ms_through_phi"] = norm_of(ms - ms_phi)  # gradients are linear: the Φ_L-input path alone
     control = copy.copy(opts)
     control.loss_variant = "monodepth2"
-    from endoufm.trainer import monodepth2_losses
+    from endoufm.training.step import monodepth2_losses
 
     total_md2, _ = monodepth2_losses(batch, outputs, control)
     result["grad/monodepth2"] = norm_of(total_md2)

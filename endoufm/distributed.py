@@ -1,4 +1,7 @@
-"""Distributed helpers: process-group set-up and a BatchNorm that normalises with the global batch.
+"""Distributed training, owned here: the process group (``ProcessGroup``: rank, world size and local rank from
+torchrun's environment, each process's device, ``init_process_group``, barriers, the reductions of the Trainer's
+logged values), the DDP wrapper of a step's model (``data_parallel``), and a BatchNorm that normalises with the
+global batch (``GlobalBatchNorm2d``).
 
 PyTorch's ``SyncBatchNorm`` runs on GPUs only. ``GlobalBatchNorm2d`` does the same on any backend (gloo on
 CPU included) with differentiable all-reduces, so N DDP processes compute what one process with the whole
@@ -7,9 +10,16 @@ batch would (tested against a single process).
 
 from __future__ import annotations
 
+import argparse
+import os
+from dataclasses import dataclass
+from typing import Any, List, Tuple
+
 import torch
 import torch.distributed as dist
 from torch import nn
+
+from .options import resolve_device
 
 
 class GlobalBatchNorm2d(nn.BatchNorm2d):
@@ -21,7 +31,7 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
+        from torch.distributed.nn.functional import all_reduce  # inside: torch.distributed.nn needs dist
 
         dims = (0, 2, 3)
         count = torch.tensor([float(x.numel() // x.shape[1])], device=x.device)
@@ -58,4 +68,76 @@ def convert_to_global_batchnorm(module: nn.Module) -> nn.Module:
     return module
 
 
-__all__ = ["GlobalBatchNorm2d", "convert_to_global_batchnorm"]
+
+
+@dataclass(frozen=True)
+class ProcessGroup:
+    """This process's place in a torchrun launch (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``; one process
+    without them) and the collective operations the Trainer uses, which do nothing for one process."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @classmethod
+    def from_env(cls) -> "ProcessGroup":
+        return cls(rank=int(os.environ.get("RANK", 0)), world_size=int(os.environ.get("WORLD_SIZE", 1)),
+                   local_rank=int(os.environ.get("LOCAL_RANK", 0)))
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def device(self, opts: argparse.Namespace) -> torch.device:
+        """This process's device: ``cuda:<local_rank>`` for ``--device auto`` with CUDA, else
+        ``options.resolve_device``'s choice."""
+        if opts.device == "auto" and torch.cuda.is_available():
+            return torch.device("cuda", self.local_rank)
+        return resolve_device(opts)
+
+    def init(self, device: torch.device) -> None:
+        """``init_process_group`` (nccl on CUDA, gloo otherwise) when distributed and not yet initialised."""
+        if self.distributed and not dist.is_initialized():
+            backend = "nccl" if device.type == "cuda" else "gloo"
+            if device.type == "cuda":
+                torch.cuda.set_device(device)
+            dist.init_process_group(backend)
+
+    def barrier(self) -> None:
+        if self.distributed:
+            dist.barrier()
+
+    def mean(self, values: torch.Tensor) -> torch.Tensor:
+        """``values`` averaged over the processes (all-reduce); as they are for one process."""
+        if not self.distributed:
+            return values
+        dist.all_reduce(values)
+        return values / self.world_size
+
+    def gather(self, obj: Any) -> List[Any]:
+        """``obj`` of every process, in rank order (``[obj]`` for one process)."""
+        if not self.distributed:
+            return [obj]
+        gathered: List[Any] = [None] * self.world_size
+        dist.all_gather_object(gathered, obj)
+        return gathered
+
+
+def data_parallel(model: nn.Module, device: torch.device, sync_bn: bool, find_unused_parameters: bool
+                  ) -> Tuple[nn.Module, nn.Module]:
+    """(the model, its ``DistributedDataParallel`` wrapper): with ``sync_bn`` its BatchNorms first become
+    ``SyncBatchNorm`` on CUDA, :class:`GlobalBatchNorm2d` elsewhere."""
+    ids = [device.index] if device.type == "cuda" else None
+    if sync_bn and device.type == "cuda":
+        model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    elif sync_bn:
+        convert_to_global_batchnorm(model)
+    wrapped = nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=find_unused_parameters)
+    return model, wrapped
+
+
+__all__ = ["GlobalBatchNorm2d", "convert_to_global_batchnorm", "ProcessGroup", "data_parallel"]

@@ -23,7 +23,7 @@ from endoufm.checkpoints import NETWORK_NAMES, build_seeded
 from endoufm.networks import sam_encoder
 from endoufm.networks.sam_encoder import attention_blocked, attention_plain, decomposed_rel_pos_terms
 from endoufm.networks.vit import Attention as ViTAttention
-from endoufm.trainer import process_batch
+from endoufm.training.step import process_batch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -12,7 +12,6 @@ import re
 import shutil
 import subprocess
 import sys
-import types
 
 import cv2
 import numpy as np
@@ -26,7 +25,9 @@ from endoufm.datasets import DatasetError, build_dataset
 from endoufm.errors import CheckpointError, DiskFullError, NonFiniteError
 from endoufm.evaluation.depth import DepthEvalError
 from endoufm.options import OptionsError, parse_options
-from endoufm.trainer import NonFiniteLossError, RunFolderError, Trainer
+from endoufm.training import selection
+from endoufm.training.run_folder import RunFolderError
+from endoufm.training.trainer import NonFiniteLossError, Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -147,22 +148,19 @@ def test_a_frame_with_nonfinite_pixels_is_a_data_error_naming_it(tiny_opts, synt
 
 
 def test_a_val_result_from_nonfinite_outputs_is_never_selected():
-    trainer = types.SimpleNamespace(best=None, opts=types.SimpleNamespace(selection_metric="val_loss"))
-    trainer._selection_key = lambda val: Trainer._selection_key(trainer, val)
-    assert not Trainer._select(trainer, 0, {"total": float("nan"), "nonfinite_batches": 0.0})
-    assert not Trainer._select(trainer, 0, {"total": 0.01, "nonfinite_batches": 1.0})  # NaN poses: L_ms, L_a = 0
-    assert trainer.best is None
-    assert Trainer._select(trainer, 1, {"total": 0.3, "nonfinite_batches": 0.0}) and trainer.best["epoch"] == 1
-    assert not Trainer._select(trainer, 2, {"total": float("-inf"), "nonfinite_batches": 0.0})
-    assert trainer.best["epoch"] == 1
-    trainer.opts.selection_metric = "auto"  # no val GT: photometric + depth consistency, which must be finite too
-    assert not Trainer._select(trainer, 3, {"total": 0.1, "photometric_consistency": float("nan"),
-                                            "nonfinite_batches": 0.0})
-    assert trainer.best["epoch"] == 1
+    assert selection.select(None, 0, {"total": float("nan"), "nonfinite_batches": 0.0}, "val_loss") is None
+    # NaN poses: L_ms, L_a = 0
+    assert selection.select(None, 0, {"total": 0.01, "nonfinite_batches": 1.0}, "val_loss") is None
+    best = selection.select(None, 1, {"total": 0.3, "nonfinite_batches": 0.0}, "val_loss")
+    assert best["epoch"] == 1 and best["weights"] == "weights_1" and best["criterion"] == "val total"
+    assert selection.select(best, 2, {"total": float("-inf"), "nonfinite_batches": 0.0}, "val_loss") is None
+    # no val GT: photometric + depth consistency, which must be finite too
+    assert selection.select(best, 3, {"total": 0.1, "photometric_consistency": float("nan"),
+                                      "nonfinite_batches": 0.0}, "auto") is None
     outputs = {("disp", 0): torch.ones(1, 1, 2, 2), "poses": {-1: torch.full((1, 4, 4), float("nan"))}}
-    assert not Trainer._outputs_finite(outputs, {"total": 0.0})
+    assert not selection.outputs_finite(outputs, {"total": 0.0})
     outputs["poses"][-1] = torch.eye(4)[None]
-    assert Trainer._outputs_finite(outputs, {"total": 0.0})
+    assert selection.outputs_finite(outputs, {"total": 0.0})
 
 
 # ------------------------------------------------------------------------------------- 2-3. run folder, best

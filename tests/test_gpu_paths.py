@@ -24,7 +24,8 @@ from endoufm.checkpoints import NETWORK_NAMES, build_seeded
 from endoufm.masks import mask_stem, save_label_map
 from endoufm.networks.build import build_decomposition_net
 from endoufm.options import OptionsError
-from endoufm.trainer import Trainer, process_batch
+from endoufm.training.step import process_batch
+from endoufm.training.trainer import Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LOSS_FUNCTIONS = ("source_terms", "decomposition_loss_frames", "mask_guided_smoothness", "total_loss")

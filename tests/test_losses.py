@@ -475,7 +475,7 @@ def test_validation_photometric_error_formula():
     """Selection criterion: mean_p min_f pe(I_0, warp(I_f)) on the raw frames under the predicted geometry."""
     import argparse
 
-    from endoufm.trainer import validation_photometric_error
+    from endoufm.training.step import validation_photometric_error
 
     b, h, w = 1, 8, 10
     K = torch.eye(4).repeat(b, 1, 1)

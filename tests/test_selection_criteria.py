@@ -1,4 +1,4 @@
-"""The GT-free val criterion depth_consistency (trainer.validation_depth_consistency, which the trainer and
+"""The GT-free val criterion depth_consistency (training.step.validation_depth_consistency, which the trainer and
 benchmarks/selection_criteria.py use) on a known geometry, and the benchmark's helpers."""
 
 import argparse
@@ -31,7 +31,7 @@ def _case(depth_target, depth_source, tz):
     outputs = {("disp", 0): _disp_of(torch.full((1, 1, h, w), depth_target)), "poses": {1: T}}
     nets = {"depth": lambda image: {("disp", 0): _disp_of(torch.full((1, 1, h, w), depth_source))}}
     opts = argparse.Namespace(frame_ids=[0, 1], min_depth=MIN_D, max_depth=MAX_D)
-    from endoufm.trainer import validation_depth_consistency
+    from endoufm.training.step import validation_depth_consistency
 
     return float(validation_depth_consistency(nets["depth"], inputs, outputs, opts))
 
@@ -56,7 +56,7 @@ def test_spearman_matches_the_rank_formula():
 
 
 def test_composed_poses_chain_the_adjacent_pairs():
-    from endoufm.trainer import predict_poses
+    from endoufm.training.step import predict_poses
 
     torch.manual_seed(0)
     table = {}

@@ -11,7 +11,9 @@ import pytest
 import torch
 
 from endoufm.checkpoints import build_seeded, load_networks
-from endoufm.trainer import GlobalBatchSampler, NonFiniteLossError, Trainer, process_batch
+from endoufm.training.sampling import GlobalBatchSampler
+from endoufm.training.step import process_batch
+from endoufm.training.trainer import NonFiniteLossError, Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -253,7 +255,7 @@ def test_online_mask_perturbation_reaches_l_mes_seeded_by_seed_and_step(tiny_opt
     from endoufm import losses
     from endoufm.datasets import build_dataset
     from endoufm.masks import perturb_label_maps
-    from endoufm.trainer import mask_perturbation_rng
+    from endoufm.training.step import mask_perturbation_rng
 
     opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.003, max_steps=3, batch_size=1,
                       height=32, width=48, sam_input_size=[32, 48], frame_ids=[0, 1], scales=[0],
@@ -310,23 +312,16 @@ def test_monodepth2_control_step_runs_no_decomposition(tiny_opts, synthetic, tmp
 
 
 def test_selection_metric_picks_the_val_key():
-    from types import SimpleNamespace
+    from endoufm.training.selection import selection_key as key  # of the val keys alone: not of --lambda_gc
 
     with_gt = {"total": 0.1, "photometric": 0.2, "depth/abs_rel": 0.3}
     without_gt = {"total": 0.1, "photometric": 0.2, "photometric_consistency": 0.25}
-
-    def key(metric, val, lambda_gc=0.0):
-        return Trainer._selection_key(SimpleNamespace(opts=SimpleNamespace(selection_metric=metric,
-                                                                           lambda_gc=lambda_gc)), val)
-
-    assert key("auto", with_gt) == "depth/abs_rel" and key("auto", without_gt) == "photometric_consistency"
-    assert key("val_loss", with_gt) == "total" and key("photometric", with_gt) == "photometric"
-    assert key("abs_rel", with_gt) == "depth/abs_rel"
-    assert key("depth_consistency", dict(without_gt, depth_consistency=0.01)) == "depth_consistency"
-    assert key("auto", without_gt, lambda_gc=0.1) == "photometric_consistency"  # whether or not it trains on it
-    assert key("auto", with_gt, lambda_gc=0.1) == "depth/abs_rel"
+    assert key(with_gt, "auto") == "depth/abs_rel" and key(without_gt, "auto") == "photometric_consistency"
+    assert key(with_gt, "val_loss") == "total" and key(with_gt, "photometric") == "photometric"
+    assert key(with_gt, "abs_rel") == "depth/abs_rel"
+    assert key(dict(without_gt, depth_consistency=0.01), "depth_consistency") == "depth_consistency"
     with pytest.raises(ValueError, match="--selection_metric abs_rel: the val split has no depth GT"):
-        key("abs_rel", without_gt)
+        key(without_gt, "abs_rel")
 
 
 @pytest.mark.parametrize("variant", ["endoufm", "monodepth2"])
@@ -364,7 +359,7 @@ def test_lambda_gc_adds_the_depth_consistency_term(tiny_opts, synthetic, tmp_pat
 
 
 def test_validation_reports_depth_consistency_and_can_select_on_it(tiny_opts, synthetic, tmp_path):
-    from endoufm import trainer as T
+    from endoufm.training import step as T
 
     opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, selection_metric="depth_consistency",
                       num_workers=0)
@@ -385,7 +380,7 @@ def test_validation_reports_depth_consistency_and_can_select_on_it(tiny_opts, sy
 
 
 def test_gc_start_epoch_turns_the_depth_consistency_term_on_at_that_epoch(tiny_opts, synthetic, tmp_path):
-    from endoufm.trainer import options_for_epoch
+    from endoufm.training.step import options_for_epoch
 
     opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, lambda_gc=0.5, gc_start_epoch=1,
                       num_epochs=2, max_steps=4)
