@@ -5,7 +5,13 @@ import json
 
 import pytest
 
-from endoufm.training.run_folder import RunFolder, RunFolderError, best_weights_folder, epoch_folders, weights_folders
+from endoufm.training.run_folder import (
+    RunFolder,
+    RunFolderError,
+    best_weights_folder,
+    epoch_folders,
+    weights_folders,
+)
 
 
 def test_best_weights_folder(tmp_path, capsys):
@@ -56,6 +62,14 @@ def test_trim_losses_log_keeps_steps_up_to_the_resumed_one(tmp_path):
     folder.trim_losses_log(3)
     kept = [json.loads(line) for line in (tmp_path / "losses.jsonl").read_text().splitlines()]
     assert kept == records[:3]
+
+
+def test_append_losses_adds_one_json_line_per_record(tmp_path):
+    folder = RunFolder(str(tmp_path))
+    folder.append_losses({"step": 1, "total": 0.5})
+    folder.append_losses({"step": 2, "total": 0.25})
+    lines = (tmp_path / "losses.jsonl").read_text().splitlines()
+    assert [json.loads(line) for line in lines] == [{"step": 1, "total": 0.5}, {"step": 2, "total": 0.25}]
 
 
 def test_refuse_or_clear(tmp_path, capsys):

@@ -26,7 +26,7 @@ import shutil
 import sys
 from typing import Any, Dict, List, Optional
 
-from ..errors import EndoUFMError
+from ..errors import EndoUFMError, disk_error
 from ..io.atomic import complete_folder, write_json, write_text
 
 __all__ = ["RunFolderError", "RunFolder", "epoch_folders", "weights_folders", "best_weights_folder",
@@ -114,6 +114,17 @@ class RunFolder:
         holds ``training_state.pth``."""
         requested = self.last if which == "last" else which
         return complete_folder(requested, TRAINING_STATE)
+
+    # ----------------------------------------------------------------------------------- the losses log
+
+    def append_losses(self, record: Dict[str, Any]) -> None:
+        """One JSON line (a logged step or a validation) appended to ``losses.jsonl``; a failed write is a
+        ``disk_error`` naming the file."""
+        try:
+            with open(self.losses_log, "a") as f:
+                f.write(json.dumps(record) + "\n")
+        except OSError as exc:
+            raise disk_error(self.losses_log, exc) from exc
 
     def trim_losses_log(self, last_step: int) -> None:
         """Cut ``losses.jsonl`` back to ``last_step`` (the steps redone are logged again; a line cut by a kill

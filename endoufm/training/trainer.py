@@ -10,7 +10,6 @@ process group ``endoufm.distributed``. See docs/training.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from typing import Any, Dict, List, Optional, Tuple
@@ -34,7 +33,7 @@ from ..checkpoints import (
 from ..datasets import build_dataset
 from ..datasets.splits import DatasetError
 from ..distributed import ProcessGroup, data_parallel
-from ..errors import CheckpointNotFoundError, NonFiniteError, disk_error
+from ..errors import CheckpointNotFoundError, NonFiniteError
 from ..masks import perturb_label_maps
 from ..options import RESUME_MAY_CHANGE, load_options, save_options
 from . import selection
@@ -254,16 +253,8 @@ class Trainer:
         record = self._reduce_terms(dict(terms, total=total.detach()))
         self.history.append(record)
         if self.is_main:
-            self._append_losses_log(dict(record, step=self.step, epoch=self.epoch, lr=lr))
+            self.folder.append_losses(dict(record, step=self.step, epoch=self.epoch, lr=lr))
         return outputs, record
-
-    def _append_losses_log(self, record: Dict[str, Any]) -> None:
-        log_path = self.folder.losses_log
-        try:
-            with open(log_path, "a") as f:
-                f.write(json.dumps(record) + "\n")
-        except OSError as exc:
-            raise disk_error(log_path, exc) from exc
 
     def _reduce_terms(self, terms: Dict[str, torch.Tensor]) -> Dict[str, float]:
         """Loss terms as floats, averaged over the DDP processes (the global batch's values)."""
