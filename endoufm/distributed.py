@@ -31,7 +31,7 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce  # inside: torch.distributed.nn needs dist
+        from torch.distributed.nn.functional import all_reduce  # inside: needs dist.is_available()
 
         dims = (0, 2, 3)
         count = torch.tensor([float(x.numel() // x.shape[1])], device=x.device)
