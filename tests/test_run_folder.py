@@ -64,6 +64,14 @@ def test_trim_losses_log_keeps_steps_up_to_the_resumed_one(tmp_path):
     assert kept == records[:3]
 
 
+def test_append_losses_adds_one_json_line_per_record(tmp_path):
+    folder = RunFolder(str(tmp_path))
+    folder.append_losses({"step": 1, "total": 0.5})
+    folder.append_losses({"step": 2, "total": 0.25})
+    lines = (tmp_path / "losses.jsonl").read_text().splitlines()
+    assert [json.loads(line) for line in lines] == [{"step": 1, "total": 0.5}, {"step": 2, "total": 0.25}]
+
+
 def test_refuse_or_clear(tmp_path, capsys):
     run = tmp_path / "run"
     folder = RunFolder(str(run))
