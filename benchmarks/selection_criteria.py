@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     from endoufm import geometry, losses
     from endoufm.checkpoints import NETWORK_NAMES, load_networks
     from endoufm.datasets import build_dataset
-    from endoufm.training.step import at_least_fp32 as _at_least_fp32
+    from endoufm.training.step import at_least_fp32
     from endoufm.training.step import (
         compute_losses,
         forward_networks,
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
                 composed = composed_poses(nets["pose"], winputs, args.wide)
                 for key, poses in (("photometric_wide", direct), ("photometric_composed", composed)):
                     errors, _ = losses.reprojection_errors(
-                        _at_least_fp32(outputs[("disp", 0)]), winputs[("K", 0)], winputs[("inv_K", 0)],
+                        at_least_fp32(outputs[("disp", 0)]), winputs[("K", 0)], winputs[("inv_K", 0)],
                         [poses[f] for f in (-args.wide, args.wide)], winputs[("color", 0, 0)],
                         [winputs[("color", f, 0)] for f in (-args.wide, args.wide)], opts.min_depth,
                         opts.max_depth, opts.ssim_weight)

@@ -3,7 +3,7 @@ the options a device cannot run.
 
 - ``autocast(device, enabled)``: bf16 autocast for the networks with ``--amp``, on every device (CUDA and the
   CPU: bf16 matrix units where the CPU has them); the losses and the geometry switch it off again
-  (``endoufm.trainer.compute_losses``) and run in fp32;
+  (``endoufm.training.step.compute_losses``) and run in fp32;
 - ``pin_memory(device)`` / ``move_to(inputs, device)``: pinned DataLoader buffers and non-blocking copies only
   for a CUDA device (elsewhere they buy nothing);
 - ``compile_networks(nets, opts)``: ``--compile`` (``torch.compile`` of every network, in place, so names,
