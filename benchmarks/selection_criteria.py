@@ -101,8 +101,8 @@ def main(argv=None) -> int:
     from endoufm import geometry, losses
     from endoufm.checkpoints import NETWORK_NAMES, load_networks
     from endoufm.datasets import build_dataset
-    from endoufm.training.step import at_least_fp32
     from endoufm.training.step import (
+        at_least_fp32,
         compute_losses,
         forward_networks,
         predict_poses,
