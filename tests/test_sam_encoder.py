@@ -11,11 +11,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from endoufm.networks import sam_encoder
+from endoufm.networks import sam_attention
 from endoufm.networks.adapters import attach_adapters, find_adapters
 from endoufm.networks.pretrained.common import CheckpointKeyError
 from endoufm.networks.pretrained.sam import load_sam_encoder
-from endoufm.networks.sam_encoder import SAM_PRESETS, SAMEncoderConfig, SAMImageEncoder, attention_fused
+from endoufm.networks.sam_attention import attention_fused
+from endoufm.networks.sam_encoder import SAM_PRESETS, SAMEncoderConfig, SAMImageEncoder
 
 KEYS = os.path.join(os.path.dirname(__file__), "data", "checkpoint_keys", "sam_vit_b__medsam_vit_b.json")
 
@@ -145,7 +146,7 @@ def test_fused_attention_runs_the_flash_kernel_in_fp32():
 
 
 def test_fused_kernel_on_its_own_matches_materialised_bias():
-    from endoufm.networks.sam_encoder import attention_plain, decomposed_rel_pos_terms
+    from endoufm.networks.sam_attention import attention_plain, decomposed_rel_pos_terms
 
     q, k, v = (torch.randn(3, 20, 8, requires_grad=True) for _ in range(3))
     rel_h_tab = torch.randn(9, 8, requires_grad=True)  # interpolated to 2*5-1 = 9 rows (already)
@@ -176,8 +177,8 @@ def test_flex_attention_forward_matches_plain(monkeypatch):
     assert [blk.window_size > 0 for blk in enc.blocks] == [True, False, True, False]
     x = torch.rand(1, 3, 64, 64)
     seen = []
-    real = sam_encoder.attention_flex
-    monkeypatch.setitem(sam_encoder._KERNELS, "flex",
+    real = sam_attention.attention_flex
+    monkeypatch.setitem(sam_attention.KERNELS, "flex",
                         lambda q, k, v, *a: seen.append(tuple(q.shape)) or real(q, k, v, *a))
     with torch.no_grad():
         enc.set_attention("plain")
