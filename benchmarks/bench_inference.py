@@ -7,7 +7,8 @@ Variants, all at the config's resolution (``--height``/``--width``, e.g. 256×32
 random weights, eval mode, ``torch.inference_mode``, the same attention implementation (``--optimized``):
 
 - ``plain_depth_anything``: Depth Anything as released at the same size (ViT + DPT + its single head; no
-  adapters, no Res-DSC): ``endoufm.benchmarking.PlainDepthAnything``;
+  adapters, no Res-DSC): ``endoufm.networks.depth_anything.DepthAnythingRelative`` on the input
+  resized to the H/16 × W/16 token grid as ``DepthNet`` does;
 - ``endoufm_unmerged``: EndoUFM's depth net with its adapters as trained (low-rank branches evaluated);
 - ``plain_depth_anything_channels_last``: the same in the channels-last memory format;
 - ``endoufm_merged``: the same after ``DepthNet.for_inference()`` — what ``evaluate_depth.py`` and
@@ -35,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import sys
 import time
@@ -87,15 +87,17 @@ def parse(argv=None) -> argparse.Namespace:
 def build_variants(opts: argparse.Namespace, device: torch.device):
     """{name: (module, call)}: the depth-network variants on ``device`` in eval mode; ``call(module, x)``
     runs one (the same call counts its FLOPs on a meta-device copy of the module)."""
-    import torch
+    import torch  # the functions below import torch and endoufm here: --help loads neither
 
-    from endoufm.benchmarking import PlainDepthAnything, perturb_zero_init_
+    from benchmarks.common.inputs import perturb_zero_init_
     from endoufm.checkpoints import build_seeded
     from endoufm.networks.adapters import merge_adapters
+    from endoufm.networks.depth_anything import DepthAnythingRelative
+    from endoufm.networks.depth_net import resize_to_patch_grid
 
     torch.manual_seed(opts.seed)
-    plain = PlainDepthAnything(opts.depth_encoder, opts.depth_anything_version,
-                               attention_impl="fused" if opts.optimized else "plain")
+    plain = DepthAnythingRelative(opts.depth_encoder, opts.depth_anything_version,
+                                  attention_impl="fused" if opts.optimized else "plain")
     endoufm = build_seeded(opts, ["depth"])["depth"]
     perturb_zero_init_(endoufm, seed=opts.seed + 1)  # non-zero LoRA B / Res-DSC: merging must change W
     merged_nchw = merge_adapters(copy.deepcopy(endoufm))
@@ -104,11 +106,11 @@ def build_variants(opts: argparse.Namespace, device: torch.device):
     for net in (plain, plain_cl, endoufm, merged_nchw, merged):
         net.to(device).eval().requires_grad_(False)
 
-    def plain_call(net, x):
-        return net(x)
+    def plain_call(net, x):  # the H/16 × W/16 token grid, as DepthNet sees it
+        return net(resize_to_patch_grid(x, net.pretrained.patch_size, "plain Depth Anything"))
 
     def plain_channels_last(net, x):
-        return net(x.contiguous(memory_format=torch.channels_last))
+        return plain_call(net, x.contiguous(memory_format=torch.channels_last))
 
     def finest(net, x):
         return net(x, scales=(0,))[("disp", 0)]
@@ -126,27 +128,14 @@ def build_variants(opts: argparse.Namespace, device: torch.device):
     }
 
 
-def main(argv=None) -> dict:
-    opts = parse(argv)
-    # after parsing: --help does not load torch
-    import torch
+def time_variants(opts: argparse.Namespace, variants, x: torch.Tensor, device: torch.device, amp: bool):
+    """Interleaved timing rounds of every variant (after ``--warmup_iters`` untimed ones); returns
+    ({name: [seconds]}, the largest |merged − unmerged| of the finest disparity)."""
+    import torch  # kept out of --help
 
-    from endoufm.benchmarking import Timer, count_flops, load_status, machine_info, median, ratio, step_flops
+    from benchmarks.common.timing import Timer
     from endoufm.devices import autocast
 
-    if opts.num_threads > 0:
-        torch.set_num_threads(opts.num_threads)
-    torch.set_flush_denormal(True)
-    device = resolve_device(opts)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("bench_inference: --device cuda but CUDA is not available")
-    amp = bool(opts.amp)  # bf16 autocast on every device, as the trainer
-    load_before = load_status()
-    started = time.time()
-
-    variants = build_variants(opts, device)
-    g = torch.Generator().manual_seed(opts.seed + 2)
-    x = torch.rand(opts.batch_size, 3, opts.height, opts.width, generator=g).to(device)
     times = {name: [] for name in variants}
     with torch.inference_mode(), autocast(device, amp):
         unmerged, merged = (call(module, x).float() for module, call in
@@ -160,6 +149,15 @@ def main(argv=None) -> dict:
                 with Timer(device) as t:
                     call(module, x)
                 times[name].append(t.seconds)
+    return times, merge_diff
+
+
+def variant_stats(opts: argparse.Namespace, variants, times) -> dict:
+    """Per variant: median/min latency, throughput, FLOPs per frame (meta device), parameter count."""
+    import torch  # kept out of --help
+
+    from benchmarks.common.flops import count_flops
+    from benchmarks.common.timing import median
 
     per_variant = {}
     for name, (module, call) in variants.items():
@@ -175,8 +173,43 @@ def main(argv=None) -> dict:
             "flops_per_frame": flops,
             "params": sum(p.numel() for p in module.parameters()),
         }
+    return per_variant
+
+
+def step_flops_report(opts: argparse.Namespace) -> dict:
+    """The training step's FLOPs (the math as written and what the CUDA fast path executes) and the implied
+    lower bounds of its time at ``--peak_tflops``."""
+    from benchmarks.common.flops import step_flops  # torch: kept out of --help
+
+    step_opts = copy.copy(opts)
+    step_opts.optimized = False  # count the math as written (the fused SAM kernel adds FLOPs)
+    flops = step_flops(step_opts, opts.step_batch_size)
+    step_opts.optimized = True  # on the meta device "auto" attention takes the CUDA choice ("fused")
+    executed = step_flops(step_opts, opts.step_batch_size)
+    peak = opts.peak_tflops * 1e12
+    return {
+        "train_step_flops": flops,
+        # what the CUDA fast path executes: SAM's augmented-q/k fused attention is wider than the math
+        "train_step_flops_cuda_fused_executed": executed["step_flops"],
+        "train_step_lower_bound_ms": {
+            "peak_tflops": opts.peak_tflops,
+            "measured_forward_plus_backward": flops["step_flops"] / peak * 1e3,
+            "rule_of_thumb_3x_forward_on_gradient_path": flops["step_flops_rule_of_thumb"] / peak * 1e3,
+            "forward_only": flops["forward_flops"] / peak * 1e3,
+            "cuda_fused_executed": executed["step_flops"] / peak * 1e3,
+        },
+    }
+
+
+def summarize(opts: argparse.Namespace, device: torch.device, amp: bool, per_variant: dict,
+              merge_diff: float) -> dict:
+    """The result JSON's latency ratios and settings (before the step FLOPs and the load after)."""
+    import torch  # kept out of --help
+
+    from benchmarks.common.timing import machine_info, ratio
+
     lat = {k: v["latency_ms"] for k, v in per_variant.items()}
-    result = {
+    return {
         "device": device.type,
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else machine_info()["cpu_model"],
         "variants": per_variant,
@@ -200,30 +233,40 @@ def main(argv=None) -> dict:
         "cuda_version": torch.version.cuda,
         "cpu_threads": torch.get_num_threads(),
         "machine": machine_info(device),
-        "load_before": load_before,
     }
+
+
+def main(argv=None) -> dict:
+    opts = parse(argv)
+    # after parsing: --help does not load torch
+    import torch
+
+    from benchmarks.common.timing import load_status
+    from endoufm.io.atomic import write_json
+
+    if opts.num_threads > 0:
+        torch.set_num_threads(opts.num_threads)
+    torch.set_flush_denormal(True)
+    device = resolve_device(opts)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("bench_inference: --device cuda but CUDA is not available")
+    amp = bool(opts.amp)  # bf16 autocast on every device, as the trainer
+    load_before = load_status()
+    started = time.time()
+
+    variants = build_variants(opts, device)
+    g = torch.Generator().manual_seed(opts.seed + 2)
+    x = torch.rand(opts.batch_size, 3, opts.height, opts.width, generator=g).to(device)
+    times, merge_diff = time_variants(opts, variants, x, device, amp)
+    per_variant = variant_stats(opts, variants, times)
+    result = summarize(opts, device, amp, per_variant, merge_diff)
+    result["load_before"] = load_before
     if not opts.skip_step_flops:
-        step_opts = copy.copy(opts)
-        step_opts.optimized = False  # count the math as written (the fused SAM kernel adds FLOPs)
-        flops = step_flops(step_opts, opts.step_batch_size)
-        step_opts.optimized = True  # on the meta device "auto" attention takes the CUDA choice ("fused")
-        executed = step_flops(step_opts, opts.step_batch_size)
-        peak = opts.peak_tflops * 1e12
-        result["train_step_flops"] = flops
-        # what the CUDA fast path executes: SAM's augmented-q/k fused attention is wider than the math
-        result["train_step_flops_cuda_fused_executed"] = executed["step_flops"]
-        result["train_step_lower_bound_ms"] = {
-            "peak_tflops": opts.peak_tflops,
-            "measured_forward_plus_backward": flops["step_flops"] / peak * 1e3,
-            "rule_of_thumb_3x_forward_on_gradient_path": flops["step_flops_rule_of_thumb"] / peak * 1e3,
-            "forward_only": flops["forward_flops"] / peak * 1e3,
-            "cuda_fused_executed": executed["step_flops"] / peak * 1e3,
-        }
+        result.update(step_flops_report(opts))
     result["load_after"] = load_status()
     result["wall_time_s"] = time.time() - started
     os.makedirs(os.path.dirname(os.path.abspath(opts.output_json)), exist_ok=True)
-    with open(opts.output_json, "w") as f:
-        json.dump(result, f, indent=2)
+    write_json(opts.output_json, result, indent=2)
     summary = ", ".join(f"{k} {v['latency_ms']:.1f} ms" for k, v in per_variant.items())
     print(f"[bench_inference] {summary}; merged_vs_plain {result['merged_vs_plain']:.3f} -> {opts.output_json}",
           flush=True)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import sys
 import tempfile
@@ -65,70 +64,61 @@ def add_bench_options(p: argparse.ArgumentParser) -> None:
                    help="std of the random values given to all-zero parameters (rel-pos tables, LoRA B, ...)")
 
 
-def main(argv=None) -> dict:
-    opts = parse_options(argv, TRAIN_GROUPS, description="\n\n".join(__doc__.split("\n\n")[:2]), extra=add_bench_options)
-    from endoufm.benchmarking import (  # after parsing: --help does not load torch
-        compare_step_results,
-        interleaved_timing_child,
-        load_status,
-        machine_info,
-        median,
-        ratio,
-        run_in_child,
-        train_steps_child,
-    )
+def child_opts(opts: argparse.Namespace, measured: bool) -> argparse.Namespace:
+    """The options of one path: the measured one as given, the reference eager, fp32 unless
+    ``--reference_amp``, and (the authors' execution) without activation checkpointing."""
+    child = copy.copy(opts)
+    child.optimized = measured
+    if not measured:  # the reference: eager, fp32 unless asked; the authors' has no checkpointing
+        child.optimized = opts.reference == "optimized"
+        child.compile = False
+        child.amp = bool(opts.amp and opts.reference_amp)
+        if opts.reference == "authors":
+            child.checkpoint_sam = False
+    return child
 
-    if opts.steps < 1 or opts.warmup < 0 or opts.repeats < 1:
-        raise SystemExit("bench_train_step: --steps and --repeats must be >= 1, --warmup >= 0")
-    device = resolve_device(opts)
-    if device.type == "cuda":
-        import torch
 
-        if not torch.cuda.is_available():
-            raise SystemExit("bench_train_step: --device cuda but CUDA is not available")
-    from endoufm.devices import check_execution_options, versions
-
-    check_execution_options(opts, device, training=True)
-    amp = bool(opts.amp)
-    loss_rtol = opts.loss_rtol if opts.loss_rtol is not None else (2e-2 if amp else 1e-4)
-    grad_rtol = opts.grad_rtol if opts.grad_rtol is not None else (1e-1 if amp else 1e-3)
-    load_before = load_status()
-    started = time.time()
+def run_paths(opts: argparse.Namespace, tmp: str, grads: dict) -> dict:
+    """``--repeats`` pairs of child processes (reference, measured, ...); {measured: [child results]}."""
+    from benchmarks.common.steps import run_in_child, train_steps_child  # torch: kept out of --help
 
     runs = {True: [], False: []}
-    with tempfile.TemporaryDirectory(prefix="bench_train_step_") as tmp:
-        grads = {True: os.path.join(tmp, "grads_optimized.pt"), False: os.path.join(tmp, "grads_unoptimized.pt")}
-        for r in range(opts.repeats):
-            for flag in (False, True):
-                child_opts = copy.copy(opts)
-                child_opts.optimized = flag
-                if not flag:  # the reference: eager, fp32 unless asked; the authors' has no checkpointing
-                    child_opts.optimized = opts.reference == "optimized"
-                    child_opts.compile = False
-                    child_opts.amp = bool(opts.amp and opts.reference_amp)
-                    if opts.reference == "authors":
-                        child_opts.checkpoint_sam = False
-                spec = {"opts": child_opts, "steps": opts.steps, "warmup": opts.warmup,
-                        "grads_path": grads[flag] if r == 0 else os.path.join(tmp, f"grads_{flag}_{r}.pt"),
-                        "perturb_std": opts.perturb_std, "sam_attention": opts.sam_attention}
-                label = "measured" if flag else f"reference ({opts.reference})"
-                print(f"[bench_train_step] repeat {r + 1}/{opts.repeats}: {label} path ...", flush=True)
-                res = run_in_child(train_steps_child, spec)
-                print(f"[bench_train_step]   {label}: step {res['step_time_s']:.3f} s, peak "
-                      f"{res['peak_mem_mb']:.0f} MiB, loss {res['loss_first_step']:.6f}", flush=True)
-                runs[flag].append(res)
-        check = compare_step_results(grads[True], grads[False], loss_rtol, grad_rtol)
-        interleaved = None
-        if opts.interleaved_steps > 0:
-            print(f"[bench_train_step] both paths alternately in one process ({opts.interleaved_steps} steps each) ...",
-                  flush=True)
-            interleaved = run_in_child(interleaved_timing_child,
-                                       {"opts": copy.copy(opts), "steps": opts.interleaved_steps,
-                                        "warmup": opts.warmup, "perturb_std": opts.perturb_std,
-                                        "reference_amp": opts.reference_amp, "reference": opts.reference,
-                                        "sam_attention": opts.sam_attention})
-            print(f"[bench_train_step]   interleaved: {interleaved['step_time_unoptimized_s']:.3f} s vs "
-                  f"{interleaved['step_time_s']:.3f} s", flush=True)
+    for r in range(opts.repeats):
+        for flag in (False, True):
+            spec = {"opts": child_opts(opts, flag), "steps": opts.steps, "warmup": opts.warmup,
+                    "grads_path": grads[flag] if r == 0 else os.path.join(tmp, f"grads_{flag}_{r}.pt"),
+                    "perturb_std": opts.perturb_std, "sam_attention": opts.sam_attention}
+            label = "measured" if flag else f"reference ({opts.reference})"
+            print(f"[bench_train_step] repeat {r + 1}/{opts.repeats}: {label} path ...", flush=True)
+            res = run_in_child(train_steps_child, spec)
+            print(f"[bench_train_step]   {label}: step {res['step_time_s']:.3f} s, peak "
+                  f"{res['peak_mem_mb']:.0f} MiB, loss {res['loss_first_step']:.6f}", flush=True)
+            runs[flag].append(res)
+    return runs
+
+
+def run_interleaved(opts: argparse.Namespace):
+    """``--interleaved_steps`` of both paths alternately in one extra child process (None when 0)."""
+    from benchmarks.common.steps import interleaved_timing_child, run_in_child  # torch: kept out of --help
+
+    if opts.interleaved_steps <= 0:
+        return None
+    print(f"[bench_train_step] both paths alternately in one process ({opts.interleaved_steps} steps each) ...",
+          flush=True)
+    interleaved = run_in_child(interleaved_timing_child,
+                               {"opts": copy.copy(opts), "steps": opts.interleaved_steps,
+                                "warmup": opts.warmup, "perturb_std": opts.perturb_std,
+                                "reference_amp": opts.reference_amp, "reference": opts.reference,
+                                "sam_attention": opts.sam_attention})
+    print(f"[bench_train_step]   interleaved: {interleaved['step_time_unoptimized_s']:.3f} s vs "
+          f"{interleaved['step_time_s']:.3f} s", flush=True)
+    return interleaved
+
+
+def summarize(opts: argparse.Namespace, device, runs: dict, check: dict, interleaved) -> dict:
+    """The result JSON up to ``machine`` (the caller adds the load, the wall time, argv and the runs)."""
+    from benchmarks.common.timing import machine_info, median, ratio  # torch: kept out of --help
+    from endoufm.devices import versions
 
     def best(flag: bool, key: str) -> float:
         # the least-disturbed repeat: on a shared CPU other jobs only ever add time (and never free memory)
@@ -138,8 +128,8 @@ def main(argv=None) -> dict:
     m_opt, m_ref = best(True, "peak_mem_mb"), best(False, "peak_mem_mb")
     s_opt, s_ref = best(True, "peak_step_mem_mb"), best(False, "peak_step_mem_mb")
     pair_speedups = [ratio(u["step_time_s"], o["step_time_s"]) for u, o in zip(runs[False], runs[True])]
-    config = opts.config or []
-    result = {
+    amp = bool(opts.amp)
+    return {
         "step_time_s": t_opt,
         "step_time_unoptimized_s": t_ref,
         "speedup": ratio(t_ref, t_opt),
@@ -160,7 +150,7 @@ def main(argv=None) -> dict:
         "speedup_median_of_repeats": median(pair_speedups),
         "device_name": runs[True][0]["device_name"],
         "check": check,
-        "config": config,
+        "config": opts.config or [],
         "batch_size": opts.batch_size,
         "height": opts.height,
         "width": opts.width,
@@ -178,17 +168,46 @@ def main(argv=None) -> dict:
         **{k: v for k, v in versions(device).items() if k not in ("device", "device_name")},
         "cpu_threads": runs[True][0]["torch_threads"],
         "machine": machine_info(device),
+    }
+
+
+def main(argv=None) -> dict:
+    opts = parse_options(argv, TRAIN_GROUPS, description="\n\n".join(__doc__.split("\n\n")[:2]), extra=add_bench_options)
+    from benchmarks.common.steps import compare_step_results  # after parsing: --help does not load torch
+    from benchmarks.common.timing import load_status
+    from endoufm.devices import check_execution_options
+    from endoufm.io.atomic import write_json
+
+    if opts.steps < 1 or opts.warmup < 0 or opts.repeats < 1:
+        raise SystemExit("bench_train_step: --steps and --repeats must be >= 1, --warmup >= 0")
+    device = resolve_device(opts)
+    if device.type == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise SystemExit("bench_train_step: --device cuda but CUDA is not available")
+    check_execution_options(opts, device, training=True)
+    amp = bool(opts.amp)
+    loss_rtol = opts.loss_rtol if opts.loss_rtol is not None else (2e-2 if amp else 1e-4)
+    grad_rtol = opts.grad_rtol if opts.grad_rtol is not None else (1e-1 if amp else 1e-3)
+    load_before = load_status()
+    started = time.time()
+    with tempfile.TemporaryDirectory(prefix="bench_train_step_") as tmp:
+        grads = {True: os.path.join(tmp, "grads_optimized.pt"), False: os.path.join(tmp, "grads_unoptimized.pt")}
+        runs = run_paths(opts, tmp, grads)
+        check = compare_step_results(grads[True], grads[False], loss_rtol, grad_rtol)
+        interleaved = run_interleaved(opts)
+    result = summarize(opts, device, runs, check, interleaved)
+    result.update({
         "load_before": load_before,
         "load_after": load_status(),
         "wall_time_s": time.time() - started,
         "argv": list(sys.argv[1:] if argv is None else argv),
         "runs_optimized": runs[True],
         "runs_unoptimized": runs[False],
-    }
-    out_dir = os.path.dirname(os.path.abspath(opts.output_json))
-    os.makedirs(out_dir, exist_ok=True)
-    with open(opts.output_json, "w") as f:
-        json.dump(result, f, indent=2)
+    })
+    os.makedirs(os.path.dirname(os.path.abspath(opts.output_json)), exist_ok=True)
+    write_json(opts.output_json, result, indent=2)
     print(f"[bench_train_step] speedup {result['speedup']:.2f}x, memory ratio {result['mem_ratio']:.3f} "
           f"(step-only {result['step_mem_ratio']:.3f}), losses_match {result['losses_match']} "
           f"(loss rel {check['loss_rel_diff']:.2e}, grad rel max {check['grad_max_rel_diff']:.2e}) "

@@ -27,9 +27,10 @@ on failure. Heavy (minutes to an hour on 2 CPU cores): a benchmark, not a unit t
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
-import re
 import subprocess
 import sys
 from typing import Dict, List, Optional
@@ -37,10 +38,13 @@ from typing import Dict, List, Optional
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "scripts"))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
 
-from endoufm.training.run_folder import weights_folders  # noqa: E402
+from endoufm.io.atomic import write_json  # noqa: E402
+from endoufm.io.npz_stream import NpzStreamReader  # noqa: E402
+from endoufm.options import new_parser, parse_options, unify_booleans  # noqa: E402
+from endoufm.training.run_folder import WEIGHTS_LAST, RunFolder, epoch_folders, weights_folders  # noqa: E402
 
 # the demo's recipe for the random-weight tiny ViT (scripts/demo.py, docs/training.md)
 RECIPE = ["--config", "configs/tiny.yaml", "--train_depth_encoder", "true", "--train_dpt", "true",
@@ -49,8 +53,7 @@ RECIPE = ["--config", "configs/tiny.yaml", "--train_depth_encoder", "true", "--t
 
 def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
     """Median-scaled AbsRel of a constant depth map on every frame of ``gt_file`` (the no-learning level)."""
-    from endoufm.evaluation.depth import DepthEvaluator, eval_protocol
-    from endoufm.io.npz_stream import NpzStreamReader
+    from endoufm.evaluation.depth import DepthEvaluator, eval_protocol  # torch: kept out of --help
 
     evaluator = DepthEvaluator(eval_protocol(dataset), "median")
     with NpzStreamReader(gt_file, key="data") as gt:
@@ -63,8 +66,7 @@ def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
 def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Optional[str],
                      names: Optional[List[str]] = None) -> Dict[str, Dict[str, float]]:
     """Median-scaled depth metrics of each weights folder (``evaluate_depth.py`` in-process)."""
-    from endoufm.evaluation.depth import add_evaluate_depth_options, run_depth_evaluation
-    from endoufm.options import parse_options
+    from endoufm.evaluation.depth import add_evaluate_depth_options, run_depth_evaluation  # --help: no torch
 
     results = {}
     for name in names or weights_folders(models_dir):
@@ -74,9 +76,6 @@ def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Opti
         if eval_split:
             argv += ["--eval_split", eval_split]
         cli = parse_options(argv, groups=("general", "data", "depth", "eval"), extra=add_evaluate_depth_options)
-        import contextlib
-        import io
-
         with contextlib.redirect_stdout(io.StringIO()):
             results[name] = run_depth_evaluation(cli)
         print(f"  {name}: AbsRel {results[name]['abs_rel']:.4f}", flush=True)
@@ -91,9 +90,8 @@ def epoch_table(results: Dict[str, Dict[str, float]]) -> str:
         " | ".join(cells) + " |"
 
 
-def main(argv=None) -> int:
-    from endoufm.options import new_parser, unify_booleans
-
+def parse_args(argv):
+    """(parser, args, the options after ``--`` for train.py)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     train_extra: List[str] = []
     if "--" in argv:
@@ -115,71 +113,87 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="demo", help="folder for the data (demo mode) and the runs")
     p.add_argument("--fresh", action="store_true", help="demo: re-render the data and retrain from scratch")
     p.add_argument("--output_json", default=None, help="write the numbers and the verdict here")
-    args = unify_booleans(p).parse_args(argv)
+    return p, unify_booleans(p).parse_args(argv), train_extra
 
-    if args.data is None:
-        if args.eval_run:
-            p.error("--eval_run needs --data")
-        import demo
 
-        demo_args = ["--steps", str(args.steps), "--out", args.out] + (["--fresh"] if args.fresh else [])
-        if train_extra:
-            p.error("options after -- are for --data mode (the demo trains its own recipe)")
-        summary = demo.main(demo_args)
-        models = os.path.join(ROOT, args.out, "runs", "tiny", "models") if not os.path.isabs(args.out) else \
-            os.path.join(args.out, "runs", "tiny", "models")
-        per_epoch = evaluate_folders(models, None, None)
-        ratio = summary["abs_rel_trained"] / summary["abs_rel_untrained"]
-        passed = ratio <= args.max_ratio
-        summary.update(ratio=ratio, max_ratio=args.max_ratio, passed=bool(passed),
-                       abs_rel_per_epoch={k: v["abs_rel"] for k, v in per_epoch.items()})
-        print(epoch_table(per_epoch))
-        print(f"learning check: AbsRel ratio trained/untrained = {ratio:.3f} "
-              f"({'PASS' if passed else 'FAIL'}, threshold {args.max_ratio})")
-    else:
-        data = os.path.abspath(args.data)
-        splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
-        gt_file = os.path.join(splits, "gt_depths.npz")
-        for need in ("train_files.txt", "val_files.txt", "test_files.txt", "gt_depths.npz"):
-            if not os.path.isfile(os.path.join(splits, need)):
-                raise SystemExit(f"learning_check: {os.path.join(splits, need)} not found (--data needs a split "
-                                 "folder with train/val/test_files.txt and gt_depths.npz)")
-        if args.eval_run:
-            run_dir = os.path.abspath(args.eval_run)
-        else:
-            runs = os.path.abspath(os.path.join(ROOT, args.out, "runs"))
-            run_dir = os.path.join(runs, args.model_name)
-            cmd = [sys.executable, "train.py", *RECIPE, "--dataset", "scared", "--layout", "af", "--data_path", data,
-                   "--split", splits, "--eval_split", splits, "--log_dir", runs, "--model_name", args.model_name,
-                   "--max_steps", str(args.steps), "--num_epochs", "100000", "--lr_milestones",
-                   "--save_frequency", "1", *train_extra]
-            print("$ " + " ".join(cmd), flush=True)
-            if subprocess.run(cmd, cwd=ROOT).returncode:
-                raise SystemExit("learning_check: training failed")
-        constant = constant_depth_abs_rel(gt_file)
-        print(f"constant depth: AbsRel {constant:.4f}; evaluating {run_dir}/models/weights_*", flush=True)
-        per_epoch = evaluate_folders(os.path.join(run_dir, "models"), data, splits)
-        epochs = {k: v["abs_rel"] for k, v in per_epoch.items() if re.fullmatch(r"weights_\d+", k)}
-        if not epochs:
-            raise SystemExit(f"learning_check: no weights_N folder in {run_dir}/models (no epoch completed)")
-        last = per_epoch.get("weights_last", per_epoch[max(epochs, key=lambda k: int(k.split('_')[1]))])["abs_rel"]
-        best_name = min(epochs, key=epochs.get)
-        best = epochs[best_name]
-        passed = last <= args.max_ratio * constant and last <= (1 + args.max_drop) * best
-        summary = {"data": data, "run": run_dir, "train_args": train_extra, "abs_rel_constant": constant,
-                   "abs_rel_per_epoch": {k: v["abs_rel"] for k, v in per_epoch.items()}, "abs_rel_last": last,
-                   "best_epoch": best_name, "abs_rel_best": best, "max_ratio": args.max_ratio,
-                   "max_drop": args.max_drop, "passed": bool(passed)}
-        selected = os.path.join(run_dir, "models", "best.json")
-        if os.path.isfile(selected):
-            summary["selected"] = json.load(open(selected))
-        print(epoch_table(per_epoch))
-        print(f"learning check: last AbsRel {last:.4f} vs constant depth {constant:.4f} (ratio "
-              f"{last / constant:.3f}, threshold {args.max_ratio}) and best epoch {best_name} {best:.4f} "
-              f"(last/best {last / best:.3f}, threshold {1 + args.max_drop:.2f}): {'PASS' if passed else 'FAIL'}")
+def check_demo(p, args, train_extra: List[str]) -> dict:
+    """The demo mode: run ``scripts/demo.py``, evaluate every epoch, trained vs untrained AbsRel."""
+    if args.eval_run:
+        p.error("--eval_run needs --data")
+    from scripts import demo  # the demo (it loads torch): not at --help
+
+    demo_args = ["--steps", str(args.steps), "--out", args.out] + (["--fresh"] if args.fresh else [])
+    if train_extra:
+        p.error("options after -- are for --data mode (the demo trains its own recipe)")
+    summary = demo.main(demo_args)
+    models = RunFolder(os.path.join(ROOT, args.out, "runs", "tiny")).models_dir  # an absolute --out stays
+    per_epoch = evaluate_folders(models, None, None)
+    ratio = summary["abs_rel_trained"] / summary["abs_rel_untrained"]
+    passed = ratio <= args.max_ratio
+    summary.update(ratio=ratio, max_ratio=args.max_ratio, passed=bool(passed),
+                   abs_rel_per_epoch={k: v["abs_rel"] for k, v in per_epoch.items()})
+    print(epoch_table(per_epoch))
+    print(f"learning check: AbsRel ratio trained/untrained = {ratio:.3f} "
+          f"({'PASS' if passed else 'FAIL'}, threshold {args.max_ratio})")
+    return summary
+
+
+def train_on_data(args, data: str, splits: str, train_extra: List[str]) -> str:
+    """The run folder: ``--eval_run``, else a fresh ``train.py`` run of the recipe on ``data``."""
+    if args.eval_run:
+        return os.path.abspath(args.eval_run)
+    runs = os.path.abspath(os.path.join(ROOT, args.out, "runs"))
+    cmd = [sys.executable, "train.py", *RECIPE, "--dataset", "scared", "--layout", "af", "--data_path", data,
+           "--split", splits, "--eval_split", splits, "--log_dir", runs, "--model_name", args.model_name,
+           "--max_steps", str(args.steps), "--num_epochs", "100000", "--lr_milestones",
+           "--save_frequency", "1", *train_extra]
+    print("$ " + " ".join(cmd), flush=True)
+    if subprocess.run(cmd, cwd=ROOT).returncode:
+        raise SystemExit("learning_check: training failed")
+    return os.path.join(runs, args.model_name)
+
+
+def check_data(args, train_extra: List[str]) -> dict:
+    """The ``--data`` mode: train (or ``--eval_run``), evaluate every epoch, last vs constant depth and best."""
+    data = os.path.abspath(args.data)
+    splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
+    gt_file = os.path.join(splits, "gt_depths.npz")
+    for need in ("train_files.txt", "val_files.txt", "test_files.txt", "gt_depths.npz"):
+        if not os.path.isfile(os.path.join(splits, need)):
+            raise SystemExit(f"learning_check: {os.path.join(splits, need)} not found (--data needs a split "
+                             "folder with train/val/test_files.txt and gt_depths.npz)")
+    run_dir = train_on_data(args, data, splits, train_extra)
+    constant = constant_depth_abs_rel(gt_file)
+    print(f"constant depth: AbsRel {constant:.4f}; evaluating {run_dir}/models/weights_*", flush=True)
+    run = RunFolder(run_dir)
+    per_epoch = evaluate_folders(run.models_dir, data, splits)
+    epoch_names = [n for n in epoch_folders(run.models_dir) if n in per_epoch]  # in epoch order
+    epochs = {k: per_epoch[k]["abs_rel"] for k in epoch_names}
+    if not epochs:
+        raise SystemExit(f"learning_check: no weights_N folder in {run_dir}/models (no epoch completed)")
+    last = per_epoch.get(WEIGHTS_LAST, per_epoch[epoch_names[-1]])["abs_rel"]
+    best_name = min(epochs, key=epochs.get)
+    best = epochs[best_name]
+    passed = last <= args.max_ratio * constant and last <= (1 + args.max_drop) * best
+    summary = {"data": data, "run": run_dir, "train_args": train_extra, "abs_rel_constant": constant,
+               "abs_rel_per_epoch": {k: v["abs_rel"] for k, v in per_epoch.items()}, "abs_rel_last": last,
+               "best_epoch": best_name, "abs_rel_best": best, "max_ratio": args.max_ratio,
+               "max_drop": args.max_drop, "passed": bool(passed)}
+    if os.path.isfile(run.best_json):
+        with open(run.best_json) as f:
+            summary["selected"] = json.load(f)
+    print(epoch_table(per_epoch))
+    print(f"learning check: last AbsRel {last:.4f} vs constant depth {constant:.4f} (ratio "
+          f"{last / constant:.3f}, threshold {args.max_ratio}) and best epoch {best_name} {best:.4f} "
+          f"(last/best {last / best:.3f}, threshold {1 + args.max_drop:.2f}): {'PASS' if passed else 'FAIL'}")
+    return summary
+
+
+def main(argv=None) -> int:
+    p, args, train_extra = parse_args(argv)
+    summary = check_demo(p, args, train_extra) if args.data is None else check_data(args, train_extra)
     if args.output_json:
-        with open(args.output_json, "w") as f:
-            json.dump(summary, f, indent=2)
+        write_json(args.output_json, summary, indent=2)
     return 0 if summary["passed"] else 1
 
 

@@ -29,34 +29,42 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import sys
 from typing import Dict, List
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
 
-from endoufm.training.run_folder import epoch_folders  # noqa: E402
+from endoufm.io.atomic import write_json  # noqa: E402
+from endoufm.training.run_folder import RunFolder, epoch_folders, epoch_name  # noqa: E402
 
 
 def _import_heavy_modules() -> None:
     """numpy, torch and endoufm, imported after the options are parsed (so ``--help`` loads no torch); the
     functions below use them as module globals."""
     global np, torch, geometry, losses, NETWORK_NAMES, load_networks, compute_losses, forward_networks
-    global validation_photometric_error
+    global validation_photometric_error, monodepth2_losses, build_dataset, read_frame_pose, DepthEvaluator
+    global eval_protocol
     import numpy as np
     import torch
 
     from endoufm import geometry, losses
     from endoufm.checkpoints import NETWORK_NAMES, load_networks
-    from endoufm.trainer import compute_losses, forward_networks, validation_photometric_error
+    from endoufm.datasets import build_dataset
+    from endoufm.datasets.scared import read_frame_pose
+    from endoufm.evaluation.depth import DepthEvaluator, eval_protocol
+    from endoufm.trainer import (
+        compute_losses,
+        forward_networks,
+        monodepth2_losses,
+        validation_photometric_error,
+    )
 
 
 def frame_pose(data_path: str, folder: str, frame: int) -> np.ndarray:
     """World-to-camera 4×4 (mm) of split frame ``frame`` (file index frame − 1), AF layout or release layout."""
-    from endoufm.datasets.scared import read_frame_pose
-
     for template in ("{folder}/image_02/data/frame_data/frame_data{k:06d}.json",
                      "{folder}/data/frame_data/frame_data{k:06d}.json"):
         path = os.path.join(data_path, template.format(folder=folder, k=frame - 1))
@@ -143,14 +151,12 @@ def gradient_norms(nets, batch: Dict, opts) -> Dict[str, float]:
     result["grad/ms_through_phi"] = norm_of(ms - ms_phi)  # gradients are linear: the Φ_L-input path alone
     control = copy.copy(opts)
     control.loss_variant = "monodepth2"
-    from endoufm.trainer import monodepth2_losses
-
     total_md2, _ = monodepth2_losses(batch, outputs, control)
     result["grad/monodepth2"] = norm_of(total_md2)
     return result
 
 
-def main(argv=None) -> int:
+def parse_args(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True, help="run folder (holds models/weights_N)")
     p.add_argument("--data", required=True, help="dataset root with splits/ (test GT depth, frame_data poses)")
@@ -161,81 +167,93 @@ def main(argv=None) -> int:
                    help="scale applied to the true depth and translations (any scale is the same geometry; it "
                         "keeps the depth inside the disparity range)")
     p.add_argument("--output_json", default=None)
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def _add_terms(rec: Dict[str, List[float]], prefix: str, nets, inputs, outputs, opts) -> None:
+    """``prefix/L_ms``, ``/L_a``, ``/total`` and the warp diagnostics of one sample into ``rec``."""
+    _, terms = compute_losses(nets, inputs, outputs, opts)
+    for k in ("L_ms", "L_a", "total"):
+        rec.setdefault(f"{prefix}/{k}", []).append(float(terms[k]))
+    for k, v in warp_diagnostics(inputs, outputs, nets, opts).items():
+        rec.setdefault(f"{prefix}/{k}", []).append(v)
+
+
+def records_on_test_split(rec: Dict[str, List[float]], nets, opts, gt, data: str, gt_scale: float):
+    """The test split: predicted vs true geometry's terms, depth relief; returns the depth evaluator."""
+    test = build_dataset(opts, "test", is_train=False, check_depth=False)  # GT: gt_depths.npz
+    evaluator = DepthEvaluator(eval_protocol("scared"), "median")
+    for i in range(len(test)):
+        sample = test[i]
+        line = test.lines[i]
+        inputs = torch.utils.data.default_collate([sample])
+        outputs = forward_networks(nets, inputs, opts)
+        _, depth = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
+        evaluator.add(1.0 / depth[0, 0].numpy(), gt[i], i)
+        d = depth[0, 0].numpy()
+        rec.setdefault("depth_cv", []).append(float(d.std() / d.mean()))  # near 0: a constant map
+        g = gt[i][gt[i] > 0]
+        rec.setdefault("gt_depth_cv", []).append(float(g.std() / g.mean()))
+        _add_terms(rec, "pred", nets, inputs, outputs, opts)
+        disp_gt, poses_gt = gt_geometry({"folder": line.folder, "frame_index": line.frame}, gt[i], data,
+                                        opts, opts.height, opts.width, gt_scale)
+        plugged = dict(outputs)
+        for s in opts.scales:
+            plugged[("disp", s)] = disp_gt
+        plugged["poses"] = poses_gt
+        _add_terms(rec, "gt", nets, inputs, plugged, opts)
+    return evaluator
+
+
+def epoch_diagnostics(folder: str, data: str, splits: str, gt, args) -> Dict[str, float]:
+    """Every diagnostic of one weights folder (means over the samples) and its test AbsRel."""
+    opts, nets = load_networks(folder, NETWORK_NAMES)
+    opts.loss_variant = "endoufm"  # the EndoUFM terms (a control run's decomposition is its untrained one)
+    opts.data_path, opts.split, opts.eval_split = data, splits, splits
+    opts.lambda_mes, opts.num_workers = 0.0, 0
+    for net in nets.values():
+        net.eval()
+    rec: Dict[str, List[float]] = {}
+    with torch.no_grad():
+        evaluator = records_on_test_split(rec, nets, opts, gt, data, args.gt_scale)
+        val = build_dataset(opts, "val", is_train=False)
+        for i in range(len(val)):
+            inputs = torch.utils.data.default_collate([val[i]])
+            outputs = forward_networks(nets, inputs, opts)
+            _, terms = compute_losses(nets, inputs, outputs, opts)
+            rec.setdefault("val/total", []).append(float(terms["total"]))
+            rec.setdefault("val/photometric", []).append(float(validation_photometric_error(inputs, outputs,
+                                                                                              opts)))
+    train = build_dataset(opts, "train", is_train=False)
+    for b in range(args.grad_batches):
+        idx = [(b * 4 + j) * 7 % len(train) for j in range(4)]
+        batch = torch.utils.data.default_collate([train[j] for j in idx])
+        for k, v in gradient_norms(nets, batch, opts).items():
+            rec.setdefault(k, []).append(v)
+    row = {k: float(np.mean(v)) for k, v in rec.items()}
+    row["abs_rel"] = float(evaluator.finish().summary()["abs_rel"])
+    return row
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     _import_heavy_modules()
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     data = os.path.abspath(args.data)
     splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
-    models = os.path.join(args.run, "models")
+    models = RunFolder(args.run).models_dir
     names = epoch_folders(models)
     if args.epochs:
-        names = [f"weights_{e}" for e in args.epochs if f"weights_{e}" in names]
+        names = [epoch_name(e) for e in args.epochs if epoch_name(e) in names]
     gt = np.load(os.path.join(splits, "gt_depths.npz"))["data"]
-    from endoufm.datasets import build_dataset
-    from endoufm.evaluation.depth import DepthEvaluator, eval_protocol
-
     results = {}
     for name in names:
-        opts, nets = load_networks(os.path.join(models, name), NETWORK_NAMES)
-        opts.loss_variant = "endoufm"  # the EndoUFM terms (a control run's decomposition is its untrained one)
-        opts.data_path, opts.split, opts.eval_split = data, splits, splits
-        opts.lambda_mes, opts.num_workers = 0.0, 0
-        for net in nets.values():
-            net.eval()
-        test = build_dataset(opts, "test", is_train=False, check_depth=False)  # GT: gt_depths.npz
-        rec: Dict[str, List[float]] = {}
-        evaluator = DepthEvaluator(eval_protocol("scared"), "median")
-        h, w = opts.height, opts.width
-        with torch.no_grad():
-            for i in range(len(test)):
-                sample = test[i]
-                line = test.lines[i]
-                inputs = torch.utils.data.default_collate([sample])
-                outputs = forward_networks(nets, inputs, opts)
-                _, depth = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
-                evaluator.add(1.0 / depth[0, 0].numpy(), gt[i], i)
-                d = depth[0, 0].numpy()
-                rec.setdefault("depth_cv", []).append(float(d.std() / d.mean()))  # near 0: a constant map
-                g = gt[i][gt[i] > 0]
-                rec.setdefault("gt_depth_cv", []).append(float(g.std() / g.mean()))
-                _, terms = compute_losses(nets, inputs, outputs, opts)
-                for k in ("L_ms", "L_a", "total"):
-                    rec.setdefault(f"pred/{k}", []).append(float(terms[k]))
-                for k, v in warp_diagnostics(inputs, outputs, nets, opts).items():
-                    rec.setdefault(f"pred/{k}", []).append(v)
-                disp_gt, poses_gt = gt_geometry({"folder": line.folder, "frame_index": line.frame}, gt[i], data,
-                                                opts, h, w, args.gt_scale)
-                plugged = dict(outputs)
-                for s in opts.scales:
-                    plugged[("disp", s)] = disp_gt
-                plugged["poses"] = poses_gt
-                _, terms = compute_losses(nets, inputs, plugged, opts)
-                for k in ("L_ms", "L_a", "total"):
-                    rec.setdefault(f"gt/{k}", []).append(float(terms[k]))
-                for k, v in warp_diagnostics(inputs, plugged, nets, opts).items():
-                    rec.setdefault(f"gt/{k}", []).append(v)
-            val = build_dataset(opts, "val", is_train=False)
-            for i in range(len(val)):
-                inputs = torch.utils.data.default_collate([val[i]])
-                outputs = forward_networks(nets, inputs, opts)
-                _, terms = compute_losses(nets, inputs, outputs, opts)
-                rec.setdefault("val/total", []).append(float(terms["total"]))
-                rec.setdefault("val/photometric", []).append(float(validation_photometric_error(inputs, outputs,
-                                                                                                  opts)))
-        train = build_dataset(opts, "train", is_train=False)
-        for b in range(args.grad_batches):
-            idx = [(b * 4 + j) * 7 % len(train) for j in range(4)]
-            batch = torch.utils.data.default_collate([train[j] for j in idx])
-            for k, v in gradient_norms(nets, batch, opts).items():
-                rec.setdefault(k, []).append(v)
-        row = {k: float(np.mean(v)) for k, v in rec.items()}
-        row["abs_rel"] = float(evaluator.finish().summary()["abs_rel"])
+        row = epoch_diagnostics(os.path.join(models, name), data, splits, gt, args)
         results[name] = row
         print(name + ": " + ", ".join(f"{k} {v:.4g}" for k, v in row.items()), flush=True)
     if args.output_json:
-        with open(args.output_json, "w") as f:
-            json.dump(results, f, indent=2)
+        write_json(args.output_json, results, indent=2)
     return 0
 
 

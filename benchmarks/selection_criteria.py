@@ -38,18 +38,20 @@ import os
 import sys
 from typing import Dict, List
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+import numpy as np
 
-from endoufm.training.run_folder import epoch_folders  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from endoufm.io.atomic import write_json  # noqa: E402
+from endoufm.training.run_folder import RunFolder, epoch_folders  # noqa: E402
 
 CRITERIA = ("val_loss", "photometric", "photometric_wide", "photometric_composed", "depth_consistency",
             "photometric_consistency")
 
 
 def _spearman(a, b) -> float:
-    import numpy as np
-
     def ranks(x):
         x = np.asarray(x, float)
         order = np.argsort(x, kind="stable")
@@ -66,7 +68,7 @@ def _spearman(a, b) -> float:
 
 def composed_poses(pose_net, inputs, wide: int):
     """``T_{0→±wide}`` as the product of the pose net's adjacent-frame poses (the pairs it was trained on)."""
-    import torch
+    import torch  # kept out of --help
 
     from endoufm import geometry
 
@@ -83,7 +85,7 @@ def composed_poses(pose_net, inputs, wide: int):
     return poses
 
 
-def main(argv=None) -> int:
+def parse_args(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True, help="run folder (holds models/weights_N)")
     p.add_argument("--data", required=True, help="dataset root (SCARED AF layout) with splits/")
@@ -93,91 +95,120 @@ def main(argv=None) -> int:
     p.add_argument("--wide", type=int, default=2, help="photometric_wide: sources this many frames away")
     p.add_argument("--from_epoch", type=int, default=0, help="correlations over the epochs >= this one")
     p.add_argument("--output_json", default=None)
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
 
-    import numpy as np
-    import torch
 
-    from endoufm import geometry, losses
+def wide_photometric(nets, opts, outputs, winputs, wide: int) -> Dict[str, float]:
+    """``photometric_wide`` (direct poses) and ``photometric_composed`` (products of adjacent poses) of one
+    val line, sources ``±wide`` frames away."""
+    from endoufm import losses  # torch: kept out of --help
+    from endoufm.trainer import _at_least_fp32, predict_poses
+
+    direct = predict_poses(nets["pose"], winputs, [0, -wide, wide])
+    composed = composed_poses(nets["pose"], winputs, wide)
+    values = {}
+    for key, poses in (("photometric_wide", direct), ("photometric_composed", composed)):
+        errors, _ = losses.reprojection_errors(
+            _at_least_fp32(outputs[("disp", 0)]), winputs[("K", 0)], winputs[("inv_K", 0)],
+            [poses[f] for f in (-wide, wide)], winputs[("color", 0, 0)],
+            [winputs[("color", f, 0)] for f in (-wide, wide)], opts.min_depth,
+            opts.max_depth, opts.ssim_weight)
+        values[key] = float(losses.min_reprojection(errors)[0].mean())
+    return values
+
+
+def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dict[str, float]:
+    """Every criterion (and ``relief``) of one weights folder, averaged over the val lines."""
+    import torch  # kept out of --help
+
+    from endoufm import geometry
     from endoufm.checkpoints import NETWORK_NAMES, load_networks
     from endoufm.datasets import build_dataset
     from endoufm.trainer import (
-        _at_least_fp32,
         compute_losses,
         forward_networks,
-        predict_poses,
         validation_depth_consistency,
         validation_photometric_error,
     )
+
+    opts, nets = load_networks(folder, NETWORK_NAMES)
+    opts.data_path, opts.split, opts.eval_split, opts.num_workers = data, splits, splits, 0
+    opts.lambda_mes = 0.0 if not getattr(opts, "lambda_mes", 0) else opts.lambda_mes
+    for net in nets.values():
+        net.eval()
+    rec: Dict[str, List[float]] = {k: [] for k in CRITERIA + ("relief",)}
+    wide = copy.copy(opts)
+    wide.frame_ids = [0] + [f for k in range(1, wide_frames + 1) for f in (-k, k)]
+    with torch.no_grad():
+        val = build_dataset(opts, "val", is_train=False)
+        val_wide = build_dataset(wide, "val", is_train=False, check=False)  # lines near an end: skipped
+        for i in range(len(val)):
+            inputs = torch.utils.data.default_collate([val[i]])
+            outputs = forward_networks(nets, inputs, opts)
+            _, terms = compute_losses(nets, inputs, outputs, opts)
+            rec["val_loss"].append(float(terms["total"]))
+            rec["photometric"].append(float(validation_photometric_error(inputs, outputs, opts)))
+            rec["depth_consistency"].append(float(validation_depth_consistency(nets["depth"], inputs, outputs,
+                                                                               opts)))
+            try:
+                winputs = torch.utils.data.default_collate([val_wide[i]])
+            except Exception:  # a neighbour ±wide frames away does not exist: no wide term for this line
+                continue
+            for key, value in wide_photometric(nets, opts, outputs, winputs, wide_frames).items():
+                rec[key].append(value)
+            _, d = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
+            rec["relief"].append(float(d.std() / d.mean()))
+    rec.pop("photometric_consistency")
+    row = {k: float(np.mean(v)) for k, v in rec.items()}
+    row["photometric_consistency"] = row["photometric"] + row["depth_consistency"]  # as the trainer's
+    return row
+
+
+def summarize(names: List[str], results: Dict[str, Dict[str, float]], from_epoch: int) -> Dict[str, Dict]:
+    """Per criterion: the epoch it picks, that epoch's AbsRel, its Spearman correlation with AbsRel."""
+    summary: Dict[str, Dict[str, float]] = {}
+    scored = [n for n in names if "abs_rel" in results[n] and int(n[8:]) >= from_epoch]
+    if not scored:
+        return summary
+    ar = [results[n]["abs_rel"] for n in scored]
+    best = min(scored, key=lambda n: results[n]["abs_rel"])
+    print(f"\nepochs {scored[0][8:]}-{scored[-1][8:]}: best test AbsRel {results[best]['abs_rel']:.4f} "
+          f"at epoch {best[8:]}")
+    for c in CRITERIA:
+        pick = min(scored, key=lambda n: results[n][c])
+        rho = _spearman([results[n][c] for n in scored], ar)
+        summary[c] = {"picks_epoch": int(pick[8:]), "abs_rel_of_pick": results[pick]["abs_rel"],
+                      "spearman_with_abs_rel": rho}
+        print(f"{c:18s} picks epoch {pick[8:]:>3s} (AbsRel {results[pick]['abs_rel']:.4f}); "
+              f"Spearman with AbsRel {rho:+.2f}")
+    return summary
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import torch  # after parsing: --help does not load torch
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     data = os.path.abspath(args.data)
     splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
-    models = os.path.join(args.run, "models")
+    models = RunFolder(args.run).models_dir
     names = epoch_folders(models)
-    abs_rel = json.load(open(args.abs_rel_json))["abs_rel_per_epoch"] if args.abs_rel_json else {}
+    abs_rel = {}
+    if args.abs_rel_json:
+        with open(args.abs_rel_json) as f:
+            abs_rel = json.load(f)["abs_rel_per_epoch"]
     results: Dict[str, Dict[str, float]] = {}
     for name in names:
-        opts, nets = load_networks(os.path.join(models, name), NETWORK_NAMES)
-        opts.data_path, opts.split, opts.eval_split, opts.num_workers = data, splits, splits, 0
-        opts.lambda_mes = 0.0 if not getattr(opts, "lambda_mes", 0) else opts.lambda_mes
-        for net in nets.values():
-            net.eval()
-        rec: Dict[str, List[float]] = {k: [] for k in CRITERIA + ("relief",)}
-        wide = copy.copy(opts)
-        wide.frame_ids = [0] + [f for k in range(1, args.wide + 1) for f in (-k, k)]
-        with torch.no_grad():
-            val = build_dataset(opts, "val", is_train=False)
-            val_wide = build_dataset(wide, "val", is_train=False, check=False)  # lines near an end: skipped
-            for i in range(len(val)):
-                inputs = torch.utils.data.default_collate([val[i]])
-                outputs = forward_networks(nets, inputs, opts)
-                _, terms = compute_losses(nets, inputs, outputs, opts)
-                rec["val_loss"].append(float(terms["total"]))
-                rec["photometric"].append(float(validation_photometric_error(inputs, outputs, opts)))
-                rec["depth_consistency"].append(float(validation_depth_consistency(nets["depth"], inputs, outputs,
-                                                                                   opts)))
-                try:
-                    winputs = torch.utils.data.default_collate([val_wide[i]])
-                except Exception:  # a neighbour ±wide frames away does not exist: no wide term for this line
-                    continue
-                direct = predict_poses(nets["pose"], winputs, [0, -args.wide, args.wide])
-                composed = composed_poses(nets["pose"], winputs, args.wide)
-                for key, poses in (("photometric_wide", direct), ("photometric_composed", composed)):
-                    errors, _ = losses.reprojection_errors(
-                        _at_least_fp32(outputs[("disp", 0)]), winputs[("K", 0)], winputs[("inv_K", 0)],
-                        [poses[f] for f in (-args.wide, args.wide)], winputs[("color", 0, 0)],
-                        [winputs[("color", f, 0)] for f in (-args.wide, args.wide)], opts.min_depth,
-                        opts.max_depth, opts.ssim_weight)
-                    rec[key].append(float(losses.min_reprojection(errors)[0].mean()))
-                _, d = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
-                rec["relief"].append(float(d.std() / d.mean()))
-        rec.pop("photometric_consistency")
-        row = {k: float(np.mean(v)) for k, v in rec.items()}
-        row["photometric_consistency"] = row["photometric"] + row["depth_consistency"]  # as the trainer's
+        row = epoch_criteria(os.path.join(models, name), data, splits, args.wide)
         if name in abs_rel:
             row["abs_rel"] = float(abs_rel[name])
         results[name] = row
         print(name + ": " + ", ".join(f"{k} {v:.5g}" for k, v in row.items()), flush=True)
-
-    summary: Dict[str, Dict[str, float]] = {}
-    scored = [n for n in names if "abs_rel" in results[n] and int(n[8:]) >= args.from_epoch]
-    if scored:
-        ar = [results[n]["abs_rel"] for n in scored]
-        best = min(scored, key=lambda n: results[n]["abs_rel"])
-        print(f"\nepochs {scored[0][8:]}-{scored[-1][8:]}: best test AbsRel {results[best]['abs_rel']:.4f} "
-              f"at epoch {best[8:]}")
-        for c in CRITERIA:
-            pick = min(scored, key=lambda n: results[n][c])
-            rho = _spearman([results[n][c] for n in scored], ar)
-            summary[c] = {"picks_epoch": int(pick[8:]), "abs_rel_of_pick": results[pick]["abs_rel"],
-                          "spearman_with_abs_rel": rho}
-            print(f"{c:18s} picks epoch {pick[8:]:>3s} (AbsRel {results[pick]['abs_rel']:.4f}); "
-                  f"Spearman with AbsRel {rho:+.2f}")
+    summary = summarize(names, results, args.from_epoch)
     if args.output_json:
-        with open(args.output_json, "w") as f:
-            json.dump({"per_epoch": results, "from_epoch": args.from_epoch, "criteria": summary}, f, indent=2)
+        write_json(args.output_json, {"per_epoch": results, "from_epoch": args.from_epoch, "criteria": summary},
+                   indent=2)
     return 0
 
 

@@ -12,16 +12,13 @@ import os
 import pytest
 import torch
 
-from endoufm import benchmarking
-from endoufm.benchmarking import (
-    compare_step_results,
-    count_flops,
-    perturb_zero_init_,
-    random_batch,
-)
+from benchmarks.common import timing
+from benchmarks.common.flops import count_flops
+from benchmarks.common.inputs import perturb_zero_init_, random_batch
+from benchmarks.common.steps import compare_step_results
 from endoufm.checkpoints import NETWORK_NAMES, build_seeded
-from endoufm.networks import sam_encoder
-from endoufm.networks.sam_encoder import attention_blocked, attention_plain, decomposed_rel_pos_terms
+from endoufm.networks import sam_attention
+from endoufm.networks.sam_attention import attention_blocked, attention_plain, decomposed_rel_pos_terms
 from endoufm.networks.vit import Attention as ViTAttention
 from endoufm.trainer import process_batch
 
@@ -62,7 +59,7 @@ def test_optimized_step_equals_the_authors_execution(tiny_opts, variant, monkeyp
     """process_batch with opts.optimized true vs false: same total, terms and gradients of every trainable
     tensor (float64 networks; the losses run in fp32 in both, so agreement is to ~1e-6 relative)."""
     if variant == "row_blocks":  # force the blocked kernel to split a head's queries into row blocks
-        monkeypatch.setattr(sam_encoder, "BLOCKED_ATTENTION_ELEMENTS", 64)
+        monkeypatch.setattr(sam_attention, "BLOCKED_ATTENTION_ELEMENTS", 64)
     ref = _step(tiny_opts, optimized=False)
     fast = _step(tiny_opts, optimized=True, checkpoint_sam=variant == "checkpoint_sam")
 
@@ -233,7 +230,7 @@ def test_bench_inference_end_to_end(tmp_path):
     assert step["batch_size"] == 4  # tiny.yaml's training batch
     assert step["step_flops"] == step["forward_flops"] + step["backward_flops"] > 0
     assert data["train_step_lower_bound_ms"]["measured_forward_plus_backward"] > 0
-    assert benchmarking.ratio(1.0, 0.0) != benchmarking.ratio(1.0, 0.0)  # NaN, not an exception
+    assert timing.ratio(1.0, 0.0) != timing.ratio(1.0, 0.0)  # NaN, not an exception
 
 
 @pytest.mark.parametrize("recompute", [False, True])

@@ -18,8 +18,8 @@ from torch import nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
+from benchmarks.common.inputs import perturb_zero_init_, random_batch
 from endoufm import devices, losses
-from endoufm.benchmarking import perturb_zero_init_, random_batch
 from endoufm.checkpoints import NETWORK_NAMES, build_seeded
 from endoufm.masks import mask_stem, save_label_map
 from endoufm.networks.build import build_decomposition_net

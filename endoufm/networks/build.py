@@ -3,17 +3,31 @@
 ``build_networks(opts)`` returns ``{"depth", "decomposition", "pose", "adjust"}``, each with random weights
 unless the option naming its pretrained checkpoint is set, adapters attached, and trainable tensors marked
 through the networks' own ``trainable_parameters()`` (``freeze_for_training``).
+
+Also the one place that decides what ``--optimized`` / ``--checkpoint_sam`` / ``--sam_attention`` mean for
+built networks: the builders apply it, and ``set_execution`` switches networks already built (the
+benchmarks time both paths on the same weights).
 """
 
 from __future__ import annotations
 
 import argparse
-from typing import Dict
+from typing import Dict, Optional
 
 from torch import nn
 
 from ..errors import EndoUFMError
 from ..options import OptionsError
+from .adapters import ADAPTER_KINDS, VECTOR_INITS
+from .adjust import ShadingAdjustNet
+from .decomposition import DecompositionNet
+from .depth_net import ADAPTER_TARGETS, DepthNet, depth_taps
+from .pose import POSE_PRESETS, PoseNet
+from .pretrained.depth_anything import load_depth_anything_checkpoint
+from .pretrained.resnet import load_resnet_pose_encoder
+from .pretrained.sam import load_sam_encoder
+from .sam_encoder import SAM_PRESETS, SAMImageEncoder
+from .vit import VIT_PRESETS, set_attention_impl
 
 
 def freeze_for_training(net: nn.Module) -> nn.Module:
@@ -23,6 +37,33 @@ def freeze_for_training(net: nn.Module) -> nn.Module:
         p.requires_grad_(True)
     net.set_step(0)
     return net
+
+
+def set_depth_execution(net: nn.Module, optimized: bool) -> None:
+    """The depth net's execution: the fast path (fused ViT attention, Res-DSC on channels-last tokens) or the
+    authors' (plain attention, channels-first Res-DSC); the same math either way."""
+    set_attention_impl(net, "fused" if optimized else "plain")
+    net.res_dsc_channels_last = bool(optimized)
+
+
+def set_sam_attention(net: nn.Module, optimized: bool, sam_attention: Optional[str]) -> None:
+    """The fast path's SAM attention kernel (``sam_encoder.ATTENTION_IMPLS``) on a decomposition net; the
+    authors' path keeps plain attention (``DecompositionNet.optimized``)."""
+    if optimized and sam_attention:
+        net.encoder.set_attention(sam_attention)
+
+
+def set_execution(nets: Dict[str, nn.Module], optimized: bool, checkpoint_sam: bool = False,
+                  sam_attention: Optional[str] = None) -> None:
+    """Switch built networks between the authors' execution and the fast paths (what ``build_networks``
+    sets from ``opts.optimized`` / ``opts.checkpoint_sam``), keeping their weights. ``sam_attention``
+    overrides the fast path's SAM attention kernel (``sam_encoder.ATTENTION_IMPLS``; default ``"auto"``)."""
+    if "depth" in nets:
+        set_depth_execution(nets["depth"], optimized)
+    if "decomposition" in nets:
+        nets["decomposition"].optimized = optimized
+        nets["decomposition"].encoder.checkpoint_blocks = bool(checkpoint_sam and optimized)
+        set_sam_attention(nets["decomposition"], optimized, sam_attention)
 
 
 def _check_blocks(option: str, blocks, depth: int, encoder: str) -> list:
@@ -41,10 +82,6 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
     """DepthNet from the depth options: ViT + Res-DSC + DPT + heads, the Depth Anything checkpoint loaded
     (strictly, before the adapters attach), adapters attached, attention implementation set, trainable
     tensors marked. Bad option values raise ValueError naming the option."""
-    from .adapters import ADAPTER_KINDS, VECTOR_INITS
-    from .depth_net import ADAPTER_TARGETS, DepthNet, depth_taps
-    from .vit import VIT_PRESETS, set_attention_impl
-
     encoder = opts.depth_encoder
     if encoder not in VIT_PRESETS:
         raise ValueError(f"option depth_encoder: {encoder!r} is not one of {sorted(VIT_PRESETS)}")
@@ -74,14 +111,11 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
                    train_dpt=bool(opts.train_dpt), imagenet_normalize=bool(opts.depth_imagenet_normalize),
                    train_encoder=bool(opts.train_depth_encoder), head_padding=opts.disp_head_padding)
     if opts.depth_anything_ckpt:
-        from .pretrained.depth_anything import load_depth_anything_checkpoint
-
         load_depth_anything_checkpoint(net, opts.depth_anything_ckpt)
     net.attach_adapters(opts.depth_adapter, rank=opts.adapter_rank, alpha=opts.adapter_alpha,
                         targets=opts.adapter_targets, init=opts.adapter_init,
                         dvlora_warmup_steps=opts.dvlora_warmup_steps)
-    set_attention_impl(net, "fused" if opts.optimized else "plain")
-    net.res_dsc_channels_last = bool(opts.optimized)
+    set_depth_execution(net, opts.optimized)
     return freeze_for_training(net)
 
 
@@ -90,9 +124,6 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
     checkpoint loaded strictly before the adapters attach (``medsam_ckpt``), adapters on the last
     ``decomp_adapter_blocks`` blocks, optional Res-DSC, DPT decoder + R/S heads, trainable tensors marked.
     Bad option values raise ValueError naming the option."""
-    from .decomposition import DecompositionNet
-    from .sam_encoder import SAM_PRESETS, SAMImageEncoder
-
     if opts.decomp_encoder not in SAM_PRESETS:
         raise ValueError(f"option decomp_encoder: {opts.decomp_encoder!r} is not one of {sorted(SAM_PRESETS)}")
     for name in ("height", "width"):
@@ -108,8 +139,6 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
     if len(size) != 2 or any(s <= 0 or s % 16 for s in size):
         raise ValueError(f"option sam_input_size: expected two positive multiples of 16 (H W), got {size}")
     if opts.medsam_ckpt:
-        from endoufm.networks.pretrained.sam import load_sam_encoder
-
         load_sam_encoder(encoder, opts.medsam_ckpt)
     net = DecompositionNet(
         encoder, sam_input_size=size, adapter=opts.decomp_adapter, adapter_rank=opts.decomp_adapter_rank,
@@ -117,35 +146,31 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
         adapter_blocks=opts.decomp_adapter_blocks, dvlora_warmup_steps=opts.dvlora_warmup_steps,
         res_dsc_blocks=res_dsc_blocks, decoder_train=opts.decomp_decoder_train,
         optimized=opts.optimized, input_resize=opts.decomp_input_resize, checkpoint_sam=opts.checkpoint_sam)
-    if opts.optimized and getattr(opts, "sam_attention", "auto") != "auto":
-        net.encoder.set_attention(opts.sam_attention)  # the fast path's kernel (the authors' path: plain)
+    if getattr(opts, "sam_attention", "auto") != "auto":
+        set_sam_attention(net, opts.optimized, opts.sam_attention)
     return freeze_for_training(net)
 
 
 def build_pose_net(opts: argparse.Namespace) -> nn.Module:
     """PoseNet (``pose_encoder``), the torchvision ResNet-18 checkpoint loaded strictly (``pose_ckpt``;
     conv1 duplicated and halved). Every parameter trains."""
-    from .pose import POSE_PRESETS, PoseNet
-
     if opts.pose_encoder not in POSE_PRESETS:
         raise ValueError(f"option pose_encoder: {opts.pose_encoder!r} is not one of {sorted(POSE_PRESETS)}")
     net = PoseNet(opts.pose_encoder)
     if opts.pose_ckpt:
-        from endoufm.networks.pretrained.resnet import load_resnet_pose_encoder
-
         load_resnet_pose_encoder(net, opts.pose_ckpt)
     return freeze_for_training(net)
 
 
 def build_adjust_net(opts: argparse.Namespace) -> nn.Module:
     """ShadingAdjustNet Φ_L (3→32→32→32→1, tanh); every parameter trains."""
-    from .adjust import ShadingAdjustNet
-
     return freeze_for_training(ShadingAdjustNet())
 
 
 def build_networks(opts: argparse.Namespace, names=("depth", "decomposition", "pose", "adjust")
                    ) -> Dict[str, nn.Module]:
+    """The networks ``names`` built from ``opts``, in that order (the seeded build order); a network that
+    refuses an option value raises ``OptionsError`` naming it."""
     builders = {"depth": build_depth_net, "decomposition": build_decomposition_net,
                 "pose": build_pose_net, "adjust": build_adjust_net}
     nets = {}

@@ -1,4 +1,5 @@
-"""Zero-shot baseline: a plain Depth Anything model (V1 or V2), as released, for ``evaluate_depth.py --baseline``.
+"""The plain Depth Anything model (V1 or V2), as released: ``evaluate_depth.py --baseline`` and the inference
+benchmark's baseline.
 
 ``DepthAnythingRelative`` = DINOv2 ViT + DPT reassemble/fusion + the official head
 (``scratch.output_conv1``: Conv3×3 F→F/2; bilinear resize to the input size, align_corners=True;
@@ -31,16 +32,17 @@ __all__ = ["DepthAnythingRelative", "depth_anything_input_size", "preprocess_for
 
 class DepthAnythingRelative(nn.Module):
     """Depth Anything as released: ``forward(x: B×3×H×W normalised, H, W multiples of 14)`` → ``B×1×H×W``
-    relative inverse depth (≥ 0)."""
+    relative inverse depth (≥ 0). ``attention_impl``: the ViT's attention (``vit.ATTENTION_IMPLS``: "plain"
+    as released, "fused" the same math through SDPA; ``benchmarks/bench_inference.py`` times both)."""
 
-    def __init__(self, encoder: str = "vitb", version: str = "v1") -> None:
+    def __init__(self, encoder: str = "vitb", version: str = "v1", attention_impl: str = "plain") -> None:
         super().__init__()
         if encoder not in VIT_PRESETS or encoder not in DPT_PRESETS:
             raise ValueError(f"depth_encoder must be one of {sorted(VIT_PRESETS)}, got {encoder!r}")
         cfg = VIT_PRESETS[encoder]
         features, out_channels = DPT_PRESETS[encoder]
         self.taps = depth_taps(encoder, version, cfg.depth)
-        self.pretrained = DinoVisionTransformer(cfg)
+        self.pretrained = DinoVisionTransformer(cfg, attention_impl=attention_impl)
         self.depth_head = DPTReassembleFusion(cfg.dim, features, out_channels)
         self.depth_head.scratch.output_conv1 = nn.Conv2d(features, features // 2, kernel_size=3, stride=1, padding=1)
         self.depth_head.scratch.output_conv2 = nn.Sequential(

@@ -15,6 +15,7 @@ from typing import Dict, List, Mapping, Tuple, Union
 import torch
 from torch import nn
 
+from ..adapters import Adapter
 from .common import load_checkpoint_file, load_strict
 
 __all__ = ["ENCODER_PREFIX", "IGNORED_PREFIXES", "split_sam_state", "load_sam_encoder"]
@@ -44,8 +45,6 @@ def split_sam_state(state: Mapping[str, torch.Tensor]) -> Tuple[Dict[str, torch.
 def _adapter_remap(module: nn.Module, state: Dict[str, torch.Tensor]) -> Tuple[Dict[str, torch.Tensor], List[str]]:
     """Move ``X.weight``/``X.bias`` to ``X.base.*`` for every adapter ``X`` of ``module``; list the
     adapter-own keys (A, B, vectors, …) that the checkpoint cannot hold."""
-    from endoufm.networks.adapters import Adapter
-
     own = module.state_dict()
     remapped = dict(state)
     adapter_own: List[str] = []
