@@ -1,5 +1,5 @@
-"""Multi-frame samples (monodepth2 style): frame pyramid, shared colour jitter, flip, K per scale, masks,
-and the start-up check over a whole split.
+"""Multi-frame samples (monodepth2 style): frame pyramid, shared colour jitter, flip, K per scale, masks;
+``MonoDataset.check`` runs the start-up check over a whole split (``datasets.checks``).
 
 A subclass says where things are (``frame_path``, ``intrinsics``, ``depth_path``, ``read_depth``) and what
 a frame looks like (``image_size_problem``); everything else lives here.
@@ -21,13 +21,13 @@ import torchvision.transforms.functional as TF
 from torch.utils.data import Dataset
 from torchvision.transforms import ColorJitter
 
-from ..io.image_headers import HeaderProblem, image_header, label_map_header
+from ..io.image_headers import HeaderProblem, image_header
 from ..io.images import read_rgb, resize_image
 from ..masks import MaskError, find_label_map, load_label_map, mask_stem
+from .checks import check_split
 from .splits import DatasetError, SplitLine
 
-__all__ = ["MonoDataset", "DatasetError", "NUM_SCALES", "JITTER", "normalised_K_to_scale",
-           "MAX_LISTED_PROBLEMS"]
+__all__ = ["MonoDataset", "DatasetError", "NUM_SCALES", "JITTER", "normalised_K_to_scale"]
 
 NUM_SCALES = 4
 """Every sample carries 4 scales, whatever ``opts.scales`` says (the loss works at full resolution)."""
@@ -35,8 +35,6 @@ NUM_SCALES = 4
 JITTER = {"brightness": (0.8, 1.2), "contrast": (0.8, 1.2), "saturation": (0.8, 1.2), "hue": (-0.1, 0.1)}
 JITTER_PROB = 0.5
 FLIP_PROB = 0.5
-MAX_LISTED_PROBLEMS = 10
-PROGRESS_MIN_FILES = 3000
 """The start-up check shows a progress bar on splits with at least this many frame files."""
 
 
@@ -281,167 +279,9 @@ class MonoDataset(Dataset):
     # ------------------------------------------------------------------ start-up check
 
     def check(self, check_depth: Optional[bool] = None) -> None:
-        """Verify, before any training step, that every file the split needs exists and is readable.
-
-        Walks every line: all ``frame_ids`` frames and their label maps (if masks are enabled) — each read
-        from its header (``endoufm.io.image_headers``: readable, not truncated, not a float image, the size of
-        the other files of its folder, a size ``image_size_problem`` accepts; no full decode), the depth GT
-        (if ``check_depth``), the intrinsics; then decodes the first frame and checks its size. Raises one
-        ``DatasetError`` listing up to 10 problems (split file and line number, the missing path, the
-        layout expected) and their count. If no target frame exists at all, it says which layouts were
-        tried and what path each gives for the first line.
-        """
-        check_depth = self.check_depth if check_depth is None else check_depth
-        exists: Dict[str, bool] = {}
-
-        def isfile(path: str) -> bool:
-            if path not in exists:
-                exists[path] = os.path.isfile(path)
-            return exists[path]
-
-        problems: List[str] = []
-        n_problems = 0
-        targets_found = 0
-        intrinsics_seen: Dict[Tuple[Any, ...], None] = {}
-
-        reported: Dict[str, None] = {}
-
-        affected: Dict[int, str] = {}
-
-        def report(line: SplitLine, what: str, path: Optional[str] = None) -> None:
-            nonlocal n_problems
-            affected[line.line_no] = line.folder
-            if path is not None:  # a missing file shared by several lines counts once
-                if path in reported:
-                    return
-                reported[path] = None
-            n_problems += 1
-            if len(problems) < MAX_LISTED_PROBLEMS:
-                problems.append(f"  line {line.line_no} ('{line.text()}'): {what}")
-
-        headers: Dict[str, Any] = {}  # path -> (width, height) or the problem's text
-        folder_sizes: Dict[Tuple[str, str], Tuple[Tuple[int, int], str]] = {}  # (kind, folder) -> size, first file
-        sizes_checked: Dict[Tuple[int, int], Optional[str]] = {}
-
-        def header(path: str, kind: str) -> Any:
-            if path not in headers:
-                try:
-                    headers[path] = (image_header if kind == "frame" else label_map_header)(path)
-                except HeaderProblem as exc:
-                    headers[path] = str(exc)
-            return headers[path]
-
-        def check_header(line: SplitLine, path: str, kind: str, what: str) -> None:
-            """Readable header, the folder's common size, and (frames) a size the dataset accepts."""
-            size = header(path, kind)
-            if isinstance(size, str):
-                report(line, f"{what} {path}: {size}", path)
-                return
-            key = (kind, line.folder)
-            if key not in folder_sizes:
-                folder_sizes[key] = (size, path)
-            expected, first = folder_sizes[key]
-            if size != expected:
-                report(line, f"{what} {path} is {size[0]}×{size[1]} pixels, expected {expected[0]}×{expected[1]} "
-                             f"(the size of {first}, the first of folder {line.folder})", path)
-                return
-            if kind == "frame":
-                if size not in sizes_checked:
-                    sizes_checked[size] = self.image_size_problem(*size)
-                if sizes_checked[size]:
-                    report(line, f"{what} {path} is {size[0]}×{size[1]} pixels: {sizes_checked[size]}", path)
-
-        lines = self.lines
-        if len(self.lines) * len(self.frame_ids) >= PROGRESS_MIN_FILES:
-            from tqdm import tqdm
-
-            lines = tqdm(self.lines, desc=f"checking {os.path.basename(self.split_file)}", unit="line",
-                         leave=False)
-        for line in lines:
-            for f in self.frame_ids:
-                path = self.frame_path(line, f)
-                what = "frame" if f == 0 else f"neighbour frame {f:+d}"
-                if isfile(path):
-                    if f == 0:
-                        targets_found += 1
-                else:
-                    report(line, f"{what} missing: {path}", path)
-                    continue
-                check_header(line, path, "frame", what)
-                if self.use_masks:
-                    mask = self.mask_path(path)
-                    if mask is None:
-                        stem = mask_stem(self.mask_dir, self.data_path, path)
-                        report(line, f"label map of frame {f:+d} missing: {stem}.png (or .npy)", stem)
-                    else:
-                        check_header(line, mask, "label map", f"label map of frame {f:+d}")
-            if check_depth:
-                depth = self.depth_path(line)
-                if depth is None or not isfile(depth):
-                    report(line, f"depth GT missing: {depth}{self.expected_depth_note()}", depth)
-                for companion in self.depth_companions(line):
-                    if not isfile(companion):
-                        report(line, f"depth GT companion file missing: {companion}", companion)
-            key = self.intrinsics_key(line)
-            if key not in intrinsics_seen:
-                intrinsics_seen[key] = None
-                try:
-                    self.K_normalised(line)
-                except DatasetError as exc:
-                    report(line, f"intrinsics: {exc}")
-        if targets_found == 0:
-            raise DatasetError(self._layout_message())
-        if n_problems:
-            more = f"\n  ... and {n_problems - len(problems)} more" if n_problems > len(problems) else ""
-            hints = []
-            if self.use_masks and any("label map" in p for p in problems):
-                hints.append(f"label maps are read from --mask_dir {self.mask_dir} (make them with "
-                             f"scripts/generate_masks.py, or disable L_mes with --lambda_mes 0)")
-            per_folder: Dict[str, int] = {}
-            for folder in affected.values():
-                per_folder[folder] = per_folder.get(folder, 0) + 1
-            if len(per_folder) > 1:
-                top = sorted(per_folder.items(), key=lambda kv: -kv[1])[:8]
-                hints.append("lines affected per folder: " + ", ".join(f"{k} {v}" for k, v in top)
-                             + (f", ... ({len(per_folder) - len(top)} more folders)" if len(per_folder) > 8 else ""))
-            hint = ("\n" + "\n".join(hints)) if hints else ""
-            raise DatasetError(
-                f"split file {self.split_file}: {n_problems} missing or bad file(s), needed by {len(affected)} of "
-                f"its {len(self.lines)} lines "
-                f"(data_path {self.data_path}, layout {self.layout_description()}):\n"
-                + "\n".join(problems) + more + hint)
-        self._check_first_image()
-
-    def _check_first_image(self) -> None:
-        line = self.lines[0]
-        path = self.frame_path(line, 0)
-        image = cv2.imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
-        if image is None:
-            raise DatasetError(f"{line.where()} ('{line.text()}'): cannot decode image {path} "
-                               f"(expected a {self.img_ext} frame of the {self.layout_description()} layout)")
-        problem = self.image_size_problem(image.shape[1], image.shape[0])
-        if problem:
-            raise DatasetError(f"{line.where()} ('{line.text()}'): {path} is {image.shape[1]}×{image.shape[0]} "
-                               f"pixels: {problem}")
-
-    def _layout_message(self) -> str:
-        line = self.lines[0]
-        rows = [f"  {self.layout_description()}: {self.frame_path(line, 0)} (missing)"]
-        matches = []
-        for name, path in self.layout_alternatives(line):
-            ok = os.path.isfile(path)
-            rows.append(f"  {name}: {path} ({'exists' if ok else 'missing'})")
-            if ok:
-                matches.append(name)
-        suggestion = ""
-        if matches:
-            suggestion = "\nthe frames are found with: " + " or ".join(matches)
-            if len(matches) > 1:
-                suggestion += " (they number frames differently: check which numbering your files use)"
-        return (f"split file {self.split_file}: no target frame of its {len(self.lines)} lines exists under "
-                f"--data_path {self.data_path} with layout {self.layout_description()}.\n"
-                f"First line {line.where()} ('{line.text()}') gives, per layout tried:\n"
-                + "\n".join(rows) + suggestion)
+        """Verify, before any training step, that every file the split needs exists and is readable
+        (``datasets.checks.check_split``; ``check_depth`` default: the dataset's). Raises one ``DatasetError``."""
+        check_split(self, self.check_depth if check_depth is None else check_depth)
 
     # ------------------------------------------------------------------ construction helper
 

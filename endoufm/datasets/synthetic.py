@@ -34,8 +34,9 @@ import cv2
 import numpy as np
 
 from ..io.atomic import atomic_write, write_json
-from .scared import SCARED_K
-from .splits import write_split_file
+from . import export_gt_depths  # the package's GT export (datasets/__init__.py imports no synthetic)
+from .scared import SCARED_K, SCAREDDataset, export_gt_poses
+from .splits import read_split_file, write_split_file
 
 __all__ = ["make_synthetic_dataset", "SurfaceScene", "make_texture", "render_view", "camera_path"]
 
@@ -246,6 +247,16 @@ def render_view(scene: SurfaceScene, cam_to_scene: np.ndarray, rays: np.ndarray,
     o = cam_to_scene[:3, 3].astype(np.float32)
     o[:2] = np.mod(o[:2], _HEIGHT_PERIOD_MM)  # every texture and the heightfield repeat every 512 mm
     d = rays.reshape(-1, 3) @ R.T  # scene-frame directions; the ray parameter is the camera depth
+    depth, found = _first_hit(scene, o, d)
+    rgb = _shade(scene, o, d, depth, found, rng, lighting)
+    image = np.round(rgb.reshape(h, w, 3) * 255.0).astype(np.uint8)
+    points = (rays * depth.reshape(h, w, 1)).astype(np.float32)
+    return image, points
+
+
+def _first_hit(scene: SurfaceScene, o: np.ndarray, d: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(camera depth of each ray's first hit, NaN for none; whether it hit): ``_NUM_SAMPLES`` samples between
+    the envelope planes bracket the first sign change, ``_REFINE_STEPS`` of regula falsi refine it."""
     n = d.shape[0]
     dx, dy, dz = d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy()
 
@@ -286,7 +297,13 @@ def render_view(scene: SurfaceScene, cam_to_scene: np.ndarray, rays: np.ndarray,
         b, fb = np.where(above, b, t), np.where(above, fb, f)
     depth = np.full(n, np.nan, np.float32)
     depth[idx] = np.where(np.abs(fa) < np.abs(fb), a, b)
+    return depth, found
 
+
+def _shade(scene: SurfaceScene, o: np.ndarray, d: np.ndarray, depth: np.ndarray, found: np.ndarray,
+           rng: Optional[np.random.Generator], lighting: str) -> np.ndarray:
+    """Gamma-encoded RGB in [0, 1] (``n×3``) of the hit points (``render_view``'s radiance model)."""
+    n = d.shape[0]
     p = o[None, :] + np.nan_to_num(depth)[:, None] * d
     px, py = p[:, 0].copy(), p[:, 1].copy()
     gx = _lookup(scene.grad_x, px, py, scene.height_texel_mm)
@@ -312,10 +329,7 @@ def render_view(scene: SurfaceScene, cam_to_scene: np.ndarray, rays: np.ndarray,
         radiance = radiance + rng.normal(0.0, 0.004, radiance.shape).astype(np.float32)
     radiance[~found] = 0.0
     exposed = 1.0 - np.exp(-1.1 * np.maximum(radiance, 0.0))  # soft shoulder: highlights rarely clip
-    rgb = np.clip(exposed, 0.0, 1.0) ** np.float32(1 / 2.2)
-    image = np.round(rgb.reshape(h, w, 3) * 255.0).astype(np.uint8)
-    points = (rays * depth.reshape(h, w, 1)).astype(np.float32)
-    return image, points
+    return np.clip(exposed, 0.0, 1.0) ** np.float32(1 / 2.2)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -365,51 +379,15 @@ def make_synthetic_dataset(out_dir: str, num_sequences: int, frames_per_sequence
     os.makedirs(split_dir, exist_ok=True)
     F = int(frames_per_sequence)
     names = [f"dataset{i + 1}/keyframe1" for i in range(num_sequences)]
-    test_name = names[-1]
-    train_names = names[:-1] if num_sequences > 1 else names
-    test_frames = list(range(2, F, max(1, int(test_stride))))
-    train_lines: List[Tuple[str, int, str]] = []
-    val_lines: List[Tuple[str, int, str]] = []
-    for name in train_names:
-        frames = list(range(2, F))
-        n_val = max(1, int(round(0.1 * len(frames))))
-        train_lines += [(name, f, "l") for f in frames[:-n_val]]
-        val_lines += [(name, f, "l") for f in frames[-n_val:]]
-    test_lines = [(test_name, f, "l") for f in test_frames]
-    pose_lines = [(test_name, f, "l") for f in range(1, F)]
-
+    train_lines, val_lines, test_lines, pose_lines = _split_lines(names, F, test_stride)
     rays = _pixel_rays(height, width)
-    K_px = SCARED_K[:3, :3].astype(np.float64).copy()
-    K_px[0] *= width
-    K_px[1] *= height
-    calibration = {"KL": K_px.tolist(), "DL": [0.0] * 5, "KR": K_px.tolist(), "DR": [0.0] * 5,
-                   "R": np.eye(3).tolist(), "T": [-4.2, 0.0, 0.0]}
+    calibration = _calibration(height, width)
     frames_total = 0
     for s_index, name in enumerate(names):
-        rng = np.random.default_rng([int(seed), s_index])
-        scene = SurfaceScene.random(rng, texel_mm=0.25 * 320.0 / width)
-        cam_to_scene = camera_path(rng, F)
-        world = cam_to_scene[0]
-        image_dir = os.path.join(out_dir, name, "image_02", "data")
-        points_dir = os.path.join(out_dir, name, "data", "scene_points")
-        pose_dir = os.path.join(out_dir, name, "data", "frame_data")
-        for d in (image_dir, points_dir, pose_dir):
-            os.makedirs(d, exist_ok=True)
         want_points = set(range(1, F + 1)) if scene_points == "all" else \
-            ({f for _, f, _ in test_lines} if name == test_name else set())
-        for k in range(F):
-            noise_rng = np.random.default_rng([int(seed), s_index, k, 1])
-            image, points = render_view(scene, cam_to_scene[k], rays, noise_rng, lighting)
-            frame = k + 1
-            with atomic_write(os.path.join(image_dir, f"{frame:010d}.png")) as tmp:
-                if not cv2.imwrite(tmp, image[:, :, ::-1]):
-                    raise OSError(f"could not write frame {frame} in {image_dir}")
-            if frame in want_points:
-                _write_tiff_points(os.path.join(points_dir, f"scene_points{k:06d}.tiff"), points)
-            world_to_cam = np.linalg.inv(cam_to_scene[k]) @ world
-            write_json(os.path.join(pose_dir, f"frame_data{k:06d}.json"),
-                        {"camera-pose": world_to_cam.tolist(), "camera-calibration": calibration})
-            frames_total += 1
+            ({f for _, f, _ in test_lines} if name == names[-1] else set())
+        frames_total += _render_sequence(out_dir, name, s_index, seed, F, rays, calibration, want_points,
+                                         lighting, width)
         if progress:
             print(f"  {name}: {F} frames ({time.time() - start:.1f} s)", flush=True)
 
@@ -424,9 +402,6 @@ def make_synthetic_dataset(out_dir: str, num_sequences: int, frames_per_sequence
         "gt_depths": None, "gt_poses_sequence1": None,
     }
     if export_gt:
-        from endoufm.datasets import export_gt_depths
-        from endoufm.datasets.scared import export_gt_poses
-
         result["gt_depths"] = export_gt_depths(
             _scared_on(out_dir, os.path.join(split_dir, "test_files.txt")),
             os.path.join(split_dir, "gt_depths.npz"), progress=False)
@@ -437,9 +412,64 @@ def make_synthetic_dataset(out_dir: str, num_sequences: int, frames_per_sequence
     return result
 
 
-def _scared_on(data_path: str, split_file: str):
-    from endoufm.datasets.scared import SCAREDDataset
-    from endoufm.datasets.splits import read_split_file
+Line = Tuple[str, int, str]
 
+
+def _split_lines(names: List[str], F: int, test_stride: int) -> Tuple[List[Line], List[Line], List[Line], List[Line]]:
+    """(train, val, test, pose sequence 1) split lines of ``make_synthetic_dataset``."""
+    test_name = names[-1]
+    train_names = names[:-1] if len(names) > 1 else names
+    test_frames = list(range(2, F, max(1, int(test_stride))))
+    train_lines: List[Line] = []
+    val_lines: List[Line] = []
+    for name in train_names:
+        frames = list(range(2, F))
+        n_val = max(1, int(round(0.1 * len(frames))))
+        train_lines += [(name, f, "l") for f in frames[:-n_val]]
+        val_lines += [(name, f, "l") for f in frames[-n_val:]]
+    test_lines = [(test_name, f, "l") for f in test_frames]
+    pose_lines = [(test_name, f, "l") for f in range(1, F)]
+    return train_lines, val_lines, test_lines, pose_lines
+
+
+def _calibration(height: int, width: int) -> Dict[str, Any]:
+    """The ``camera-calibration`` of every ``frame_data`` JSON: SCARED's K in pixels, a 4.2 mm baseline."""
+    K_px = SCARED_K[:3, :3].astype(np.float64).copy()
+    K_px[0] *= width
+    K_px[1] *= height
+    return {"KL": K_px.tolist(), "DL": [0.0] * 5, "KR": K_px.tolist(), "DR": [0.0] * 5,
+            "R": np.eye(3).tolist(), "T": [-4.2, 0.0, 0.0]}
+
+
+def _render_sequence(out_dir: str, name: str, s_index: int, seed: int, F: int, rays: np.ndarray,
+                     calibration: Dict[str, Any], want_points: set, lighting: str, width: int) -> int:
+    """Render and write one sequence (frames, ``scene_points`` of ``want_points``, poses); returns its frame
+    count. Its scene and camera path draw from ``default_rng([seed, s_index])``, each frame's sensor noise
+    from ``default_rng([seed, s_index, k, 1])``."""
+    rng = np.random.default_rng([int(seed), s_index])
+    scene = SurfaceScene.random(rng, texel_mm=0.25 * 320.0 / width)
+    cam_to_scene = camera_path(rng, F)
+    world = cam_to_scene[0]
+    image_dir = os.path.join(out_dir, name, "image_02", "data")
+    points_dir = os.path.join(out_dir, name, "data", "scene_points")
+    pose_dir = os.path.join(out_dir, name, "data", "frame_data")
+    for d in (image_dir, points_dir, pose_dir):
+        os.makedirs(d, exist_ok=True)
+    for k in range(F):
+        noise_rng = np.random.default_rng([int(seed), s_index, k, 1])
+        image, points = render_view(scene, cam_to_scene[k], rays, noise_rng, lighting)
+        frame = k + 1
+        with atomic_write(os.path.join(image_dir, f"{frame:010d}.png")) as tmp:
+            if not cv2.imwrite(tmp, image[:, :, ::-1]):
+                raise OSError(f"could not write frame {frame} in {image_dir}")
+        if frame in want_points:
+            _write_tiff_points(os.path.join(points_dir, f"scene_points{k:06d}.tiff"), points)
+        world_to_cam = np.linalg.inv(cam_to_scene[k]) @ world
+        write_json(os.path.join(pose_dir, f"frame_data{k:06d}.json"),
+                   {"camera-pose": world_to_cam.tolist(), "camera-calibration": calibration})
+    return F
+
+
+def _scared_on(data_path: str, split_file: str) -> SCAREDDataset:
     # the GT export reads files only: the network input size (32×32 here) plays no part
     return SCAREDDataset(data_path, read_split_file(split_file), split_file, 32, 32, [0], False, layout="af")
