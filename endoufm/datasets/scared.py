@@ -73,7 +73,7 @@ SCARED_K = np.array([[0.82, 0.0, 0.5, 0.0],
                      [0.0, 1.02, 0.5, 0.0],
                      [0.0, 0.0, 1.0, 0.0],
                      [0.0, 0.0, 0.0, 1.0]], dtype=np.float32)
-"""Normalised intrinsics used for all of SCARED (REFERENCE §7)."""
+"""Normalised intrinsics used for all of SCARED (paper §IV-A; docs/datasets.md)."""
 
 TEMPLATE_FIELDS = ("folder", "frame", "frame0", "side", "side_num", "side_name", "ext", "dataset", "keyframe",
                    "release_split")
@@ -191,7 +191,7 @@ def read_frame_calibration(path: str) -> Dict[str, np.ndarray]:
 
 def relative_gt_pose(pose_prev: np.ndarray, pose_next: np.ndarray) -> np.ndarray:
     """T = P(next) · pinv(P(prev)) with P world-to-camera: maps camera points of the earlier frame into the
-    later one (REFERENCE §7; the AF / EndoDAC ``gt_poses`` convention)."""
+    later one (docs/datasets.md; the AF / EndoDAC ``gt_poses`` convention)."""
     return (np.asarray(pose_next, np.float64) @ np.linalg.pinv(np.asarray(pose_prev, np.float64)))
 
 
@@ -223,7 +223,7 @@ def _first_existing(templates: Sequence[str], fields: Dict[str, Any], root: str)
 
 
 class SCAREDDataset(MonoDataset):
-    """SCARED frames in any ``--layout``; normalised K of REFERENCE §7 for every frame.
+    """SCARED frames in any ``--layout``; the normalised K of docs/datasets.md for every frame.
 
     ``depth_templates`` / ``frame_data_templates``: where GT files are looked for (first existing wins).
     ``intrinsics_K``: override the normalised K (4×4 or 3×3), e.g. for a custom dataset in this layout.

@@ -1,6 +1,6 @@
 """DecompositionNet (paper §III-B): SAM/MedSAM encoder + adapters + DPT-style decoder + reflectance/shading heads.
 
-As the authors' code (REFERENCE §3):
+As the authors' code (paper §III-A; docs/paper_vs_code.md):
 
 - input ``B×3×H×W`` in [0, 1]; it is resized (bilinear, align_corners=True) first to the depth network's
   internal size (H/16·14 × W/16·14, e.g. 224×280) and then to ``sam_input_size`` (1024×1024: aspect

@@ -1,6 +1,6 @@
 """DepthNet: Depth Anything (DINOv2 ViT + DPT reassemble/fusion) + adapters + Res-DSC + four disparity heads.
 
-Paper §III-A / REFERENCE §2. forward(x: B×3×H×W in [0, 1], H and W multiples of 16) →
+Paper §III-A (docs/paper_vs_code.md). forward(x: B×3×H×W in [0, 1], H and W multiples of 16) →
 {("disp", s): B×1×H/2^s×W/2^s sigmoid disparity} for s = 0..3 (``forward(x, scales=(0,))`` computes only
 the finest, for inference).
 

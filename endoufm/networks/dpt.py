@@ -126,7 +126,7 @@ HEAD_PADDINGS = ("zeros", "reflect")
 
 
 class DepthHead(nn.Module):
-    """One disparity head (REFERENCE §2): Conv3×3(F→F/2) → bilinear ×2 (align_corners=True) →
+    """One disparity head (paper §III-A; docs/paper_vs_code.md): Conv3×3(F→F/2) → bilinear ×2 (align_corners=True) →
     Conv3×3(F/2→32) → ReLU → Conv1×1(32→1) → sigmoid. B×F×h×w → B×1×2h×2w in (0, 1).
 
     ``padding_mode`` of the two 3×3 convs: "zeros" (the authors' heads, as Depth Anything's output convs) or
