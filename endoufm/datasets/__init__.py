@@ -10,13 +10,15 @@ import argparse
 from typing import Any, Dict, Optional, Sequence, Type
 
 import numpy as np
+from tqdm import tqdm
 
-from endoufm.datasets.base import MonoDataset
-from endoufm.datasets.endonerf import EndoNeRFDataset
-from endoufm.datasets.hamlyn import HamlynDataset
-from endoufm.datasets.scared import SCAREDDataset
-from endoufm.datasets.servct import SERVCTDataset
-from endoufm.datasets.splits import (
+from ..io.npz_stream import NpzStreamWriter
+from .base import MonoDataset
+from .endonerf import EndoNeRFDataset
+from .hamlyn import HamlynDataset
+from .scared import SCAREDDataset
+from .servct import SERVCTDataset
+from .splits import (
     DatasetError,
     SplitLine,
     is_pose_sequence_file,
@@ -115,10 +117,6 @@ def export_gt_depths(dataset: MonoDataset, out_path: str, progress: bool = True)
 
     All maps must share one size (``DatasetError`` naming the first line that differs otherwise).
     """
-    from tqdm import tqdm
-
-    from endoufm.io.npz_stream import NpzStreamWriter
-
     first = dataset.get_depth(0)
     with NpzStreamWriter(out_path, "data", first.shape, np.float32, num_frames=len(dataset)) as writer:
         writer.write(first)

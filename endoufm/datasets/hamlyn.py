@@ -25,8 +25,8 @@ from typing import Any, Dict, List, Optional, Tuple
 import cv2
 import numpy as np
 
-from endoufm.datasets.base import MonoDataset
-from endoufm.datasets.splits import DatasetError, SplitLine
+from .base import MonoDataset
+from .splits import DatasetError, SplitLine
 
 __all__ = ["HamlynDataset", "HAMLYN_REF_K", "INTRINSICS_TEMPLATES", "CROP_COLUMNS", "sequence_number",
            "read_intrinsics_txt", "find_sequences", "sequence_root"]

@@ -22,8 +22,8 @@ from typing import Any, List, Optional, Tuple
 import cv2
 import numpy as np
 
-from endoufm.datasets.base import MonoDataset
-from endoufm.datasets.splits import DatasetError, SplitLine
+from .base import MonoDataset
+from .splits import DatasetError, SplitLine
 
 __all__ = ["SERVCTDataset", "GT_FOLDERS", "read_servct_projection", "servct_occluded"]
 
