@@ -3,7 +3,7 @@
 - imports run one way, down the layers (entry points → training / evaluation / experiments / inference →
   datasets / checkpoints / masks → networks / geometry / losses → io / options / devices / errors), with only
   the listed sideways imports between the top-layer packages, and no module imports itself back through others
-  (no circle), counting imports inside functions too;
+  (no circle), counting imports inside functions too (not those under ``if TYPE_CHECKING:``, which never run);
 - an import inside a function carries a comment on its line that says why it is there (an optional package, or
   torch / a heavy module kept out of a ``--help``);
 - no source file over 500 lines and no function over 80 lines, unless its docstring says why it is longer
@@ -76,13 +76,18 @@ def _imports(module: str) -> List[Tuple[str, int, bool, str]]:
     tree = ast.parse(text)
     package = module if path.endswith("__init__.py") else module.rsplit(".", 1)[0]
     inside: Set[int] = set()
+    type_only: Set[int] = set()  # under ``if TYPE_CHECKING:``: annotations only, never run
     for node in ast.walk(tree):
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            type_only |= {id(sub) for sub in ast.walk(node)}
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
             for sub in ast.walk(node):
                 if isinstance(sub, (ast.Import, ast.ImportFrom)):
                     inside.add(id(sub))
     out = []
     for node in ast.walk(tree):
+        if id(node) in type_only:
+            continue
         targets = []
         if isinstance(node, ast.Import):
             targets = [a.name for a in node.names]
