@@ -16,14 +16,13 @@ False, as the authors' code) sets tool pixels to 0 (invalid).
 from __future__ import annotations
 
 import os
-import re
 from typing import Any, List, Optional
 
 import cv2
 import numpy as np
 
 from .base import MonoDataset
-from .splits import DatasetError, SplitLine
+from .splits import DatasetError, SplitLine, frame_lines_in_folders
 
 __all__ = ["EndoNeRFDataset", "read_llff_intrinsics"]
 
@@ -101,17 +100,5 @@ class EndoNeRFDataset(MonoDataset):
 
     @classmethod
     def list_all_lines(cls, data_path: str) -> List[SplitLine]:
-        if not os.path.isdir(data_path):
-            raise DatasetError(f"EndoNeRF --data_path {data_path} is not a folder")
-        lines = []
-        for seq in sorted(os.listdir(data_path)):
-            images = os.path.join(data_path, seq, "images")
-            if not os.path.isdir(images):
-                continue
-            for name in sorted(os.listdir(images)):
-                m = re.fullmatch(r"frame-(\d+)\.color\.\w+", name)
-                if m:
-                    lines.append(SplitLine(seq, int(m.group(1)), "l", f"<{data_path} all>", len(lines) + 1))
-        if not lines:
-            raise DatasetError(f"no EndoNeRF frames (<sequence>/images/frame-NNNNNN.color.png) under {data_path}")
-        return lines
+        return frame_lines_in_folders(data_path, "EndoNeRF", "images", r"frame-(\d+)\.color\.\w+",
+                                      "<sequence>/images/frame-NNNNNN.color.png")

@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from typing import Any, List, Optional, Tuple
 
 import cv2
 import numpy as np
 
 from .base import MonoDataset
-from .splits import DatasetError, SplitLine
+from .splits import DatasetError, SplitLine, frame_lines_in_folders
 
 __all__ = ["SERVCTDataset", "GT_FOLDERS", "read_servct_projection", "servct_occluded"]
 
@@ -153,17 +152,5 @@ class SERVCTDataset(MonoDataset):
 
     @classmethod
     def list_all_lines(cls, data_path: str) -> List[SplitLine]:
-        lines = []
-        if not os.path.isdir(data_path):
-            raise DatasetError(f"SERV-CT --data_path {data_path} is not a folder")
-        for exp in sorted(os.listdir(data_path)):
-            left = os.path.join(data_path, exp, "Left_rectified")
-            if not os.path.isdir(left):
-                continue
-            for name in sorted(os.listdir(left)):
-                m = re.fullmatch(r"(\d+)\.png", name)
-                if m:
-                    lines.append(SplitLine(exp, int(m.group(1)), "l", f"<{data_path} all>", len(lines) + 1))
-        if not lines:
-            raise DatasetError(f"no SERV-CT frames (Experiment_N/Left_rectified/NNN.png) under {data_path}")
-        return lines
+        return frame_lines_in_folders(data_path, "SERV-CT", "Left_rectified", r"(\d+)\.png",
+                                      "Experiment_N/Left_rectified/NNN.png")

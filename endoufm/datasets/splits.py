@@ -168,3 +168,27 @@ def split_file_path(value: str, split: str, splits_root: str = SPLITS_ROOT) -> O
 def is_pose_sequence_file(path: Optional[str]) -> bool:
     """True for a pose-evaluation split file (``test_files_sequence*.txt``): no depth GT is needed."""
     return path is not None and os.path.basename(path).startswith("test_files_sequence")
+
+
+def frame_lines_in_folders(data_path: str, dataset: str, subfolder: str, pattern: str, example: str) -> List[SplitLine]:
+    """Split lines (``--eval_split all``) for every frame of every ``<data_path>/<folder>/<subfolder>/`` file whose
+    name fully matches ``pattern`` (its first group is the frame number), folders and files in sorted order.
+
+    ``dataset`` and ``example`` (the layout, e.g. ``Experiment_N/Left_rectified/NNN.png``) name what was expected
+    in the error when ``data_path`` is not a folder or holds no such frame.
+    """
+    if not os.path.isdir(data_path):
+        raise DatasetError(f"{dataset} --data_path {data_path} is not a folder")
+    lines: List[SplitLine] = []
+    for folder in sorted(os.listdir(data_path)):
+        frames = os.path.join(data_path, folder, subfolder)
+        if not os.path.isdir(frames):
+            continue
+        for name in sorted(os.listdir(frames)):
+            m = re.fullmatch(pattern, name)
+            if m:
+                lines.append(SplitLine(folder, int(m.group(1)), "l", f"<{data_path} all>", len(lines) + 1))
+    if not lines:
+        raise DatasetError(f"no {dataset} frames ({example}) under {data_path}")
+    return lines
+
