@@ -531,7 +531,8 @@ def test_user_errors_are_one_error_line_and_debug_shows_the_traceback(monkeypatc
 
     import evaluate_depth
 
-    monkeypatch.delenv("ENDOUFM_DEBUG", raising=False)
+    # "0" through monkeypatch, not delenv: teardown then removes the variable that run_cli(--debug) sets below
+    monkeypatch.setenv("ENDOUFM_DEBUG", "0")
     with pytest.raises(SystemExit) as exit_info:
         run_cli(evaluate_depth.main, ["--ext_disp_to_eval", "d.npy", "--visualize_every", "0"])
     assert exit_info.value.code == 1

@@ -228,10 +228,12 @@ def test_lr_is_decayed_once_after_epoch_10_and_logged_per_step(tiny_opts, synthe
     assert [r["lr"] for r in records] == pytest.approx([1e-4] * 10 + [1e-5] * 20, rel=1e-12)
 
 
-def test_lr_milestones_must_increase(tiny_opts, synthetic, tmp_path):
-    opts = small_opts(tiny_opts, synthetic, tmp_path, lr_milestones=[20, 10])
-    with pytest.raises(ValueError, match="lr_milestones"):
-        Trainer(opts)
+def test_lr_milestones_must_increase():
+    """Checked once, with the options at parse time (``options.checks``), before a Trainer is built."""
+    from endoufm.options import OptionsError, parse_options
+
+    with pytest.raises(OptionsError, match="lr_milestones"):
+        parse_options(["--lr_milestones", "20", "10"])
 
 
 class _WithStripes(torch.utils.data.Dataset):

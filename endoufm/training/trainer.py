@@ -59,9 +59,7 @@ def build_lr_scheduler(optimizer: torch.optim.Optimizer, opts: argparse.Namespac
                        ) -> torch.optim.lr_scheduler.MultiStepLR:
     """``MultiStepLR(optimizer, --lr_milestones, --scheduler_gamma)``, stepped once at the end of each epoch:
     the lr of epoch e is ``learning_rate · gamma^(number of milestones <= e)`` (ref: milestones [10])."""
-    milestones = [int(m) for m in (opts.lr_milestones or [])]
-    if any(m < 1 for m in milestones) or milestones != sorted(set(milestones)):
-        raise ValueError(f"option lr_milestones: expected increasing epoch numbers >= 1, got {milestones}")
+    milestones = [int(m) for m in (opts.lr_milestones or [])]  # checked with the options (options.checks)
     return torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones, opts.scheduler_gamma)
 
 
