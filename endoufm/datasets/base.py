@@ -24,13 +24,12 @@ from torchvision.transforms import ColorJitter
 from ..io.image_headers import HeaderProblem, image_header
 from ..io.images import read_rgb, resize_image
 from ..masks import MaskError, find_label_map, load_label_map, mask_stem
+from ..options import NUM_OUTPUT_SCALES
 from .checks import check_split
 from .splits import DatasetError, SplitLine
 
-__all__ = ["MonoDataset", "DatasetError", "NUM_SCALES", "JITTER", "normalised_K_to_scale"]
+__all__ = ["MonoDataset", "DatasetError", "JITTER", "normalised_K_to_scale"]
 
-NUM_SCALES = 4
-"""Every sample carries 4 scales, whatever ``opts.scales`` says (the loss works at full resolution)."""
 
 JITTER = {"brightness": (0.8, 1.2), "contrast": (0.8, 1.2), "saturation": (0.8, 1.2), "hue": (-0.1, 0.1)}
 JITTER_PROB = 0.5
@@ -68,7 +67,7 @@ class MonoDataset(Dataset):
     """
 
     name = "dataset"
-    num_scales = NUM_SCALES
+    num_scales = NUM_OUTPUT_SCALES  # every sample carries all 4, whatever --scales says (the loss is at full size)
 
     def __init__(self, data_path: str, lines: Sequence[SplitLine], split_file: Optional[str], height: int,
                  width: int, frame_ids: Sequence[int], is_train: bool, img_ext: str = ".png",

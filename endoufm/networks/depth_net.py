@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..options import NUM_OUTPUT_SCALES
 from .adapters import Adapter, attach_adapters, find_adapters, merge_adapters
 from .dpt import DPT_PRESETS, DepthHead, DPTReassembleFusion
 from .res_dsc import ResDSC
@@ -133,7 +134,8 @@ class DepthNet(nn.Module):
         self.encoder = DinoVisionTransformer(cfg)
         self.res_dsc = nn.ModuleDict({str(b): ResDSC(cfg.dim, bottleneck) for b in self.res_dsc_blocks})
         self.depth_head = DPTReassembleFusion(cfg.dim, features, out_channels)
-        self.disp_heads = nn.ModuleList(DepthHead(features, padding_mode=head_padding) for _ in range(4))
+        self.disp_heads = nn.ModuleList(DepthHead(features, padding_mode=head_padding)
+                                        for _ in range(NUM_OUTPUT_SCALES))
         self.register_buffer("_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -232,10 +234,11 @@ class DepthNet(nn.Module):
                 ) -> Dict[Tuple[str, int], torch.Tensor]:
         """``scales``: the disparity scales to compute (default all four; inference needs only ``(0,)``,
         which skips the three coarser heads — the encoder and fusion run in full either way)."""
-        wanted = tuple(range(4)) if scales is None else tuple(int(s) for s in scales)
-        bad = [s for s in wanted if not 0 <= s < 4]
+        wanted = tuple(range(NUM_OUTPUT_SCALES)) if scales is None else tuple(int(s) for s in scales)
+        bad = [s for s in wanted if not 0 <= s < NUM_OUTPUT_SCALES]
         if bad or not wanted:
-            raise ValueError(f"DepthNet: scales must be a non-empty subset of 0..3, got {list(wanted)}")
+            raise ValueError(f"DepthNet: scales must be a non-empty subset of 0..{NUM_OUTPUT_SCALES - 1}, got "
+                             f"{list(wanted)}")
         if x.dim() != 4 or x.shape[1] != 3:
             raise ValueError(f"DepthNet expects B×3×H×W images, got {tuple(x.shape)}")
         x = resize_to_patch_grid(x, self.encoder.patch_size, "DepthNet")

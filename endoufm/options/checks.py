@@ -17,7 +17,8 @@ class OptionsError(EndoUFMError, ValueError):
 
 
 NUM_OUTPUT_SCALES = 4
-"""The depth network predicts disparities at 4 scales (0..3); ``--scales`` picks among them."""
+"""The depth network predicts disparities at 4 scales (0..3; ``networks.depth_net``), every sample carries its frames
+at those 4 scales (``datasets.base``), and ``--scales`` picks among them: the one place that says how many."""
 
 # option -> (smallest allowed value, whether the bound itself is allowed); checked when the option exists
 _LOWER_BOUNDS: Dict[str, Any] = {
