@@ -15,10 +15,10 @@ from __future__ import annotations
 import os
 from typing import TYPE_CHECKING, Any, Dict, List, Optional, Tuple
 
-import cv2
 from tqdm import tqdm
 
 from ..io.image_headers import HeaderProblem, image_header, label_map_header
+from ..io.images import read_rgb
 from ..masks import mask_stem
 from .splits import DatasetError, SplitLine
 
@@ -172,7 +172,7 @@ def check_first_image(ds: "MonoDataset") -> None:
     """Decode the first line's target frame and check its size."""
     line = ds.lines[0]
     path = ds.frame_path(line, 0)
-    image = cv2.imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    image = read_rgb(path)  # decoded as the loader decodes it
     if image is None:
         raise DatasetError(f"{line.where()} ('{line.text()}'): cannot decode image {path} "
                            f"(expected a {ds.img_ext} frame of the {ds.layout_description()} layout)")

@@ -32,11 +32,11 @@ import math
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
 
-import cv2
 import numpy as np
 
 from ..errors import EndoUFMError
 from ..io.atomic import atomic_write
+from ..io.images import resize_image
 
 __all__ = [
     "METRIC_NAMES",
@@ -178,7 +178,7 @@ def resize_disparity(disp: np.ndarray, shape: Tuple[int, int]) -> np.ndarray:
     disp = np.asarray(disp, dtype=np.float32)
     if disp.shape == tuple(shape):
         return disp
-    return cv2.resize(disp, (int(shape[1]), int(shape[0])), interpolation=cv2.INTER_LINEAR)
+    return resize_image(disp, int(shape[1]), int(shape[0]), mode="linear")
 
 
 def fit_scale_shift_inverse_depth(pred_disp: np.ndarray, gt_depth: np.ndarray) -> Tuple[float, float]:

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from ..io.atomic import atomic_write, write_text
+from ..io.images import resize_image
 from .depth import METRIC_NAMES, EvalProtocol, FrameEvaluation
 
 __all__ = [
@@ -161,7 +162,7 @@ def depth_montage(image: Optional[np.ndarray], pred_depth: np.ndarray, gt_depth:
     if image is not None:
         img = to_uint8_image(image)
         if img.shape[:2] != (h, w):
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+            img = resize_image(img, w, h, mode="linear")
         panels.append((img, "input", None, None, None, None, "neither"))
     panels += [(_valid_depth(pred_depth), "predicted depth", DEPTH_CMAP, lo, hi, f"depth ({units})", "both"),
                (gt, "GT depth", DEPTH_CMAP, lo, hi, f"depth ({units})", "both"),
@@ -269,7 +270,7 @@ def visualize_frame(folder: str, index: int, result: FrameEvaluation, image: Opt
     if image is not None:
         img = to_uint8_image(image)
         if img.shape[:2] != gt.shape:
-            img = cv2.resize(img, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
+            img = resize_image(img, gt.shape[1], gt.shape[0], mode="linear")
         save_png(stem + "_input.png", img)
     np.save(stem + "_gt.npy", gt.astype(np.float32))
     if result.pred_depth is None:

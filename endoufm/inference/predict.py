@@ -234,7 +234,7 @@ def run_predict(opts: argparse.Namespace) -> List[str]:
         size = (in_h, in_w) if opts.output_size == "input" else (predictor.height, predictor.width)
         disp = pred["disp"]
         if disp.shape != size:
-            disp = cv2.resize(disp, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+            disp = resize_image(disp, size[1], size[0], mode="linear")  # as the evaluation resizes
         depth = (1.0 / disp).astype(np.float32)
         if opts.scale is not None:
             depth *= np.float32(opts.scale)
@@ -249,8 +249,8 @@ def run_predict(opts: argparse.Namespace) -> List[str]:
         if opts.decompose:
             R, S = pred["reflectance"], pred["shading"]
             if R.shape[:2] != size:
-                R = cv2.resize(R, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
-                S = cv2.resize(S, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+                R = resize_image(R, size[1], size[0], mode="linear")
+                S = resize_image(S, size[1], size[0], mode="linear")
             written.append(save_png(base + "_reflectance.png", to_uint8_image(R)))
             written.append(save_png(base + "_shading.png", to_uint8_image(S)))
             written.append(save_figure(decomposition_figure(shown, R, S, f"{stem}: decomposition"),
