@@ -17,7 +17,10 @@ import os
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
+import matplotlib
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
 
 from ..io.atomic import atomic_write, write_text
 from ..io.images import resize_image
@@ -83,10 +86,7 @@ NO_GT_COLOR = "0.55"     # grey: pixels without valid GT
 
 
 def _new_figure(ncols: int, aspect: float, panel_width: float = 3.6, extra_height: float = 0.7):
-    import matplotlib  # matplotlib: slow to import, kept out of the commands' --help
-
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure  # matplotlib: as above
 
     return Figure(figsize=(panel_width * ncols, panel_width * aspect + extra_height), dpi=100)
 
@@ -94,7 +94,6 @@ def _new_figure(ncols: int, aspect: float, panel_width: float = 3.6, extra_heigh
 def _panel(fig, ax, data: np.ndarray, title: str, cmap: Optional[str] = None, vmin: Optional[float] = None,
            vmax: Optional[float] = None, label: Optional[str] = None, extend: str = "neither") -> None:
     """One panel: an RGB image (``cmap`` None) or an ``H×W`` map (NaN = grey) with a colour bar ``label``."""
-    from matplotlib import colormaps  # matplotlib: slow to import, kept out of the commands' --help
 
     ax.set_title(title, fontsize=9)
     ax.set_xticks([])
@@ -218,10 +217,8 @@ def save_figure(fig, path: str, dpi: int = 100) -> str:
 def plot_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, path: str, title: str = "",
                       units: str = "mm") -> str:
     """Plot the GT and (aligned) predicted camera centres ``N×3``: a 3-D view and the x–z, x–y projections."""
-    import matplotlib  # matplotlib: slow to import, kept out of the commands' --help
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure  # matplotlib: as above
 
     gt_xyz = np.asarray(gt_xyz, dtype=np.float64)
     pred_xyz = np.asarray(pred_xyz, dtype=np.float64)

@@ -1,13 +1,13 @@
 """``evaluate_depth.py``: predictions (a checkpoint, the zero-shot Depth Anything baseline, or a file of
 disparities) against GT, frame by frame, with the protocol of ``evaluation.depth`` (docs/evaluation.md).
 
-It owns the command's options (``add_evaluate_depth_options``), the predictions generator, the GT source (an
+It owns the predictions generator, the GT source (an
 ``.npz`` or the dataset's own files), the checks that predictions and GT are the same frames, and the outputs
 (printed table, JSON + per-image CSV, saved disparities, pictures through ``evaluation.figures``). The
 checkpoint's options overlaid with the command line's come from ``evaluation.stored_options``.
 
-torch (and the datasets package, the networks and the checkpoints, which import it) and tqdm are imported
-where the frames are read or a model runs, so that ``evaluate_depth.py --help`` stays fast.
+The command's options are ``options.add_evaluate_depth_options``; ``evaluate_depth.py`` imports this module
+(and so torch) only after its command line is parsed, so that ``--help`` stays fast.
 """
 
 from __future__ import annotations
@@ -17,9 +17,20 @@ from dataclasses import dataclass
 from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
 
+from ..checkpoints import load_networks
+from ..datasets import build_dataset
+from ..datasets.splits import read_split_file, split_file_path
+from ..geometry import disp_to_depth
 from ..io.npy_stream import NpyFrames, NpyStreamWriter
 from ..io.npz_stream import NpzStreamReader
+from ..networks.depth_anything import (
+    load_depth_anything_relative,
+    preprocess_for_depth_anything,
+)
 from ..options import apply_num_threads, load_options, resolve_device
 from .depth import (
     DepthEvalError,
@@ -54,14 +65,8 @@ def _options(cli):
 def _forward(cli, opts, device) -> Callable:
     """The network's scaled disparity ``B×1×h×w`` of a batch of images: the checkpoint's depth network (finest
     scale, adapters merged) or the baseline's relative inverse depth."""
-    from ..geometry import disp_to_depth  # torch: kept out of --help
 
     if cli.baseline:
-        from ..networks.depth_anything import (  # torch
-            load_depth_anything_relative,
-            preprocess_for_depth_anything,
-        )
-
         if not opts.depth_anything_ckpt:
             raise DepthEvalError("--baseline depth_anything needs --depth_anything_ckpt (an official "
                                  "Depth Anything V1/V2 .pth)")
@@ -71,7 +76,6 @@ def _forward(cli, opts, device) -> Callable:
         def forward(x):
             return net(preprocess_for_depth_anything(x, cli.baseline_size))
         return forward
-    from ..checkpoints import load_networks  # torch: kept out of --help
 
     _, nets = load_networks(cli.load_weights_folder, ("depth",), device=device)
     depth_net = nets["depth"].for_inference()  # adapters merged: a plain ViT's latency
@@ -88,9 +92,6 @@ def _predictions(cli, opts, dataset, device) -> Iterator[Tuple[np.ndarray, Optio
         for i in range(len(frames)):
             yield frames[i], None
         return
-    import torch  # torch: kept out of --help
-    from torch.utils.data import DataLoader  # torch: as above
-    from tqdm import tqdm  # tqdm: slow to import (0.3 s), kept out of --help
 
     forward = _forward(cli, opts, device)
     loader = DataLoader(dataset, batch_size=cli.batch_size, shuffle=False, num_workers=opts.num_workers)
@@ -129,7 +130,6 @@ def _gt_file(cli, split_file: Optional[str]) -> Optional[str]:
 def _open_frames(cli, opts) -> _Frames:
     """The split, the dataset and the GT (read one frame at a time: an .npz, given or beside the split file, or
     the dataset's own GT files), checked to be the same frames as the split and the predictions file."""
-    from ..datasets.splits import read_split_file, split_file_path  # the datasets package imports torch
 
     split_file = split_file_path(opts.eval_split, "test")
     lines = read_split_file(split_file) if split_file else None
@@ -138,7 +138,6 @@ def _open_frames(cli, opts) -> _Frames:
     if not cli.ext_disp_to_eval or opts.data_path:
         if not opts.data_path:
             raise DepthEvalError("the model and baseline paths need the frames: give --data_path")
-        from ..datasets import build_dataset  # torch: kept out of --help
 
         dataset = build_dataset(opts, "test", is_train=False, frame_ids=[0], check_depth=gt_file is None)
         lines = list(dataset.lines)

@@ -1,12 +1,12 @@
 """``evaluate_pose.py``: a pose network's (or a file's) relative poses against SCARED's GT pose sequences with
 the protocol of ``evaluation.pose`` (docs/evaluation.md).
 
-It owns the command's options (``add_evaluate_pose_options``), the GT file a split names, running the pose
+It owns the GT file a split names, running the pose
 network on the split's frame pairs, and the outputs (printed table, JSON, saved poses, trajectory plot). The
 checkpoint's options overlaid with the command line's come from ``evaluation.stored_options``.
 
-torch (and the datasets package, the geometry and the checkpoints, which import it) and tqdm are imported
-where a model runs, so that ``evaluate_pose.py --help`` stays fast.
+The command's options are ``options.add_evaluate_pose_options``; ``evaluate_pose.py`` imports this module (and
+so torch) only after its command line is parsed, so that ``--help`` stays fast.
 """
 
 from __future__ import annotations
@@ -15,7 +15,14 @@ import os
 from typing import Dict, Optional, Tuple
 
 import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
 
+from ..checkpoints import load_networks
+from ..datasets import build_dataset
+from ..datasets.splits import split_file_path
+from ..geometry import transformation_from_parameters
 from ..options import apply_num_threads, resolve_device
 from .figures import plot_trajectories
 from .pose import (
@@ -40,7 +47,6 @@ def resolve_pose_files(eval_split: Optional[str], gt_poses_file: Optional[str]
                        ) -> Tuple[Optional[str], str]:
     """(split file or None, GT pose file) from ``--eval_split`` (sequence1 | sequence2 | a split file) and
     ``--gt_poses_file``; the default GT file is ``gt_poses_<name>.npz`` beside ``test_files_<name>.txt``."""
-    from ..datasets.splits import split_file_path  # the datasets package imports torch: kept out of --help
 
     split_file = split_file_path(eval_split, "test") if eval_split else None
     if gt_poses_file:
@@ -58,11 +64,7 @@ def predict_relative_poses(pose_net, dataset, device, batch_size: int = 8, num_w
                            progress: bool = True) -> np.ndarray:
     """Run ``pose_net`` on ``[I_f, I_{f+1}]`` for every sample (frames 0 and 1 of a dataset built with
     ``frame_ids [0, 1]``), without inversion (docs/evaluation.md) → ``N×4×4`` relative poses camera f → f+1."""
-    import torch  # torch: kept out of --help
-    from torch.utils.data import DataLoader  # torch: as above
-    from tqdm import tqdm  # tqdm: slow to import (0.3 s), kept out of --help
 
-    from ..geometry import transformation_from_parameters  # torch: as above
 
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
     out = []
@@ -81,8 +83,6 @@ def _model_poses(opts, split_file: Optional[str], gt_file: str, num_gt: int) -> 
     ``--save_pred_poses``, by default inside the weights folder)."""
     if split_file is None:
         raise PoseEvalError("the model path needs --eval_split sequence1|sequence2|<split file> (the frames)")
-    from ..checkpoints import load_networks  # torch: kept out of --help
-    from ..datasets import build_dataset  # torch: as above
 
     device = resolve_device(opts)
     apply_num_threads(opts)

@@ -2,7 +2,6 @@
 
 For each frame ``<stem>`` (a file's name without extension; ``frame_NNNNNN`` for video frames) it writes into
 ``--output_dir``:
-
 - ``<stem>_depth.npy``: ``H×W`` float32 depth. Without ``--scale`` in the network's units, which are not mm:
   ``depth = 1 / scaled_disp`` with ``scaled_disp = disp_to_depth(sigmoid, min_depth, max_depth)``
   (0.1 … 150 by default), known only up to a scale; with ``--scale S`` multiplied by ``S`` (e.g. the
@@ -21,11 +20,10 @@ For each frame ``<stem>`` (a file's name without extension; ``frame_NNNNNN`` for
 Frames are read as RGB in [0, 1] and resized to the checkpoint's ``height×width`` like the datasets do
 (``cv2.INTER_AREA`` when shrinking, bilinear when enlarging).
 
-This module owns the command's options (``add_predict_options``), the inputs (``iterate_frames``), the
-intrinsics (``resolve_intrinsics``), the model (``Predictor``) and the loop (``run_predict``); the pictures come
-from ``evaluation.figures``, the point clouds from ``inference.point_cloud``. torch (and the checkpoints, the
-geometry and the datasets package, which import it) and tqdm are imported where the model is built or run, so that
-``scripts/predict.py --help`` stays fast.
+This module owns the inputs (``iterate_frames``), the intrinsics (``resolve_intrinsics``), the model
+(``Predictor``) and the loop (``run_predict``); the pictures come from ``evaluation.figures``, the point clouds
+from ``inference.point_cloud``, the command's options are ``options.add_predict_options``. ``scripts/predict.py``
+imports this module (and so torch) only after its command line is parsed, so that ``--help`` stays fast.
 """
 
 from __future__ import annotations
@@ -36,9 +34,15 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
+import torch
+from tqdm import tqdm
 
+from ..checkpoints import load_networks
+from ..datasets.hamlyn import HAMLYN_REF_K
+from ..datasets.scared import SCARED_K
 from ..errors import EndoUFMError
 from ..evaluation.figures import decomposition_figure, disparity_figure, save_figure, save_png, to_uint8_image
+from ..geometry import disp_to_depth
 from ..io.atomic import atomic_write
 from ..io.images import IMAGE_EXTENSIONS, read_rgb, resize_image
 from ..options import CAMERA_PRESETS, apply_num_threads, resolve_device
@@ -51,12 +55,7 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".m
 
 
 def _camera_presets() -> Dict[str, np.ndarray]:
-    from ..datasets.hamlyn import HAMLYN_REF_K  # the datasets package imports torch: kept out of --help
-    from ..datasets.scared import SCARED_K  # as above
-
     return {"scared": np.asarray(SCARED_K, np.float64)[:3, :3], "hamlyn": np.asarray(HAMLYN_REF_K, np.float64)[:3, :3]}
-
-
 
 
 class PredictError(EndoUFMError, ValueError):
@@ -177,10 +176,6 @@ class Predictor:
     """A checkpoint's depth (and decomposition) network on RGB frames of any size."""
 
     def __init__(self, weights_folder: str, decompose: bool = False, device=None) -> None:
-        import torch  # torch: kept out of --help
-
-        from ..checkpoints import load_networks  # torch: as above
-
         names = ("depth", "decomposition") if decompose else ("depth",)
         device = torch.device("cpu") if device is None else torch.device(device)
         self.opts, self.nets = load_networks(weights_folder, names, device=device)
@@ -191,9 +186,7 @@ class Predictor:
     def __call__(self, image: np.ndarray) -> Dict[str, np.ndarray]:
         """``H×W×3`` RGB float [0, 1] → {"disp": scaled disparity h×w, "image": the resized input h×w×3,
         and with decomposition "reflectance" h×w×3, "shading" h×w} at the network's size."""
-        import torch  # torch: kept out of --help
 
-        from ..geometry import disp_to_depth  # torch: as above
 
         small = resize_image(np.asarray(image, np.float32), self.width, self.height)
         x = torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))).unsqueeze(0).to(self.device)
@@ -211,7 +204,6 @@ class Predictor:
 
 def run_predict(opts: argparse.Namespace) -> List[str]:
     """``scripts/predict.py``: every frame of ``--input`` → the files of the module docstring; returns their paths."""
-    from tqdm import tqdm  # tqdm: slow to import (0.3 s), kept out of --help
 
     if opts.ply:
         resolve_intrinsics(opts.intrinsics, opts.intrinsics_normalized, opts.camera, (1, 1), (1, 1))  # fail early
