@@ -17,7 +17,7 @@ from typing import Dict, Optional
 from torch import nn
 
 from ..errors import EndoUFMError
-from ..options import OptionsError
+from ..options import OptionsError, check_values
 from .adapters import ADAPTER_KINDS, VECTOR_INITS
 from .adjust import ShadingAdjustNet
 from .decomposition import DecompositionNet
@@ -98,14 +98,13 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
     if opts.depth_adapter not in ADAPTER_KINDS:
         raise ValueError(f"option depth_adapter: {opts.depth_adapter!r} is not one of {list(ADAPTER_KINDS)}")
     if opts.depth_adapter != "none":
-        if opts.adapter_rank < 1:
-            raise ValueError(f"option adapter_rank: must be >= 1, got {opts.adapter_rank}")
+        check_values(opts, ("adapter_rank",))
         if opts.adapter_targets not in ADAPTER_TARGETS:
             raise ValueError(f"option adapter_targets: {opts.adapter_targets!r} is not one of {sorted(ADAPTER_TARGETS)}")
         if opts.adapter_init not in VECTOR_INITS:
             raise ValueError(f"option adapter_init: {opts.adapter_init!r} is not one of {list(VECTOR_INITS)}")
-        if opts.depth_adapter == "dvlora" and opts.dvlora_warmup_steps < 0:
-            raise ValueError(f"option dvlora_warmup_steps: must be >= 0, got {opts.dvlora_warmup_steps}")
+        if opts.depth_adapter == "dvlora":
+            check_values(opts, ("dvlora_warmup_steps",))
 
     net = DepthNet(encoder=encoder, version=opts.depth_anything_version, res_dsc_blocks=res_dsc_blocks,
                    train_dpt=bool(opts.train_dpt), imagenet_normalize=bool(opts.depth_imagenet_normalize),
@@ -126,10 +125,7 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
     Bad option values raise ValueError naming the option."""
     if opts.decomp_encoder not in SAM_PRESETS:
         raise ValueError(f"option decomp_encoder: {opts.decomp_encoder!r} is not one of {sorted(SAM_PRESETS)}")
-    for name in ("height", "width"):
-        if getattr(opts, name) % 16:
-            raise ValueError(f"option {name}: {getattr(opts, name)} is not a multiple of 16 (the decomposition "
-                             f"net works on the depth net's H/16 x W/16 token grid)")
+    check_values(opts, ("height", "width"))  # the decomposition net works on the depth net's token grid
     encoder = SAMImageEncoder(opts.decomp_encoder)
     depth = encoder.depth
     res_dsc_blocks = _check_blocks("decomp_res_dsc_blocks", opts.decomp_res_dsc_blocks, depth, opts.decomp_encoder)

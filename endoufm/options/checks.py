@@ -5,11 +5,11 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any, Dict
+from typing import Any, Dict, Iterable
 
 from ..errors import EndoUFMError
 
-__all__ = ["OptionsError", "check_options", "NUM_OUTPUT_SCALES"]
+__all__ = ["OptionsError", "check_options", "check_values", "NUM_OUTPUT_SCALES"]
 
 
 class OptionsError(EndoUFMError, ValueError):
@@ -53,23 +53,29 @@ def _check_device(value: str) -> None:
                            f"(cuda:0 .. cuda:{torch.cuda.device_count() - 1})")
 
 
+def check_values(opts: argparse.Namespace, names: Iterable[str]) -> None:
+    """The single-option checks (lower bounds; ``height`` and ``width`` multiples of 16) of the options ``names``
+    that ``opts`` has: what ``check_options`` applies to all of them at parse time, for a caller holding
+    options that did not come through the parser (``networks.build`` on stored or hand-made options)."""
+    values = vars(opts)
+    for name in names:
+        value = values.get(name)
+        if name in _LOWER_BOUNDS and value is not None and not isinstance(value, bool):
+            low, inclusive = _LOWER_BOUNDS[name]
+            if value < low or (value == low and not inclusive):
+                expect = f">= {low}" if inclusive else f"> {low}"
+                raise OptionsError(f"--{name}: expected a value {expect}, got {value}")
+        if name in ("height", "width") and value is not None and (value <= 0 or value % 16):
+            raise OptionsError(f"--{name}: expected a positive multiple of 16 (the depth net's token grid is "
+                               f"H/16 x W/16), got {value}")
+
+
 def check_options(opts: argparse.Namespace) -> argparse.Namespace:
     """Check option values once parsed (defaults, configs and command line together); raises
     ``OptionsError`` naming the first bad option and what it expects. Only the options ``opts`` has are
     checked (each entry point holds its own groups)."""
     values = vars(opts)
-    for name, (low, inclusive) in _LOWER_BOUNDS.items():
-        value = values.get(name)
-        if value is None or isinstance(value, bool):
-            continue
-        if value < low or (value == low and not inclusive):
-            expect = f">= {low}" if inclusive else f"> {low}"
-            raise OptionsError(f"--{name}: expected a value {expect}, got {value}")
-    for name in ("height", "width"):
-        value = values.get(name)
-        if value is not None and (value <= 0 or value % 16):
-            raise OptionsError(f"--{name}: expected a positive multiple of 16 (the depth net's token grid is "
-                               f"H/16 x W/16), got {value}")
+    check_values(opts, list(_LOWER_BOUNDS) + ["height", "width"])
     if values.get("max_depth") is not None and values.get("min_depth") is not None \
             and values["max_depth"] <= values["min_depth"]:
         raise OptionsError(f"--max_depth: expected a value > --min_depth {values['min_depth']}, "
