@@ -2,7 +2,8 @@
 
 - ``depth``: the per-image depth protocol, named metrics, per-dataset ranges, alignments, a whole evaluation.
 - ``pose``: 5-frame-snippet ATE / RE, Sim(3)-aligned trajectory error, translation-direction cosine.
-- ``run_depth`` / ``run_pose``: the two commands (options, predictions, GT, outputs).
+- ``run_depth`` / ``run_pose``: what the two commands run (predictions, GT, outputs; their options are in
+  ``endoufm.options.commands``).
 - ``stored_options``: a checkpoint's options overlaid with the command line's, the default predictions file.
 - ``figures``: figures with colour bars, montages, trajectory plots, the pictures of ``--visualize_dir``.
 
