@@ -68,8 +68,6 @@ def convert_to_global_batchnorm(module: nn.Module) -> nn.Module:
     return module
 
 
-
-
 @dataclass(frozen=True)
 class ProcessGroup:
     """This process's place in a torchrun launch (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``; one process
