@@ -94,7 +94,6 @@ def _new_figure(ncols: int, aspect: float, panel_width: float = 3.6, extra_heigh
 def _panel(fig, ax, data: np.ndarray, title: str, cmap: Optional[str] = None, vmin: Optional[float] = None,
            vmax: Optional[float] = None, label: Optional[str] = None, extend: str = "neither") -> None:
     """One panel: an RGB image (``cmap`` None) or an ``H×W`` map (NaN = grey) with a colour bar ``label``."""
-
     ax.set_title(title, fontsize=9)
     ax.set_xticks([])
     ax.set_yticks([])
@@ -217,7 +216,6 @@ def save_figure(fig, path: str, dpi: int = 100) -> str:
 def plot_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, path: str, title: str = "",
                       units: str = "mm") -> str:
     """Plot the GT and (aligned) predicted camera centres ``N×3``: a 3-D view and the x–z, x–y projections."""
-
     matplotlib.use("Agg", force=False)
 
     gt_xyz = np.asarray(gt_xyz, dtype=np.float64)

@@ -65,7 +65,6 @@ def _options(cli):
 def _forward(cli, opts, device) -> Callable:
     """The network's scaled disparity ``B×1×h×w`` of a batch of images: the checkpoint's depth network (finest
     scale, adapters merged) or the baseline's relative inverse depth."""
-
     if cli.baseline:
         if not opts.depth_anything_ckpt:
             raise DepthEvalError("--baseline depth_anything needs --depth_anything_ckpt (an official "
@@ -107,7 +106,6 @@ def _predictions(cli, opts, dataset, device) -> Iterator[Tuple[np.ndarray, Optio
 class _Frames:
     """What is evaluated: the split, the dataset (model and baseline paths, or GT from its files), the frame
     names and the GT frames one at a time."""
-
     split_file: Optional[str]
     dataset: Optional[Any]
     names: List[str]
@@ -130,7 +128,6 @@ def _gt_file(cli, split_file: Optional[str]) -> Optional[str]:
 def _open_frames(cli, opts) -> _Frames:
     """The split, the dataset and the GT (read one frame at a time: an .npz, given or beside the split file, or
     the dataset's own GT files), checked to be the same frames as the split and the predictions file."""
-
     split_file = split_file_path(opts.eval_split, "test")
     lines = read_split_file(split_file) if split_file else None
     gt_file = _gt_file(cli, split_file)

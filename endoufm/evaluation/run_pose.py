@@ -47,7 +47,6 @@ def resolve_pose_files(eval_split: Optional[str], gt_poses_file: Optional[str]
                        ) -> Tuple[Optional[str], str]:
     """(split file or None, GT pose file) from ``--eval_split`` (sequence1 | sequence2 | a split file) and
     ``--gt_poses_file``; the default GT file is ``gt_poses_<name>.npz`` beside ``test_files_<name>.txt``."""
-
     split_file = split_file_path(eval_split, "test") if eval_split else None
     if gt_poses_file:
         return split_file, gt_poses_file
@@ -64,8 +63,6 @@ def predict_relative_poses(pose_net, dataset, device, batch_size: int = 8, num_w
                            progress: bool = True) -> np.ndarray:
     """Run ``pose_net`` on ``[I_f, I_{f+1}]`` for every sample (frames 0 and 1 of a dataset built with
     ``frame_ids [0, 1]``), without inversion (docs/evaluation.md) → ``N×4×4`` relative poses camera f → f+1."""
-
-
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
     out = []
     iterator = tqdm(loader, desc="pose", unit="batch") if progress else loader

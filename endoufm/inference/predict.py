@@ -174,7 +174,6 @@ def resolve_intrinsics(intrinsics: Optional[Sequence[float]], normalized: bool, 
 
 class Predictor:
     """A checkpoint's depth (and decomposition) network on RGB frames of any size."""
-
     def __init__(self, weights_folder: str, decompose: bool = False, device=None) -> None:
         names = ("depth", "decomposition") if decompose else ("depth",)
         device = torch.device("cpu") if device is None else torch.device(device)
@@ -186,8 +185,6 @@ class Predictor:
     def __call__(self, image: np.ndarray) -> Dict[str, np.ndarray]:
         """``H×W×3`` RGB float [0, 1] → {"disp": scaled disparity h×w, "image": the resized input h×w×3,
         and with decomposition "reflectance" h×w×3, "shading" h×w} at the network's size."""
-
-
         small = resize_image(np.asarray(image, np.float32), self.width, self.height)
         x = torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))).unsqueeze(0).to(self.device)
         out: Dict[str, np.ndarray] = {"image": small}
@@ -204,7 +201,6 @@ class Predictor:
 
 def run_predict(opts: argparse.Namespace) -> List[str]:
     """``scripts/predict.py``: every frame of ``--input`` → the files of the module docstring; returns their paths."""
-
     if opts.ply:
         resolve_intrinsics(opts.intrinsics, opts.intrinsics_normalized, opts.camera, (1, 1), (1, 1))  # fail early
     elif opts.intrinsics is not None or opts.camera is not None:
