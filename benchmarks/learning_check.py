@@ -1,13 +1,15 @@
 #!/usr/bin/env python
 """Does the tiny EndoUFM measurably learn, and does it keep what it learned? A pass/fail benchmark.
 
-Two modes:
+Two recipes (``--recipe``): ``standin`` (default; the paper's regime: ``configs/tiny_standin.yaml`` on the shipped
+stand-in foundation models, docs/standin.md) and ``random`` (``configs/tiny.yaml`` with the whole random tiny
+ViT trained at lr 3e-4, the previous releases' demo). Two modes:
 
-- no ``--data``: the README's demo (``scripts/demo.py``: render the synthetic data → ``configs/tiny.yaml``
-  training → ``evaluate_depth.py``);
-- ``--data PATH``: train ``configs/tiny.yaml`` (the demo's recipe: the whole random tiny ViT trains at lr 3e-4)
-  on an existing SCARED-layout dataset with its splits (``PATH/splits`` or ``--splits DIR``: ``train_files.txt``,
-  ``val_files.txt``, ``test_files.txt`` and ``gt_depths.npz``), e.g. ``../shared/data/scenes/lit_seed11``.
+- no ``--data``: the README's demo (``scripts/demo.py --recipe R``: render the synthetic data → training →
+  ``evaluate_depth.py``);
+- ``--data PATH``: train the recipe on an existing SCARED-layout dataset with its splits (``PATH/splits`` or
+  ``--splits DIR``: ``train_files.txt``, ``val_files.txt``, ``test_files.txt`` and ``gt_depths.npz``), e.g.
+  ``../shared/data/scenes/lit_seed11``.
 
 Both save ``weights_N`` after every epoch and evaluate every one of them (median-scaled AbsRel on the test
 split), so a run that learns and then degrades shows it. Options after ``--`` go to ``train.py`` (e.g.
@@ -20,9 +22,11 @@ split), so a run that learns and then degrades shows it. Options after ``--`` go
         --lr_milestones 20 --lambda_gc 0.1 --gc_start_epoch 20
     python benchmarks/learning_check.py --eval_run runs/NAME --data ../shared/data/scenes/lit_seed11  # no training
 
-Verdict: with ``--data``, the last epoch's AbsRel ≤ ``max_ratio`` × the constant-depth AbsRel of the test split
-and ≤ (1 + ``max_drop``) × the best epoch's; in the demo mode, trained ≤ ``max_ratio`` × untrained. Exit status 1
-on failure. Heavy (minutes to an hour on 2 CPU cores): a benchmark, not a unit test.
+Verdict: with ``--data``, the last epoch's AbsRel ≤ ``max_ratio`` × the reference AbsRel and ≤ (1 + ``max_drop``) ×
+the best epoch's, the reference being the zero-shot stand-in's (median scaling; ``standin``, max_ratio 0.85 by
+default, and the zero-shot itself ≤ ``zero_shot_ratio`` × the constant-depth AbsRel) or a constant depth map's
+(``random``, 0.8); in the demo mode, the demo's own verdict. Exit status 1 on failure. Heavy (minutes to an
+hour on 2 CPU cores): a benchmark, not a unit test.
 """
 
 from __future__ import annotations
@@ -46,9 +50,14 @@ from endoufm.io.npz_stream import NpzStreamReader  # noqa: E402
 from endoufm.options import add_evaluate_depth_options, new_parser, parse_options, unify_booleans  # noqa: E402
 from endoufm.training.run_folder import WEIGHTS_LAST, RunFolder, epoch_folders, weights_folders  # noqa: E402
 
-# the demo's recipe for the random-weight tiny ViT (scripts/demo.py, docs/training.md)
-RECIPE = ["--config", "configs/tiny.yaml", "--train_depth_encoder", "true", "--train_dpt", "true",
-          "--learning_rate", "3e-4"]
+RECIPES = {
+    # the paper's regime on the shipped stand-ins (docs/standin.md)
+    "standin": ["--config", "configs/tiny_standin.yaml"],
+    # the random-weight tiny ViT, trained whole (scripts/demo.py --recipe random, docs/training.md)
+    "random": ["--config", "configs/tiny.yaml", "--train_depth_encoder", "true", "--train_dpt", "true",
+               "--learning_rate", "3e-4"],
+}
+DEFAULT_MAX_RATIO = {"standin": 0.85, "random": 0.8}
 
 
 def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
@@ -82,6 +91,18 @@ def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Opti
     return results
 
 
+def zero_shot(config: str, data_path: str, eval_split: str, alignment: str) -> Dict[str, float]:
+    """The zero-shot Depth Anything stand-in of ``config`` (``evaluate_depth.py --baseline depth_anything``,
+    in-process) on the test split."""
+    from endoufm.evaluation.run_depth import run_depth_evaluation  # --help: no torch
+
+    argv = ["--config", config, "--baseline", "depth_anything", "--baseline_alignment", alignment,
+            "--data_path", data_path, "--eval_split", eval_split, "--num_threads", "1"]
+    cli = parse_options(argv, groups=("general", "data", "depth", "eval"), extra=add_evaluate_depth_options)
+    with contextlib.redirect_stdout(io.StringIO()):
+        return run_depth_evaluation(cli)
+
+
 def epoch_table(results: Dict[str, Dict[str, float]]) -> str:
     """A markdown table epoch → AbsRel (weights_init as 'init', weights_last as 'last')."""
     heads = [n.replace("weights_", "") for n in results]
@@ -98,10 +119,15 @@ def parse_args(argv):
         cut = argv.index("--")
         argv, train_extra = argv[:cut], argv[cut + 1:]
     p = new_parser(__doc__)
-    p.add_argument("--steps", type=int, default=450, help="training steps")
-    p.add_argument("--max_ratio", type=float, default=0.8,
-                   help="pass when the last AbsRel <= max_ratio x the constant-depth AbsRel (--data) or the "
-                        "untrained AbsRel (demo)")
+    p.add_argument("--recipe", default="standin", choices=sorted(RECIPES),
+                   help="standin: configs/tiny_standin.yaml on the shipped stand-ins; random: configs/tiny.yaml, "
+                        "the whole random depth network trained")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: the demo's)")
+    p.add_argument("--max_ratio", type=float, default=None,
+                   help="--data: pass when the last AbsRel <= max_ratio x the reference: the zero-shot stand-in "
+                        "(standin, default 0.85) or a constant depth map (random, default 0.8)")
+    p.add_argument("--zero_shot_ratio", type=float, default=0.8,
+                   help="--data, standin: the zero-shot AbsRel must also be <= this x the constant-depth AbsRel")
     p.add_argument("--max_drop", type=float, default=0.1,
                    help="--data: pass only when the last AbsRel <= (1 + max_drop) x the best epoch's")
     p.add_argument("--data", default=None,
@@ -113,7 +139,10 @@ def parse_args(argv):
     p.add_argument("--out", default="demo", help="folder for the data (demo mode) and the runs")
     p.add_argument("--fresh", action="store_true", help="demo: re-render the data and retrain from scratch")
     p.add_argument("--output_json", default=None, help="write the numbers and the verdict here")
-    return p, unify_booleans(p).parse_args(argv), train_extra
+    args = unify_booleans(p).parse_args(argv)
+    if args.max_ratio is None:
+        args.max_ratio = DEFAULT_MAX_RATIO[args.recipe]
+    return p, args, train_extra
 
 
 def check_demo(p, args, train_extra: List[str]) -> dict:
@@ -122,19 +151,17 @@ def check_demo(p, args, train_extra: List[str]) -> dict:
         p.error("--eval_run needs --data")
     from scripts import demo  # the demo (it loads torch): not at --help
 
-    demo_args = ["--steps", str(args.steps), "--out", args.out] + (["--fresh"] if args.fresh else [])
+    demo_args = ["--recipe", args.recipe, "--out", args.out] + (["--fresh"] if args.fresh else []) + \
+        (["--steps", str(args.steps)] if args.steps else [])
     if train_extra:
         p.error("options after -- are for --data mode (the demo trains its own recipe)")
     summary = demo.main(demo_args)
-    models = RunFolder(os.path.join(ROOT, args.out, "runs", "tiny")).models_dir  # an absolute --out stays
+    models = RunFolder(os.path.join(ROOT, args.out, "runs", demo.RECIPES[args.recipe]["model"])).models_dir
     per_epoch = evaluate_folders(models, None, None)
-    ratio = summary["abs_rel_trained"] / summary["abs_rel_untrained"]
-    passed = ratio <= args.max_ratio
-    summary.update(ratio=ratio, max_ratio=args.max_ratio, passed=bool(passed),
-                   abs_rel_per_epoch={k: v["abs_rel"] for k, v in per_epoch.items()})
+    verdict = summary["verdict"]
+    summary.update(passed=bool(verdict["passed"]), abs_rel_per_epoch={k: v["abs_rel"] for k, v in per_epoch.items()})
     print(epoch_table(per_epoch))
-    print(f"learning check: AbsRel ratio trained/untrained = {ratio:.3f} "
-          f"({'PASS' if passed else 'FAIL'}, threshold {args.max_ratio})")
+    print(demo.verdict_line(verdict))
     return summary
 
 
@@ -143,9 +170,10 @@ def train_on_data(args, data: str, splits: str, train_extra: List[str]) -> str:
     if args.eval_run:
         return os.path.abspath(args.eval_run)
     runs = os.path.abspath(os.path.join(ROOT, args.out, "runs"))
-    cmd = [sys.executable, "train.py", *RECIPE, "--dataset", "scared", "--layout", "af", "--data_path", data,
+    cmd = [sys.executable, "train.py", *RECIPES[args.recipe], "--dataset", "scared", "--layout", "af", "--data_path", data,
            "--split", splits, "--eval_split", splits, "--log_dir", runs, "--model_name", args.model_name,
-           "--max_steps", str(args.steps), "--num_epochs", "100000", "--lr_milestones",
+           "--max_steps", str(args.steps or 450), "--num_epochs", "100000", *(
+               ["--lr_milestones"] if args.recipe == "random" else []),
            "--save_frequency", "1", *train_extra]
     print("$ " + " ".join(cmd), flush=True)
     if subprocess.run(cmd, cwd=ROOT).returncode:
@@ -165,6 +193,13 @@ def check_data(args, train_extra: List[str]) -> dict:
     run_dir = train_on_data(args, data, splits, train_extra)
     constant = constant_depth_abs_rel(gt_file)
     print(f"constant depth: AbsRel {constant:.4f}; evaluating {run_dir}/models/weights_*", flush=True)
+    reference, zero_shots = constant, {}
+    if args.recipe == "standin":
+        config = RECIPES["standin"][1]
+        zero_shots = {a: zero_shot(config, data, splits, a)["abs_rel"] for a in ("median", "lstsq")}
+        reference = zero_shots["median"]
+        print(f"zero-shot stand-in: AbsRel {zero_shots['median']:.4f} (median), {zero_shots['lstsq']:.4f} "
+              f"(lstsq); {zero_shots['median'] / constant:.3f} x constant depth", flush=True)
     run = RunFolder(run_dir)
     per_epoch = evaluate_folders(run.models_dir, data, splits)
     epoch_names = [n for n in epoch_folders(run.models_dir) if n in per_epoch]  # in epoch order
@@ -174,8 +209,11 @@ def check_data(args, train_extra: List[str]) -> dict:
     last = per_epoch.get(WEIGHTS_LAST, per_epoch[epoch_names[-1]])["abs_rel"]
     best_name = min(epochs, key=epochs.get)
     best = epochs[best_name]
-    passed = last <= args.max_ratio * constant and last <= (1 + args.max_drop) * best
-    summary = {"data": data, "run": run_dir, "train_args": train_extra, "abs_rel_constant": constant,
+    passed = last <= args.max_ratio * reference and last <= (1 + args.max_drop) * best
+    if zero_shots:
+        passed = passed and zero_shots["median"] <= args.zero_shot_ratio * constant
+    summary = {"data": data, "run": run_dir, "recipe": args.recipe, "train_args": train_extra,
+               "abs_rel_constant": constant, "abs_rel_zero_shot": zero_shots, "abs_rel_reference": reference,
                "abs_rel_per_epoch": {k: v["abs_rel"] for k, v in per_epoch.items()}, "abs_rel_last": last,
                "best_epoch": best_name, "abs_rel_best": best, "max_ratio": args.max_ratio,
                "max_drop": args.max_drop, "passed": bool(passed)}
@@ -183,8 +221,9 @@ def check_data(args, train_extra: List[str]) -> dict:
         with open(run.best_json) as f:
             summary["selected"] = json.load(f)
     print(epoch_table(per_epoch))
-    print(f"learning check: last AbsRel {last:.4f} vs constant depth {constant:.4f} (ratio "
-          f"{last / constant:.3f}, threshold {args.max_ratio}) and best epoch {best_name} {best:.4f} "
+    what = "the zero-shot stand-in" if zero_shots else "constant depth"
+    print(f"learning check: last AbsRel {last:.4f} vs {what} {reference:.4f} (ratio "
+          f"{last / reference:.3f}, threshold {args.max_ratio}) and best epoch {best_name} {best:.4f} "
           f"(last/best {last / best:.3f}, threshold {1 + args.max_drop:.2f}): {'PASS' if passed else 'FAIL'}")
     return summary
 

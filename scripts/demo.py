@@ -1,23 +1,26 @@
 #!/usr/bin/env python
-"""The main job end to end on an embedded default, on 2 CPU cores in 13–15 min (measured: 919 s from a fresh
-clone, training 721–848 s of it; see the README):
+"""The paper in miniature, end to end, on 2 CPU cores in about 5 minutes (docs/training.md, "The demo"):
 
 1. render a small synthetic endoscopy dataset in SCARED's layout (``scripts/make_synthetic.py``), with its
    split files, depth GT (``gt_depths.npz``) and pose GT (``gt_poses_sequence1.npz``);
 2. make label maps for the mask-guided smoothness (SLIC superpixels stand in for SAM automatic masks here,
    as no SAM checkpoint ships with the code; ``scripts/generate_masks.py --method slic``);
-3. train the tiny configuration (``configs/tiny.yaml``: the paper's code paths at test size) with ``train.py``,
-   with the whole depth network trainable (``--train_depth_encoder true --train_dpt true``) at lr 3e-4
-   (×0.1 after epoch 7, ``--lr_milestones``): the
-   tiny ViT has random weights, so there are no pretrained features for the adapters alone to adapt (with
-   the frozen random ViT the depth stays at the constant-depth level after 300 steps, docs/training.md), and
-   with reflection-padded disparity heads (``--disp_head_padding reflect``: no line along the image border);
-4. evaluate depth (``evaluate_depth.py``) of the untrained weights, of the epoch the validation split selected
-   (``models/best.json``) and of the last weights, and pose (``evaluate_pose.py``) of the selected weights;
-   print the numbers, each labelled with the weights it belongs to, and write ``<out>/summary.md`` (metrics
-   tables, montages of a few frames, the trajectory plot): open it first.
+3. train ``configs/tiny_standin.yaml`` with ``train.py``: the paper's regime — the shipped stand-in foundation
+   models of ``pretrained/`` (``scripts/pretrain_standin.py``, docs/standin.md: pretrained on a source domain
+   unlike these frames) frozen; RVLoRA + Res-DSC + the disparity heads, the decomposition's adapters and
+   heads, the pose net and Φ_L training; the paper's losses with L_mes;
+4. evaluate depth (``evaluate_depth.py``) of the zero-shot Depth Anything stand-in (``--baseline
+   depth_anything``; median scaling, and least-squares scale-and-shift), of the epoch the validation split
+   selected (``models/best.json``) and of the last weights, and pose (``evaluate_pose.py``) of the selected
+   weights; print the numbers, each labelled, and the verdict (selected and last ≤ 0.85 × the zero-shot
+   AbsRel with median scaling, the paper's protocol), and write ``<out>/summary.md`` (metrics tables,
+   montages of a few frames, the trajectory plot): open it first.
 
-    python scripts/demo.py [--steps 450] [--out demo] [--fresh] [--num_threads 2]
+``--recipe random`` runs the previous releases' demo instead: ``configs/tiny.yaml`` with random weights and
+the whole depth network trained at lr 3e-4 (no pretrained features for adapters to adapt), compared with the
+untrained weights (its learning check: last ≤ 0.8 × untrained).
+
+    python scripts/demo.py [--steps N] [--out demo] [--fresh] [--num_threads 2] [--recipe standin|random]
 
 Every step is the same command a user runs; they are printed as they run.
 """
@@ -58,12 +61,29 @@ def run(cmd, quiet: bool = False, stage: str = "") -> None:
     print(f"[demo] {stage or cmd[1]}: {seconds:.0f} s", flush=True)
 
 
+RECIPES = {
+    # the paper's regime on the shipped stand-ins (docs/standin.md); schedule and lr from the config
+    "standin": {"config": "configs/tiny_standin.yaml", "model": "tiny_standin", "steps": 160, "extra": []},
+    # the previous releases' demo: random weights, so the whole depth network trains (docs/training.md)
+    "random": {"config": "configs/tiny.yaml", "model": "tiny", "steps": 450, "lr_milestones": [7],
+               "extra": ["--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4",
+                         # reflection-padded disparity heads: no 1-3 px line along the image border
+                         "--disp_head_padding", "reflect"]},
+}
+VERDICT_RATIO = {"standin": 0.85, "random": 0.8}
+"""The learning check: standin: selected and last ≤ 0.85 × the zero-shot AbsRel (median scaling);
+random: last ≤ 0.8 × the untrained weights' AbsRel."""
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     from endoufm.options import new_parser, unify_booleans
 
     p = new_parser(__doc__)
     p.add_argument("--out", default="demo", help="folder for the data and the run (under the repository)")
-    p.add_argument("--steps", type=int, default=450, help="training steps")
+    p.add_argument("--recipe", default="standin", choices=sorted(RECIPES),
+                   help="standin: configs/tiny_standin.yaml on the shipped stand-ins (the paper's regime); random: "
+                        "configs/tiny.yaml, random weights, the whole depth network trained")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: standin 160, random 450)")
     p.add_argument("--sequences", type=int, default=4, help="synthetic sequences (the last one is the test one)")
     p.add_argument("--frames", type=int, default=60, help="frames per synthetic sequence")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic data")
@@ -71,13 +91,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--summary_json", default=None, help="write the numbers to this JSON file")
     p.add_argument("--num_threads", type=int, default=0,
                    help="torch CPU threads of every step (train.py's --num_threads; 0 = torch's default)")
-    p.add_argument("--lr_milestones", type=int, nargs="+", default=[7],
-                   help="train.py's --lr_milestones: the learning rate is multiplied by 0.1 after each of these "
-                        "epochs (39 steps each): at a constant 3e-4 the depth formed by epoch 6 and then degraded "
-                        "(docs/training.md)")
+    p.add_argument("--lr_milestones", type=int, nargs="+", default=None,
+                   help="train.py's --lr_milestones (default: the config's for standin; 7 for random, where at "
+                        "a constant 3e-4 the depth formed by epoch 6 and then degraded, docs/training.md)")
     p.add_argument("--visualize_every", type=int, default=5,
                    help="pictures of every N-th test frame (evaluate_depth.py --visualize_every)")
-    return unify_booleans(p).parse_args(argv)
+    args = unify_booleans(p).parse_args(argv)
+    recipe = RECIPES[args.recipe]
+    args.steps = recipe["steps"] if args.steps is None else args.steps
+    args.lr_milestones = recipe.get("lr_milestones") if args.lr_milestones is None else args.lr_milestones
+    return args
 
 
 def main(argv=None) -> dict:
@@ -88,25 +111,32 @@ def main(argv=None) -> dict:
     start = time.time()
     data = make_data(args, out)
     threads = ["--num_threads", str(args.num_threads)] if args.num_threads > 0 else []
-    common = ["--config", "configs/tiny.yaml", "--data_path", data, "--split", os.path.join(data, "splits"),
-              "--eval_split", os.path.join(data, "splits"),
-              # random-weight tiny ViT: train it whole (the paper configs keep the pretrained ViT frozen)
-              "--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4",
-              # reflection-padded disparity heads: no 1-3 px line along the image border (docs/training.md)
-              "--disp_head_padding", "reflect", *threads]
+    recipe = RECIPES[args.recipe]
+    split = os.path.join(data, "splits")
+    common = ["--config", recipe["config"], "--data_path", data, "--split", split, "--eval_split", split,
+              *recipe["extra"], *threads]
     run_dir, weights = train(args, out, common)
     selected = os.path.basename(best_weights_folder(run_dir))  # models/best.json: the val split's choice
-    evaluated = ["weights_init", selected] + (["weights_last"] if selected != "weights_last" else [])
+    reference = ["zero_shot_median", "zero_shot_lstsq"] if args.recipe == "standin" else ["weights_init"]
+    evaluated = reference + [selected] + (["weights_last"] if selected != "weights_last" else [])
     labels = {"weights_init": "untrained (seeded initialisation)",
+              "zero_shot_median": "zero-shot Depth Anything stand-in (median scaling)",
+              "zero_shot_lstsq": "zero-shot stand-in (scale and shift, least squares)",
               selected: f"selected on val ({selected}, models/best.json)", "weights_last": "last (after all steps)"}
     if selected == "weights_last":
         labels[selected] = "selected on val = last (weights_last)"
-    results = {name: evaluate_depth(args, out, weights.get(name, os.path.join(run_dir, "models", name)), name,
-                                    threads) for name in evaluated}
+    results = {}
+    for name in evaluated:
+        if name.startswith("zero_shot_"):
+            results[name] = evaluate_baseline(args, out, recipe["config"], data, name, threads)
+        else:
+            results[name] = evaluate_depth(args, out, weights.get(name, os.path.join(run_dir, "models", name)),
+                                           name, threads)
     trajectory = os.path.join(out, "trajectory.png")
     pose = evaluate_pose(out, data, os.path.join(run_dir, "models", selected), selected, trajectory, threads)
     summary = summarize(args, results, pose, selected, start)
-    md = write_summary(out, evaluated, labels, results, pose, selected, trajectory, args.steps, summary["seconds"])
+    md = write_summary(out, evaluated, labels, results, pose, selected, trajectory, args.steps, summary["seconds"],
+                       recipe["config"], summary["verdict"])
     report(args, out, evaluated, labels, results, pose, selected, summary, md, trajectory)
     if args.summary_json:
         write_json(args.summary_json, summary, indent=2)
@@ -126,20 +156,24 @@ def make_data(args: argparse.Namespace, out: str) -> str:
 
 
 def train(args: argparse.Namespace, out: str, common: list):
-    """Stage 3: the untrained weights (the Trainer's seeded initialisation, kept outside the run folder, which a
-    rerun of the demo replaces), then ``train.py``. Returns (run folder, {"weights_init": its folder})."""
-    runs, model = os.path.join(out, "runs"), "tiny"
-    # torch loads here, after the options are parsed (--help stays fast)
-    from endoufm.checkpoints import NETWORK_NAMES, build_seeded, save_networks  # torch after parsing
-    from endoufm.options import apply_num_threads, parse_options
+    """Stage 3: with ``--recipe random`` the untrained weights first (the Trainer's seeded initialisation, kept
+    outside the run folder, which a rerun of the demo replaces); then ``train.py``. Returns (run folder,
+    {"weights_init": its folder} or {})."""
+    runs, model = os.path.join(out, "runs"), RECIPES[args.recipe]["model"]
+    weights = {}
+    if args.recipe == "random":
+        # torch loads here, after the options are parsed (--help stays fast)
+        from endoufm.checkpoints import NETWORK_NAMES, build_seeded, save_networks  # torch after parsing
+        from endoufm.options import apply_num_threads, parse_options
 
-    opts = parse_options(common + ["--log_dir", runs, "--model_name", model])
-    apply_num_threads(opts)
-    weights = {"weights_init": os.path.join(out, "weights_init")}
-    save_networks(weights["weights_init"], build_seeded(opts, NETWORK_NAMES), opts)
+        opts = parse_options(common + ["--log_dir", runs, "--model_name", model])
+        apply_num_threads(opts)
+        weights = {"weights_init": os.path.join(out, "weights_init")}
+        save_networks(weights["weights_init"], build_seeded(opts, NETWORK_NAMES), opts)
     epochs = 1000  # --max_steps ends the run
+    milestones = ["--lr_milestones", *map(str, args.lr_milestones)] if args.lr_milestones else []
     run([sys.executable, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps",
-         str(args.steps), "--num_epochs", str(epochs), "--lr_milestones", *map(str, args.lr_milestones),
+         str(args.steps), "--num_epochs", str(epochs), *milestones,
          "--overwrite"],  # a rerun starts afresh
         stage="3 training")
     return os.path.join(runs, model), weights
@@ -151,6 +185,18 @@ def evaluate_depth(args: argparse.Namespace, out: str, folder: str, name: str, t
     run([sys.executable, "evaluate_depth.py", "--load_weights_folder", folder, "--output_json", js,
          "--visualize_dir", os.path.join(out, f"vis_{name}"), "--visualize_every", str(args.visualize_every),
          *threads], quiet=name == "weights_init", stage="4 depth evaluation")
+    with open(js) as f:
+        return json.load(f)
+
+
+def evaluate_baseline(args: argparse.Namespace, out: str, config: str, data: str, name: str, threads: list) -> dict:
+    """Stage 4 for the zero-shot stand-in: ``evaluate_depth.py --baseline depth_anything`` with the config's
+    checkpoint, encoder and input size, aligned as ``name`` says (median | lstsq); returns its summary JSON."""
+    js = os.path.join(out, f"depth_{name}.json")
+    alignment = name.rsplit("_", 1)[1]
+    run([sys.executable, "evaluate_depth.py", "--config", config, "--baseline", "depth_anything",
+         "--baseline_alignment", alignment, "--data_path", data, "--eval_split", os.path.join(data, "splits"),
+         "--output_json", js, *threads], quiet=True, stage="4 depth evaluation")
     with open(js) as f:
         return json.load(f)
 
@@ -167,17 +213,29 @@ def evaluate_pose(out: str, data: str, folder: str, selected: str, trajectory: s
         return json.load(f)
 
 
+def verdict(args: argparse.Namespace, results: dict, selected: str) -> dict:
+    """The learning check (``VERDICT_RATIO``): the ratios of the trained weights' AbsRel to the reference's."""
+    bar = VERDICT_RATIO[args.recipe]
+    reference = "zero_shot_median" if args.recipe == "standin" else "weights_init"
+    ref = results[reference]["abs_rel"]
+    ratios = {"last": results["weights_last"]["abs_rel"] / ref, "selected": results[selected]["abs_rel"] / ref}
+    checked = ("last", "selected") if args.recipe == "standin" else ("last",)
+    passed = all(ratios[k] <= bar for k in checked)
+    return {"reference": reference, "bar": bar, "checked": list(checked),
+            "ratio_last": round(ratios["last"], 4), "ratio_selected": round(ratios["selected"], 4),
+            "passed": passed}
+
+
 def summarize(args: argparse.Namespace, results: dict, pose: dict, selected: str, start: float) -> dict:
     """The demo's numbers (``--summary_json``)."""
-    return {
-        "steps": args.steps,
-        "selected_weights": selected,
-        "abs_rel_untrained": results["weights_init"]["abs_rel"],
-        "abs_rel_selected": results[selected]["abs_rel"],
-        "abs_rel_trained": results["weights_last"]["abs_rel"],   # the last weights (the learning check's number)
-        "a1_untrained": results["weights_init"]["a1"],
-        "a1_selected": results[selected]["a1"],
-        "a1_trained": results["weights_last"]["a1"],
+    summary = {"recipe": args.recipe, "steps": args.steps, "selected_weights": selected}
+    for name, key in (("weights_init", "untrained"), ("zero_shot_median", "zero_shot_median"),
+                      ("zero_shot_lstsq", "zero_shot_lstsq"), (selected, "selected"), ("weights_last", "trained")):
+        if name in results:
+            summary[f"abs_rel_{key}"] = results[name]["abs_rel"]   # trained = the last weights
+            summary[f"a1_{key}"] = results[name]["a1"]
+    summary.update({
+        "verdict": verdict(args, results, selected),
         "pose_weights": selected,
         "ate_mean_mm": pose["ate_mean"],
         "ate_mean": pose["ate_mean"],
@@ -185,15 +243,26 @@ def summarize(args: argparse.Namespace, results: dict, pose: dict, selected: str
         "direction_cosine_median": pose["direction_cosine_median"],
         "seconds": round(time.time() - start, 1),
         "stage_seconds": dict(STAGE_SECONDS),
-    }
+    })
+    return summary
+
+
+def verdict_line(v: dict) -> str:
+    what = " and ".join(v["checked"])
+    ratios = ", ".join(f"{k} {v['ratio_' + k]:.2f}" for k in v["checked"])
+    reference = "the zero-shot AbsRel (median scaling)" if v["reference"] == "zero_shot_median" else \
+        "the untrained AbsRel"
+    return (f"learning check ({what} ≤ {v['bar']} × {reference}): {ratios}: "
+            f"{'passes' if v['passed'] else 'FAILS'}")
 
 
 def report(args, out, evaluated, labels, results, pose, selected, summary, md, trajectory) -> None:
     """The numbers on the terminal, each labelled with the weights it belongs to, and where to look."""
-    print("\n== EndoUFM demo (synthetic data, configs/tiny.yaml) ==")
-    print(f"median-scaled AbsRel / delta<1.25 on the synthetic test split after {args.steps} steps:")
+    print(f"\n== EndoUFM demo (synthetic data, {RECIPES[args.recipe]['config']}) ==")
+    print(f"AbsRel / delta<1.25 on the synthetic test split after {args.steps} steps:")
     for name in evaluated:
-        print(f"  {labels[name]:48s} AbsRel {results[name]['abs_rel']:.4f}   delta<1.25 {results[name]['a1']:.3f}")
+        print(f"  {labels[name]:52s} AbsRel {results[name]['abs_rel']:.4f}   delta<1.25 {results[name]['a1']:.3f}")
+    print(verdict_line(summary["verdict"]))
     print(f"pose of the selected weights ({selected}): 5-frame ATE {pose['ate_mean']:.4f} mm, trajectory RMSE "
           f"{pose['trajectory_rmse']:.3f} mm, direction cosine {summary['direction_cosine_median']:.3f}")
     print("time per stage: " + ", ".join(f"{k[2:]} {v:.0f} s" for k, v in STAGE_SECONDS.items())
@@ -204,18 +273,21 @@ def report(args, out, evaluated, labels, results, pose, selected, summary, md, t
 
 
 def write_summary(out: str, evaluated, labels, results, pose, selected: str, trajectory: str, steps: int,
-                  seconds: float) -> str:
-    """``<out>/summary.md``: the depth table of every evaluated weights folder, the pose numbers (mm), the
-    montages of the selected weights' best / median / worst visualised frames and the trajectory plot."""
+                  seconds: float, config: str = "configs/tiny_standin.yaml", check: dict = None) -> str:
+    """``<out>/summary.md``: the depth table of every evaluated weights folder (and the zero-shot stand-in), the
+    learning check, the pose numbers (mm), the montages of the selected weights' best / median / worst
+    visualised frames and the trajectory plot."""
     timing = ", ".join(f"{k[2:]} {v:.0f} s" for k, v in STAGE_SECONDS.items())
-    lines = ["# EndoUFM demo", "", f"Synthetic data, `configs/tiny.yaml`, {steps} training steps, {seconds} s "
+    lines = ["# EndoUFM demo", "", f"Synthetic data, `{config}`, {steps} training steps, {seconds} s "
              f"({timing}).",
-             "", "## Depth (synthetic test split, median scaling; RMSE in mm)", "",
+             "", "## Depth (synthetic test split, median scaling unless said; RMSE in mm)", "",
              "| weights | Abs Rel | Sq Rel | RMSE | δ<1.25 | images |", "|---|---|---|---|---|---|"]
     for name in evaluated:
         r = results[name]
         lines.append(f"| {labels[name]} | {r['abs_rel']:.4f} | {r['sq_rel']:.4f} | {r['rmse']:.3f} | {r['a1']:.3f} "
                      f"| {r['num_images']} |")
+    if check:
+        lines += ["", verdict_line(check) + "."]
     lines += ["", f"## Pose ({selected}, test sequence)", "",
               f"5-frame ATE {pose['ate_mean']:.4f} ± {pose['ate_std']:.4f} mm, RE {pose['re_mean']:.4f} rad, "
               f"trajectory RMSE (Sim(3)-aligned) {pose['trajectory_rmse']:.3f} mm, median translation-direction "
@@ -226,8 +298,7 @@ def write_summary(out: str, evaluated, labels, results, pose, selected: str, tra
     picked = _picked_montages(vis)
     for title, path in picked:
         lines += [f"### {title}", "", f"![{title}]({os.path.relpath(path, out)})", ""]
-    lines += ["Every visualised frame: `vis_<weights>/NNNNN_montage.png` (and `vis_<weights>/summary.md`); the "
-              "untrained model's for comparison in `vis_weights_init/`."]
+    lines += ["Every visualised frame: `vis_<weights>/NNNNN_montage.png` (and `vis_<weights>/summary.md`)."]
     return write_text(os.path.join(out, "summary.md"), "\n".join(lines) + "\n")
 
 

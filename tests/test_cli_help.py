@@ -33,6 +33,8 @@ EXPECTED_GROUPS = {
     "scripts/make_synthetic.py": [],
     "scripts/prepare_scared.py": [],
     "scripts/scale_robustness.py": [],
+    "scripts/pretrain_standin.py": [],
+    "benchmarks/ablations_miniature.py": [],
     "benchmarks/bench_inference.py": TRAINING + ["inference benchmark"],
     "benchmarks/bench_train_step.py": TRAINING + ["benchmark"],
     "benchmarks/learning_check.py": [],

@@ -38,14 +38,18 @@ from . import export_gt_depths  # the package's GT export (datasets/__init__.py 
 from .scared import SCARED_K, SCAREDDataset, export_gt_poses
 from .splits import read_split_file, write_split_file
 
-__all__ = ["make_synthetic_dataset", "SurfaceScene", "make_texture", "render_view", "camera_path"]
+__all__ = ["make_synthetic_dataset", "SurfaceScene", "make_texture", "render_view", "camera_path", "first_hit",
+           "periodic_lookup", "periodic_noise", "HEIGHT_PERIOD_MM", "TISSUE_OCTAVES",
+           "rot_x", "rot_z", "LOOK_DOWN"]
 
 _TEXTURE_PERIOD_MM = 256.0  # the albedo / wetness textures repeat every 256 mm
-_HEIGHT_PERIOD_MM = 512.0  # the heightfield repeats every 512 mm
+HEIGHT_PERIOD_MM = 512.0  # the heightfield repeats every 512 mm
 _COARSE_TEXEL_MM = 2.0
 _NUM_SAMPLES = 20  # ray-march samples between the heightfield's envelope planes
 _REFINE_STEPS = 6
 _REMAP_COLS = 1024
+TISSUE_OCTAVES = ((150.0, 0.10), (60.0, 0.12), (25.0, 0.10), (10.0, 0.06))
+"""(wavelength mm, RMS slope) of the heightfield's noise octaves: the tissue-like folds of the target scenes."""
 LIGHTING = ("endoscope", "uniform")
 """``endoscope``: the light at the camera centre, inverse-square falloff, wet specular highlights (default);
 ``uniform``: the same Lambertian shading with neither falloff nor highlights (a control for the lighting)."""
@@ -56,7 +60,7 @@ LIGHTING = ("endoscope", "uniform")
 # --------------------------------------------------------------------------------------------------
 
 
-def _periodic_noise(rng: np.random.Generator, size: int, feature_texels: float) -> np.ndarray:
+def periodic_noise(rng: np.random.Generator, size: int, feature_texels: float) -> np.ndarray:
     """Periodic smooth noise (Gaussian-filtered white noise in the Fourier domain), zero mean, unit std."""
     white = rng.standard_normal((size, size)).astype(np.float32)
     fy = np.fft.fftfreq(size)[:, None]
@@ -103,7 +107,7 @@ def make_texture(rng: np.random.Generator, texel_mm: float = 0.25) -> Tuple[np.n
     size = int(round(_TEXTURE_PERIOD_MM / texel_mm))
 
     def noise(feature_mm: float) -> np.ndarray:
-        return _periodic_noise(rng, size, feature_mm / texel_mm)
+        return periodic_noise(rng, size, feature_mm / texel_mm)
 
     fine, mid, large, fat = noise(0.5), noise(2.5), noise(15.0), noise(10.0)
     base = np.array([0.62, 0.22, 0.20], np.float32) * rng.uniform(0.85, 1.15, 3).astype(np.float32)
@@ -146,26 +150,28 @@ class SurfaceScene:
         return float(self.height.min()), float(self.height.max())
 
     @classmethod
-    def random(cls, rng: np.random.Generator, texel_mm: float = 0.25) -> "SurfaceScene":
-        """Folds of ~10–150 mm (periodic noise octaves, RMS slope ~0.1 each); texture texel ``texel_mm``."""
+    def random(cls, rng: np.random.Generator, texel_mm: float = 0.25,
+               octaves: Tuple[Tuple[float, float], ...] = TISSUE_OCTAVES) -> "SurfaceScene":
+        """Folds from ``octaves`` ((wavelength mm, RMS slope) of periodic noise; default ~10–150 mm, slope ~0.1
+        each); texture texel ``texel_mm``."""
         # texel sizes divide the periods exactly, so shifting the camera by 512 mm changes nothing
         texel_mm = _TEXTURE_PERIOD_MM / max(8, int(round(_TEXTURE_PERIOD_MM / texel_mm)))
         h_texel = 2.0 * texel_mm
-        size = int(round(_HEIGHT_PERIOD_MM / h_texel))
+        size = int(round(HEIGHT_PERIOD_MM / h_texel))
         height = np.zeros((size, size), np.float32)
-        for wavelength_mm, slope in ((150.0, 0.10), (60.0, 0.12), (25.0, 0.10), (10.0, 0.06)):
+        for wavelength_mm, slope in octaves:
             feature = wavelength_mm / (2 * np.pi) / h_texel
             amplitude = slope * wavelength_mm / (2 * np.pi) * rng.uniform(0.7, 1.3)
-            height += np.float32(amplitude) * _periodic_noise(rng, size, feature)
+            height += np.float32(amplitude) * periodic_noise(rng, size, feature)
         grad_x = (np.roll(height, -1, axis=1) - np.roll(height, 1, axis=1)) / (2 * h_texel)
         grad_y = (np.roll(height, -1, axis=0) - np.roll(height, 1, axis=0)) / (2 * h_texel)
         albedo, wet = make_texture(rng, texel_mm)
-        coarse = 1.0 + 0.12 * np.stack([_periodic_noise(rng, 256, 20.0) for _ in range(3)], -1)
+        coarse = 1.0 + 0.12 * np.stack([periodic_noise(rng, 256, 20.0) for _ in range(3)], -1)
         return cls(height, grad_x.astype(np.float32), grad_y.astype(np.float32), h_texel, albedo, wet,
                    texel_mm, coarse.astype(np.float32))
 
 
-def _lookup(grid: np.ndarray, x: np.ndarray, y: np.ndarray, texel_mm: float) -> np.ndarray:
+def periodic_lookup(grid: np.ndarray, x: np.ndarray, y: np.ndarray, texel_mm: float) -> np.ndarray:
     """Bilinear periodic lookup of ``grid`` at scene positions ``x``, ``y`` (mm, 1-D) → ``len(x)`` values."""
     scale = np.float32(1.0 / texel_mm)
     n = x.shape[0]
@@ -179,17 +185,17 @@ def _lookup(grid: np.ndarray, x: np.ndarray, y: np.ndarray, texel_mm: float) -> 
     return out.reshape((rows * _REMAP_COLS,) + grid.shape[2:])[:n]
 
 
-def _rot_x(a: float) -> np.ndarray:
+def rot_x(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
-def _rot_z(a: float) -> np.ndarray:
+def rot_z(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-_LOOK_DOWN = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # camera x, y, z axes in the scene frame
+LOOK_DOWN = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # camera x, y, z axes in the scene frame
 
 
 def camera_path(rng: np.random.Generator, num_frames: int, speed_mm: float = 2.5) -> List[np.ndarray]:
@@ -212,7 +218,7 @@ def camera_path(rng: np.random.Generator, num_frames: int, speed_mm: float = 2.5
         yaw = yaw0 + 0.35 * np.sin(w[3] * t + p[3])
         tilt = tilt0 + np.deg2rad(4.0) * np.sin(w[4] * t + p[4])
         roll = np.deg2rad(3.0) * np.sin(w[5] * t + p[5])
-        R = _rot_z(yaw) @ _LOOK_DOWN @ _rot_x(tilt) @ _rot_z(roll)
+        R = rot_z(yaw) @ LOOK_DOWN @ rot_x(tilt) @ rot_z(roll)
         pose = np.eye(4)
         pose[:3, :3] = R
         pose[:3, 3] = (position[0], position[1], height)
@@ -245,16 +251,16 @@ def render_view(scene: SurfaceScene, cam_to_scene: np.ndarray, rays: np.ndarray,
     h, w = rays.shape[:2]
     R = cam_to_scene[:3, :3].astype(np.float32)
     o = cam_to_scene[:3, 3].astype(np.float32)
-    o[:2] = np.mod(o[:2], _HEIGHT_PERIOD_MM)  # every texture and the heightfield repeat every 512 mm
+    o[:2] = np.mod(o[:2], HEIGHT_PERIOD_MM)  # every texture and the heightfield repeat every 512 mm
     d = rays.reshape(-1, 3) @ R.T  # scene-frame directions; the ray parameter is the camera depth
-    depth, found = _first_hit(scene, o, d)
+    depth, found = first_hit(scene, o, d)
     rgb = _shade(scene, o, d, depth, found, rng, lighting)
     image = np.round(rgb.reshape(h, w, 3) * 255.0).astype(np.uint8)
     points = (rays * depth.reshape(h, w, 1)).astype(np.float32)
     return image, points
 
 
-def _first_hit(scene: SurfaceScene, o: np.ndarray, d: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def first_hit(scene: SurfaceScene, o: np.ndarray, d: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """(camera depth of each ray's first hit, NaN for none; whether it hit): ``_NUM_SAMPLES`` samples between
     the envelope planes bracket the first sign change, ``_REFINE_STEPS`` of regula falsi refine it."""
     n = d.shape[0]
@@ -262,7 +268,7 @@ def _first_hit(scene: SurfaceScene, o: np.ndarray, d: np.ndarray) -> Tuple[np.nd
 
     def F(t: np.ndarray, idx: Optional[np.ndarray] = None) -> np.ndarray:  # > 0 above the surface
         ddx, ddy, ddz = (dx, dy, dz) if idx is None else (dx[idx], dy[idx], dz[idx])
-        surface = _lookup(scene.height, o[0] + t * ddx, o[1] + t * ddy, scene.height_texel_mm)
+        surface = periodic_lookup(scene.height, o[0] + t * ddx, o[1] + t * ddy, scene.height_texel_mm)
         return o[2] + t * ddz - surface
 
     down = np.minimum(dz, -1e-6)
@@ -306,8 +312,8 @@ def _shade(scene: SurfaceScene, o: np.ndarray, d: np.ndarray, depth: np.ndarray,
     n = d.shape[0]
     p = o[None, :] + np.nan_to_num(depth)[:, None] * d
     px, py = p[:, 0].copy(), p[:, 1].copy()
-    gx = _lookup(scene.grad_x, px, py, scene.height_texel_mm)
-    gy = _lookup(scene.grad_y, px, py, scene.height_texel_mm)
+    gx = periodic_lookup(scene.grad_x, px, py, scene.height_texel_mm)
+    gy = periodic_lookup(scene.grad_y, px, py, scene.height_texel_mm)
     normal = np.stack([-gx, -gy, np.ones(n, np.float32)], 1)
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     to_light = o[None, :] - p
@@ -315,9 +321,9 @@ def _shade(scene: SurfaceScene, o: np.ndarray, d: np.ndarray, depth: np.ndarray,
     to_light /= np.maximum(dist, 1e-6)
     cos = np.clip(np.sum(normal * to_light, 1), 0.0, 1.0)
 
-    albedo = _lookup(scene.albedo, px, py, scene.texel_mm)
-    albedo = albedo * _lookup(scene.coarse, px, py, _COARSE_TEXEL_MM)
-    wet = _lookup(scene.wetness, px, py, scene.texel_mm)
+    albedo = periodic_lookup(scene.albedo, px, py, scene.texel_mm)
+    albedo = albedo * periodic_lookup(scene.coarse, px, py, _COARSE_TEXEL_MM)
+    wet = periodic_lookup(scene.wetness, px, py, scene.texel_mm)
 
     if lighting not in LIGHTING:
         raise ValueError(f"render_view: lighting must be one of {LIGHTING}, got {lighting!r}")

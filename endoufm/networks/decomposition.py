@@ -34,7 +34,7 @@ __all__ = ["DECOMP_DPT_PRESETS", "DECODER_TRAIN_MODES", "INPUT_RESIZE_MODES", "D
            "TokenResDSC", "DecompositionNet"]
 
 # SAM encoder preset -> DPT preset of the matching depth network
-DECOMP_DPT_PRESETS: Dict[str, str] = {"sam_vit_b": "vitb", "tiny": "tiny"}
+DECOMP_DPT_PRESETS: Dict[str, str] = {"sam_vit_b": "vitb", "tiny": "tiny", "standin": "standin"}
 DECODER_TRAIN_MODES = ("heads", "all")
 INPUT_RESIZE_MODES = ("reference", "direct")
 DEPTH_PATCH, DEPTH_TOKEN_STRIDE = 14, 16  # depth net: 14-px patches on a grid of one token per 16 input px

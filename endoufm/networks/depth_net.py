@@ -38,6 +38,7 @@ V2_TAPS: Dict[str, Tuple[int, ...]] = {
     "vitb": (2, 5, 8, 11),
     "vitl": (4, 11, 17, 23),
     "tiny": (0, 1, 2, 3),
+    "standin": (1, 2, 4, 5),
 }
 
 # --adapter_targets → linear layers of every ViT block

@@ -27,6 +27,7 @@ DPT_PRESETS: Dict[str, Tuple[int, Tuple[int, int, int, int]]] = {
     "vitb": (128, (96, 192, 384, 768)),
     "vitl": (256, (256, 512, 1024, 1024)),
     "tiny": (16, (8, 16, 32, 64)),
+    "standin": (32, (32, 64, 128, 128)),
 }
 
 

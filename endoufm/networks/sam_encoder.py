@@ -72,6 +72,9 @@ SAM_PRESETS: Dict[str, SAMEncoderConfig] = {
     # test-size model on the same code paths (windowed + global blocks, rel-pos, neck)
     "tiny": SAMEncoderConfig(embed_dim=64, depth=4, num_heads=2, window_size=4, global_attn_indexes=(1, 3),
                              pretrain_img_size=128, out_chans=32),
+    # the stand-in MedSAM of scripts/pretrain_standin.py (docs/standin.md)
+    "standin": SAMEncoderConfig(embed_dim=96, depth=6, num_heads=3, window_size=4, global_attn_indexes=(2, 5),
+                                pretrain_img_size=128, out_chans=32),
 }
 
 

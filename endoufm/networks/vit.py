@@ -54,6 +54,8 @@ VIT_PRESETS: Dict[str, ViTConfig] = {
     "vitl": ViTConfig(dim=1024, depth=24, heads=16),
     # test-size model on the same code path (pos-embed still 1 + 37×37)
     "tiny": ViTConfig(dim=64, depth=4, heads=2),
+    # the stand-in Depth Anything of scripts/pretrain_standin.py (docs/standin.md)
+    "standin": ViTConfig(dim=128, depth=6, heads=4),
 }
 
 

@@ -84,8 +84,9 @@ def add_training_data_options(p: argparse.ArgumentParser) -> None:
 
 def add_backbone_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("Depth Anything backbone")
-    g.add_argument("--depth_encoder", type=str, default="vitb", choices=["vits", "vitb", "vitl", "tiny"],
-                   help="DINOv2 ViT size of the Depth Anything depth network ('tiny' = test-size model)")
+    g.add_argument("--depth_encoder", type=str, default="vitb", choices=["vits", "vitb", "vitl", "tiny", "standin"],
+                   help="DINOv2 ViT size of the Depth Anything depth network ('tiny' = test-size model, 'standin' = the "
+                        "shipped stand-in's size, docs/standin.md)")
     g.add_argument("--depth_anything_version", type=str, default="v1", choices=["v1", "v2"],
                    help="v1 taps the last 4 blocks, v2 the blocks its checkpoints expect (2,5,8,11 for S/B)")
     g.add_argument("--depth_anything_ckpt", type=str, default=None,
@@ -131,8 +132,9 @@ def add_finetuning_options(p: argparse.ArgumentParser) -> None:
 
 def add_decomposition_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("decomposition network")
-    g.add_argument("--decomp_encoder", type=str, default="sam_vit_b", choices=["sam_vit_b", "tiny"],
-                   help="SAM image encoder of the decomposition network ('tiny' = test-size model)")
+    g.add_argument("--decomp_encoder", type=str, default="sam_vit_b", choices=["sam_vit_b", "tiny", "standin"],
+                   help="SAM image encoder of the decomposition network ('tiny' = test-size model, 'standin' = the "
+                        "shipped stand-in's size, docs/standin.md)")
     g.add_argument("--medsam_ckpt", type=str, default=None,
                    help="MedSAM (medsam_vit_b.pth) or SAM ViT-B checkpoint; none = random weights")
     g.add_argument("--decomp_adapter", type=str, default="rvlora",

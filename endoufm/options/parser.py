@@ -18,7 +18,8 @@ from .checks import OptionsError, check_options
 from .groups import GROUPS, TRAIN_GROUPS, parse_bool
 
 __all__ = ["HelpFormatter", "BOOL_METAVAR", "unify_booleans", "new_parser", "build_parser", "load_config_file",
-           "parse_options", "options_from_dict", "list_options", "known_actions"]
+           "parse_options", "options_from_dict", "list_options", "known_actions", "resolve_config_path",
+           "CONFIG_PATH_SUFFIX"]
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -137,9 +138,33 @@ def _convert(action: argparse.Action, value: Any, where: str) -> Any:
     return one(value)
 
 
+CONFIG_PATH_SUFFIX = "_ckpt"
+"""Options whose names end so are file paths: a config file's relative value is resolved by
+:func:`resolve_config_path`."""
+
+
+def resolve_config_path(config_path: str, value: str) -> str:
+    """A relative checkpoint path written in a config file, looked up in the config's folder and then in each
+    folder above it (so ``configs/x.yaml`` can name ``pretrained/y.pth`` relative to the repository root, from
+    any working directory); the first folder that holds it wins. Absolute paths, and relative ones found
+    nowhere, are returned unchanged (the loader then names the missing file)."""
+    if not value or os.path.isabs(value):
+        return value
+    folder = os.path.dirname(os.path.abspath(config_path))
+    while True:
+        candidate = os.path.join(folder, value)
+        if os.path.exists(candidate):
+            return os.path.normpath(candidate)
+        parent = os.path.dirname(folder)
+        if parent == folder:
+            return value
+        folder = parent
+
+
 def load_config_file(path: str, parser: argparse.ArgumentParser) -> Dict[str, Any]:
     """Read a YAML config and check every key against ``parser``'s options.
 
+    Relative ``*_ckpt`` paths are resolved by :func:`resolve_config_path`.
     Raises ``OptionsError`` naming the file and the key for an unknown key or a bad value. A config may
     hold options of groups the parser does not have (a training config read by an evaluation script):
     those are returned under the key ``"__other__"`` and not applied.
@@ -161,6 +186,8 @@ def load_config_file(path: str, parser: argparse.ArgumentParser) -> Dict[str, An
         key = str(key).lstrip("-").replace("-", "_")
         if key == "config":
             raise OptionsError(f"{path}: a config file cannot name another config (key 'config')")
+        if key.endswith(CONFIG_PATH_SUFFIX) and isinstance(value, str):
+            value = resolve_config_path(path, value)
         if key in known:
             out[key] = _convert(known[key], value, f"{path}: option '{key}'")
         elif key in all_known:

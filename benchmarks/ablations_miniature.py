@@ -1,0 +1,156 @@
+#!/usr/bin/env python
+"""The paper's ablations in miniature: each row trains ``configs/tiny_standin.yaml`` (the paper's regime on the
+shipped stand-ins, docs/standin.md) with the row's overlay on one SCARED-layout dataset, for every seed, and
+evaluates the last and the val-selected weights (median-scaled AbsRel on the test split), beside the zero-shot
+stand-in; it records each run's trainable parameter count and time. docs/experiments.md ("The paper's tables in
+miniature") has the table this wrote and how to read it.
+
+    python scripts/demo.py --out demo --steps 1      # once: the demo's data (or any SCARED-layout folder)
+    python benchmarks/ablations_miniature.py --data demo/data --steps 160 --seeds 1 2 \\
+        --output_json ablations_miniature.json [--rows endoufm lora rank2 ...] [--num_threads 2]
+
+Rows (``ROWS``): the PEFT method of the depth ViT (frozen = no adapter, LoRA, VeRA, DV-LoRA, RVLoRA = EndoUFM),
+the rank (2 / 4 / 8), Res-DSC off, L_mes off, the random decomposition encoder instead of the MedSAM stand-in,
+and full fine-tuning of the depth ViT and DPT. The overlays are the paper ablations' own (``configs/ablations/``)
+where one exists; DV-LoRA's switch is scaled as the run is (a third of the steps, EndoDAC's 20,000 of ~57,000).
+Heavy (minutes per run on 2 CPU cores): a benchmark, not a test. Results are appended run by run to
+``--output_json`` (a rerun skips the runs already there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from typing import Dict, List
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from endoufm.io.atomic import write_json  # noqa: E402
+
+CONFIG = "configs/tiny_standin.yaml"
+
+
+def _overlay(name: str) -> List[str]:
+    return ["--config", f"configs/ablations/{name}.yaml"]
+
+
+def rows(steps: int) -> Dict[str, List[str]]:
+    """Row name → the train.py options added to ``CONFIG``."""
+    return {
+        "endoufm": [],                                             # RVLoRA r4 + Res-DSC + MedSAM stand-in + L_mes
+        "frozen": ["--depth_adapter", "none"],                     # PEFT: none (the ViT frozen, Res-DSC kept)
+        "lora": _overlay("lora"),
+        "vera": _overlay("vera"),
+        "dvlora": _overlay("dvlora") + ["--dvlora_warmup_steps", str(max(1, steps // 3))],
+        "rank2": _overlay("rank2"),
+        "rank8": _overlay("rank8"),
+        "no_res_dsc": ["--res_dsc_blocks"],
+        "no_mes": _overlay("no_mes"),
+        "random_decomposition_encoder": ["--medsam_ckpt", ""],    # the SAM ViT with random weights
+        "full_finetuning": ["--train_depth_encoder", "true", "--train_dpt", "true", "--depth_adapter", "none"],
+    }
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    from endoufm.options import new_parser
+
+    p = new_parser(__doc__)
+    p.add_argument("--data", required=True, help="SCARED-layout dataset with splits/ (train, val, test, gt_depths)")
+    p.add_argument("--steps", type=int, default=160, help="training steps per run")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="training seeds (train.py --seed)")
+    p.add_argument("--rows", nargs="+", default=None, help="rows to run (default: all)")
+    p.add_argument("--out", default="/tmp/ablations_miniature", help="folder for the run folders")
+    p.add_argument("--num_threads", type=int, default=2)
+    p.add_argument("--output_json", required=True)
+    return p.parse_args(argv)
+
+
+def _json_out(cmd: List[str], path: str) -> dict:
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if out.returncode:
+        raise SystemExit(f"ablations_miniature: failed ({out.returncode}): {' '.join(cmd)}\n{out.stdout[-2000:]}"
+                         f"{out.stderr[-2000:]}")
+    with open(path) as f:
+        return json.load(f)
+
+
+def trainable_parameters(weights: str) -> int:
+    """Trainable tensors' element count of a weights folder's networks, rebuilt from its options."""
+    from endoufm.checkpoints import load_networks  # torch: kept out of --help
+
+    _, nets = load_networks(weights, ("depth", "decomposition", "pose", "adjust"))
+    return int(sum(p.numel() for net in nets.values() for p in net.trainable_parameters()))
+
+
+def run_one(args, name: str, extra: List[str], seed: int) -> dict:
+    data = os.path.abspath(args.data)
+    split = os.path.join(data, "splits")
+    model = f"{name}_seed{seed}"
+    runs = os.path.abspath(args.out)
+    start = time.time()
+    cmd = [sys.executable, "train.py", "--config", CONFIG, *extra, "--data_path", data, "--split", split,
+           "--eval_split", split, "--log_dir", runs, "--model_name", model, "--max_steps", str(args.steps),
+           "--num_epochs", "1000", "--seed", str(seed), "--num_threads", str(args.num_threads), "--overwrite"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if out.returncode:
+        raise SystemExit(f"ablations_miniature: training failed: {' '.join(cmd)}\n{out.stderr[-3000:]}")
+    seconds = time.time() - start
+    from endoufm.training.run_folder import best_weights_folder  # torch-free, but after parsing
+
+    models = os.path.join(runs, model, "models")
+    result = {"row": name, "seed": seed, "options": extra, "steps": args.steps, "train_seconds": round(seconds, 1)}
+    for key, folder in (("last", os.path.join(models, "weights_last")),
+                        ("selected", best_weights_folder(os.path.join(runs, model)))):
+        js = os.path.join(runs, f"{model}_{key}.json")
+        metrics = _json_out([sys.executable, "evaluate_depth.py", "--load_weights_folder", folder,
+                             "--output_json", js, "--num_threads", str(args.num_threads)], js)
+        result[f"abs_rel_{key}"] = metrics["abs_rel"]
+        result[f"a1_{key}"] = metrics["a1"]
+    result["selected"] = os.path.basename(best_weights_folder(os.path.join(runs, model)))
+    result["trainable_parameters"] = trainable_parameters(os.path.join(models, "weights_last"))
+    return result
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    table = rows(args.steps)
+    names = args.rows or list(table)
+    unknown = [n for n in names if n not in table]
+    if unknown:
+        raise SystemExit(f"ablations_miniature: unknown row(s) {unknown}; rows: {', '.join(table)}")
+    results = {"config": CONFIG, "data": os.path.abspath(args.data), "steps": args.steps, "runs": [],
+               "zero_shot": {}}
+    if os.path.isfile(args.output_json):
+        with open(args.output_json) as f:
+            results = json.load(f)
+    split = os.path.join(os.path.abspath(args.data), "splits")
+    for alignment in ("median", "lstsq"):
+        if alignment not in results["zero_shot"]:
+            js = os.path.join(os.path.abspath(args.out), f"zero_shot_{alignment}.json")
+            os.makedirs(os.path.dirname(js), exist_ok=True)
+            results["zero_shot"][alignment] = _json_out(
+                [sys.executable, "evaluate_depth.py", "--config", CONFIG, "--baseline", "depth_anything",
+                 "--baseline_alignment", alignment, "--data_path", os.path.abspath(args.data), "--eval_split", split,
+                 "--output_json", js, "--num_threads", str(args.num_threads)], js)["abs_rel"]
+    done = {(r["row"], r["seed"]) for r in results["runs"]}
+    for name in names:
+        for seed in args.seeds:
+            if (name, seed) in done:
+                continue
+            r = run_one(args, name, table[name], seed)
+            results["runs"].append(r)
+            write_json(args.output_json, results, indent=2)
+            print(f"{name} seed {seed}: last {r['abs_rel_last']:.4f}, selected {r['abs_rel_selected']:.4f} "
+                  f"({r['selected']}), {r['trainable_parameters']} trainable, {r['train_seconds']:.0f} s", flush=True)
+    write_json(args.output_json, results, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

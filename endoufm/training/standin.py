@@ -1,0 +1,242 @@
+"""Pretraining the stand-in foundation models on the source domain (docs/standin.md).
+
+Two networks of the real models' architecture families, trained the way the real ones were, on
+``datasets.source_domain`` views (a domain unlike the target scenes):
+
+- a **Depth-Anything-shaped** net (``DepthAnythingRelative``: DINOv2 ViT + DPT + Depth Anything's relative head)
+  trained on GT disparity with the affine-invariant loss of MiDaS / Depth Anything
+  (:func:`affine_invariant_loss`), with Depth Anything's own preprocessing (``preprocess_for_depth_anything``)
+  and written in the **official Depth Anything layout** (``pretrained.*``, ``depth_head.*``);
+- a **MedSAM-shaped** image encoder (``SAMImageEncoder``) trained under a decomposition decoder (the
+  ``DecompositionNet`` of the paper, every part trained) to predict the views' reflectance and shading (L1), of
+  which the encoder is written with the **official SAM key names** (``image_encoder.*``; a real MedSAM file
+  also holds ``prompt_encoder.*`` / ``mask_decoder.*``, which the loader ignores by name).
+
+Both load through the same strict loaders as the real files (``--depth_anything_ckpt``, ``--medsam_ckpt``,
+``evaluate_depth.py --baseline depth_anything``). :func:`pretrain_standins` writes the two files, their
+SHA-256 sums, the settings, the source domain, the log and the time it took to ``<out>/standin.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..datasets.source_domain import SourceDomain, SourceViews, render_source_views
+from ..io.atomic import atomic_write, write_json
+from ..networks.decomposition import DecompositionNet
+from ..networks.depth_anything import DepthAnythingRelative, preprocess_for_depth_anything
+from ..networks.sam_encoder import SAMImageEncoder
+
+__all__ = ["StandinSettings", "affine_invariant_loss", "pretrain_depth_anything", "pretrain_medsam",
+           "sam_checkpoint_state", "pretrain_standins", "sha256_of", "STANDIN_MANIFEST"]
+
+STANDIN_MANIFEST = "standin.json"
+"""The manifest beside the stand-in files: settings, source domain, log, time, SHA-256 of each file."""
+
+
+@dataclass
+class StandinSettings:
+    """What ``scripts/pretrain_standin.py`` trains (its options)."""
+
+    depth_encoder: str = "standin"
+    sam_encoder: str = "standin"
+    views: int = 1536
+    val_views: int = 96
+    depth_steps: int = 2000
+    sam_steps: int = 1200
+    batch_size: int = 8
+    learning_rate: float = 5e-4
+    baseline_size: int = 112
+    seed: int = 0
+    num_threads: int = 2
+    domain: SourceDomain = field(default_factory=SourceDomain)
+
+    def as_dict(self) -> Dict[str, Any]:
+        d = asdict(self)
+        d["domain"] = self.domain.as_dict()
+        return d
+
+
+def affine_invariant_loss(pred: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Scale-and-shift-invariant disparity loss (MiDaS, Depth Anything): per image, the GT disparity 1/depth
+    is normalised by its median and mean absolute deviation, the prediction's least-squares scale and shift
+    to it are solved in closed form, and the loss is the mean absolute residual over the valid pixels.
+
+    ``pred``: B×H×W relative disparity; ``depth``: B×H×W GT depth (NaN / ≤ 0 = invalid)."""
+    losses = []
+    for p, z in zip(pred, depth):
+        valid = torch.isfinite(z) & (z > 0)
+        if valid.sum() < 16:
+            continue
+        g = 1.0 / z[valid]
+        g = (g - g.median()) / (g - g.median()).abs().mean().clamp_min(1e-8)
+        x = p[valid]
+        x_mean, g_mean = x.mean(), g.mean()
+        var = ((x - x_mean) ** 2).mean()
+        scale = ((x - x_mean) * (g - g_mean)).mean() / var.clamp_min(1e-8)
+        shift = g_mean - scale * x_mean
+        losses.append((scale * x + shift - g).abs().mean())
+    if not losses:
+        return pred.sum() * 0.0
+    return torch.stack(losses).mean()
+
+
+def _batch(views: SourceViews, idx: np.ndarray, rng: np.random.Generator, augment: bool):
+    """(images B×3×H×W in [0, 1], depth B×H×W, reflectance B×3×H×W, shading B×1×H×W) of views ``idx``,
+    with a random horizontal flip and brightness/contrast jitter when ``augment``."""
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a))
+
+    images = t(views.images[idx]).permute(0, 3, 1, 2).float() / 255.0
+    refl = t(views.reflectance[idx]).permute(0, 3, 1, 2).float() / 255.0
+    shade = t(views.shading[idx]).unsqueeze(1).float() / 255.0
+    depth = t(views.depth[idx])
+    if augment:
+        flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
+        images[flip], refl[flip] = images[flip].flip(-1), refl[flip].flip(-1)
+        shade[flip], depth[flip] = shade[flip].flip(-1), depth[flip].flip(-1)
+        gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(idx), 1, 1, 1)).astype(np.float32))
+        images = (images * gain).clamp(0.0, 1.0)
+    return images, depth, refl, shade
+
+
+def _lr(step: int, steps: int, base: float) -> float:
+    """Linear warm-up over the first 5 % of the steps, then cosine decay to 0."""
+    warm = max(1, steps // 20)
+    if step < warm:
+        return base * (step + 1) / warm
+    return base * 0.5 * (1.0 + math.cos(math.pi * (step - warm) / max(1, steps - warm)))
+
+
+def _train(net: nn.Module, loss_fn: Callable, views: SourceViews, val: SourceViews, steps: int,
+           settings: StandinSettings, name: str, log: Callable[[Dict[str, Any]], None]) -> List[Dict[str, Any]]:
+    """Adam on every parameter of ``net`` for ``steps`` batches of ``views``; the val loss every 10 %."""
+    net.requires_grad_(True).train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
+    rng = np.random.default_rng([settings.seed, 11, len(name)])
+    records: List[Dict[str, Any]] = []
+    start = time.time()
+    for step in range(steps):
+        for group in optimizer.param_groups:
+            group["lr"] = _lr(step, steps, settings.learning_rate)
+        idx = rng.choice(len(views), settings.batch_size, replace=False)
+        loss = loss_fn(net, _batch(views, idx, rng, augment=True))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if (step + 1) % max(1, steps // 10) == 0 or step + 1 == steps:
+            net.eval()
+            with torch.no_grad():
+                val_loss = float(np.mean([float(loss_fn(net, _batch(val, np.arange(i, min(i + 16, len(val))),
+                                                                     rng, augment=False)))
+                                          for i in range(0, len(val), 16)]))
+            net.train()
+            record = {"network": name, "step": step + 1, "train_loss": float(loss.detach()), "val_loss": val_loss,
+                      "seconds": round(time.time() - start, 1)}
+            records.append(record)
+            log(record)
+    return records
+
+
+def _depth_loss(size: int) -> Callable:
+    def loss(net: nn.Module, batch) -> torch.Tensor:
+        images, depth = batch[0], batch[1]
+        pred = net(preprocess_for_depth_anything(images, size))
+        pred = F.interpolate(pred, size=depth.shape[-2:], mode="bilinear", align_corners=False)[:, 0]
+        return affine_invariant_loss(pred, depth)
+    return loss
+
+
+def _decomposition_loss(net: nn.Module, batch) -> torch.Tensor:
+    images, _, refl, shade = batch
+    r, s = net(images)
+    return (r - refl).abs().mean() + (s - shade).abs().mean()
+
+
+def pretrain_depth_anything(views: SourceViews, val: SourceViews, settings: StandinSettings,
+                            log: Callable[[Dict[str, Any]], None]) -> DepthAnythingRelative:
+    """The Depth-Anything-shaped stand-in, trained with :func:`affine_invariant_loss` (seeded)."""
+    torch.manual_seed(settings.seed)
+    net = DepthAnythingRelative(settings.depth_encoder, "v1", attention_impl="fused")
+    _train(net, _depth_loss(settings.baseline_size), views, val, settings.depth_steps, settings, "depth_anything", log)
+    return net.eval()
+
+
+def pretrain_medsam(views: SourceViews, val: SourceViews, settings: StandinSettings,
+                    log: Callable[[Dict[str, Any]], None]) -> SAMImageEncoder:
+    """The MedSAM-shaped encoder, trained under a fully trained decomposition decoder on reflectance and
+    shading (seeded); returns the encoder alone."""
+    torch.manual_seed(settings.seed + 1)
+    encoder = SAMImageEncoder(settings.sam_encoder)
+    size = (settings.domain.height, settings.domain.width)
+    net = DecompositionNet(encoder, sam_input_size=size, adapter="none", adapter_blocks=0, decoder_train="all")
+    _train(net, _decomposition_loss, views, val, settings.sam_steps, settings, "medsam", log)
+    return encoder.eval()
+
+
+def sam_checkpoint_state(encoder: SAMImageEncoder) -> Dict[str, torch.Tensor]:
+    """The encoder's state dict under SAM's official names (``image_encoder.*``)."""
+    return {f"image_encoder.{k}": v.detach().clone().contiguous() for k, v in encoder.state_dict().items()}
+
+
+def sha256_of(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _save(state: Dict[str, torch.Tensor], path: str) -> None:
+    with atomic_write(path) as tmp:
+        torch.save({k: v.detach().contiguous() for k, v in state.items()}, tmp)
+
+
+def _print(line: str) -> None:
+    print(line, flush=True)
+
+
+def pretrain_standins(out_dir: str, settings: StandinSettings, names: Dict[str, str],
+                      progress: Callable[[str], None] = _print) -> Dict[str, Any]:
+    """Render the source views, pretrain both stand-ins, write ``names["depth_anything"]`` and
+    ``names["medsam"]`` (file names under ``out_dir``) and the manifest; returns the manifest."""
+    if settings.num_threads > 0:
+        torch.set_num_threads(settings.num_threads)
+    torch.set_flush_denormal(True)  # LayerScale's 1e-5 gains make denormals that slow CPU steps
+    start = time.time()
+    log_lines: List[Dict[str, Any]] = []
+
+    def log(record: Dict[str, Any]) -> None:
+        log_lines.append(record)
+        progress(" ".join(f"{k} {v}" for k, v in record.items()))
+
+    domain = settings.domain
+    views = render_source_views(domain, settings.views, settings.seed, progress)
+    val = render_source_views(domain, settings.val_views, settings.seed + 1000)
+    render_seconds = time.time() - start
+    depth_net = pretrain_depth_anything(views, val, settings, log)
+    encoder = pretrain_medsam(views, val, settings, log)
+    os.makedirs(out_dir, exist_ok=True)
+    files = {}
+    for key, state in (("depth_anything", depth_net.state_dict()), ("medsam", sam_checkpoint_state(encoder))):
+        path = os.path.join(out_dir, names[key])
+        _save(state, path)
+        files[key] = {"file": names[key], "sha256": sha256_of(path), "bytes": os.path.getsize(path),
+                      "tensors": len(state), "parameters": int(sum(v.numel() for v in state.values()))}
+    manifest = {"settings": settings.as_dict(), "files": files, "log": log_lines,
+                "seconds": {"render": round(render_seconds, 1), "total": round(time.time() - start, 1)},
+                "machine": {"torch": torch.__version__, "python": platform.python_version(),
+                            "threads": torch.get_num_threads()}}
+    write_json(os.path.join(out_dir, STANDIN_MANIFEST), manifest, indent=2)
+    return manifest

@@ -1,0 +1,80 @@
+#!/usr/bin/env python
+"""Pretrain the stand-in foundation models shipped in ``pretrained/`` (docs/standin.md).
+
+Renders source-domain views (``endoufm.datasets.source_domain``: a distant light, hue-rotated textures, broad
+hills, other focal lengths — unlike the target scenes) and pretrains, seeded:
+
+- ``standin_depth_anything_vit_standin.pth``: a Depth-Anything-shaped net (DINOv2 ViT + DPT + relative head)
+  on GT disparity with the affine-invariant loss, in the official Depth Anything layout;
+- ``standin_medsam_vit_standin.pth``: a MedSAM-shaped SAM ViT encoder (official SAM key names), pretrained
+  under a decomposition decoder on the views' reflectance and shading;
+
+and writes ``standin.json`` beside them (settings, source domain, log, seconds, SHA-256 of each file).
+
+    python scripts/pretrain_standin.py --out pretrained            # the shipped files (~12 min on 2 cores)
+    python scripts/pretrain_standin.py --out /tmp/s --views 32 --depth_steps 5 --sam_steps 5   # a smoke run
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+STANDIN_FILES = {"depth_anything": "standin_depth_anything_vit_standin.pth",
+                 "medsam": "standin_medsam_vit_standin.pth"}
+
+
+def parse_args(argv=None):
+    from endoufm.options import new_parser
+
+    p = new_parser(__doc__)
+    p.add_argument("--out", required=True, help="folder for the two .pth files and standin.json")
+    p.add_argument("--views", type=int, default=1536, help="source-domain training views")
+    p.add_argument("--val_views", type=int, default=96, help="held-out source views (the logged val loss)")
+    p.add_argument("--depth_steps", type=int, default=2000, help="steps of the Depth Anything stand-in")
+    p.add_argument("--sam_steps", type=int, default=1200, help="steps of the MedSAM stand-in")
+    p.add_argument("--batch_size", type=int, default=8)
+    p.add_argument("--learning_rate", type=float, default=5e-4, help="Adam, 5%% warm-up then cosine decay")
+    p.add_argument("--depth_encoder", default="standin", help="ViT preset of the Depth Anything stand-in")
+    p.add_argument("--sam_encoder", default="standin", help="SAM encoder preset of the MedSAM stand-in")
+    p.add_argument("--baseline_size", type=int, default=112,
+                   help="Depth Anything preprocessing's shorter side (evaluate_depth.py --baseline_size)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num_threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--overwrite", action="store_true", help="replace existing stand-in files in --out")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    from endoufm.errors import EndoUFMError  # torch after parsing: --help stays fast
+    from endoufm.training.standin import StandinSettings, pretrain_standins
+
+    existing = [n for n in STANDIN_FILES.values() if os.path.exists(os.path.join(args.out, n))]
+    if existing and not args.overwrite:
+        raise EndoUFMError(f"{args.out} already holds {', '.join(existing)}: give --overwrite to replace them")
+    for name, value in (("--views", args.views), ("--val_views", args.val_views), ("--batch_size", args.batch_size)):
+        if value < 1:
+            raise EndoUFMError(f"option {name}: expected a positive number, got {value}")
+    if args.views < args.batch_size:
+        raise EndoUFMError(f"option --views: {args.views} views are fewer than --batch_size {args.batch_size}")
+    settings = StandinSettings(
+        depth_encoder=args.depth_encoder, sam_encoder=args.sam_encoder, views=args.views, val_views=args.val_views,
+        depth_steps=args.depth_steps, sam_steps=args.sam_steps, batch_size=args.batch_size,
+        learning_rate=args.learning_rate, baseline_size=args.baseline_size, seed=args.seed,
+        num_threads=args.num_threads)
+    manifest = pretrain_standins(args.out, settings, STANDIN_FILES)
+    for key, info in manifest["files"].items():
+        print(f"{key}: {os.path.join(args.out, info['file'])} ({info['bytes'] / 1e6:.1f} MB, sha256 {info['sha256']})")
+    print(f"done in {manifest['seconds']['total']:.0f} s; manifest {os.path.join(args.out, 'standin.json')}")
+    return manifest
+
+
+if __name__ == "__main__":
+    from endoufm.cli import run_cli
+
+    run_cli(main)

@@ -1,0 +1,167 @@
+"""The shipped stand-in foundation models (pretrained/, docs/standin.md): their files load strictly through the
+official loaders and match their checksums; configs/tiny_standin.yaml names them from any working directory
+with the paper's trainable set; the pretraining script writes files the loaders accept; its loss and its
+source domain are what they say."""
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from endoufm.networks.build import build_networks
+from endoufm.networks.depth_anything import load_depth_anything_relative
+from endoufm.networks.pretrained.common import CheckpointKeyError, load_checkpoint_file
+from endoufm.networks.pretrained.sam import load_sam_encoder
+from endoufm.networks.sam_encoder import SAMImageEncoder
+from endoufm.options import parse_options
+from endoufm.options.parser import resolve_config_path
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PRETRAINED = os.path.join(ROOT, "pretrained")
+CONFIG = os.path.join(ROOT, "configs", "tiny_standin.yaml")
+DA_FILE = os.path.join(PRETRAINED, "standin_depth_anything_vit_standin.pth")
+SAM_FILE = os.path.join(PRETRAINED, "standin_medsam_vit_standin.pth")
+
+
+def _sha256(path):
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def test_shipped_files_match_the_manifest_checksums():
+    with open(os.path.join(PRETRAINED, "standin.json")) as f:
+        manifest = json.load(f)
+    for key, path in (("depth_anything", DA_FILE), ("medsam", SAM_FILE)):
+        info = manifest["files"][key]
+        assert info["file"] == os.path.basename(path)
+        assert _sha256(path) == info["sha256"], f"{path} differs from the one standin.json records"
+        assert os.path.getsize(path) == info["bytes"]
+
+
+def test_depth_anything_standin_loads_strictly_in_the_official_layout():
+    state = load_checkpoint_file(DA_FILE)
+    assert all(k.startswith(("pretrained.", "depth_head.")) for k in state)  # the official prefixes only
+    assert any(k.startswith("depth_head.scratch.output_conv2.") for k in state)  # the relative head is there
+    net = load_depth_anything_relative(DA_FILE, "standin", "v1")  # every key, output convolutions included
+    out = net(torch.rand(1, 3, 112, 140))
+    assert out.shape == (1, 1, 112, 140) and torch.isfinite(out).all() and (out >= 0).all()
+    # a file one key short is refused, naming the key
+    missing = dict(state)
+    missing.pop("pretrained.blocks.0.attn.qkv.weight")
+    bad = os.path.join(os.path.dirname(DA_FILE), "..", "tests", "_missing_tmp.pth")
+    try:
+        torch.save(missing, bad)
+        with pytest.raises(CheckpointKeyError, match="pretrained.blocks.0.attn.qkv.weight"):
+            load_depth_anything_relative(bad, "standin", "v1")
+    finally:
+        if os.path.exists(bad):
+            os.remove(bad)
+
+
+def test_medsam_standin_loads_strictly_with_sam_key_names():
+    state = load_checkpoint_file(SAM_FILE)
+    assert state and all(k.startswith("image_encoder.") for k in state)
+    encoder = SAMImageEncoder("standin")
+    load_sam_encoder(encoder, SAM_FILE)
+    for key, value in encoder.state_dict().items():
+        assert torch.equal(value, state["image_encoder." + key]), key
+
+
+def _trainable(net):
+    ids = {id(p) for p in net.parameters() if p.requires_grad}
+    return {name for name, p in net.named_parameters() if id(p) in ids}
+
+
+def test_tiny_standin_config_names_the_files_from_any_directory_with_the_papers_trainable_set(tmp_path,
+                                                                                              monkeypatch):
+    monkeypatch.chdir(tmp_path)  # not the repository root
+    opts = parse_options(["--config", CONFIG])
+    assert os.path.samefile(opts.depth_anything_ckpt, DA_FILE)
+    assert os.path.samefile(opts.medsam_ckpt, SAM_FILE)
+    nets = build_networks(opts, ("depth", "decomposition"))
+
+    def adapter_own(name):
+        return ".lora_" in name or ".vec_" in name
+
+    depth = _trainable(nets["depth"])
+    # RVLoRA (A, B, u, v) + Res-DSC + the four disparity heads; no ViT or DPT tensor
+    assert all(n.startswith(("res_dsc.", "disp_heads.")) or (n.startswith("encoder.") and adapter_own(n))
+               for n in depth), sorted(depth)
+    assert {n.split(".")[0] for n in depth} == {"encoder", "res_dsc", "disp_heads"}
+    assert {n.rsplit(".", 1)[1] for n in depth if n.startswith("encoder.")} == {"lora_A", "lora_B", "vec_u", "vec_v"}
+    decomposition = _trainable(nets["decomposition"])
+    # its adapters (on the last 2 blocks) and the two heads; the reassemble/fusion stays random and frozen
+    assert all((n.startswith("encoder.") and adapter_own(n)) or n.startswith(("reflectance_head.", "shading_head."))
+               for n in decomposition), sorted(decomposition)
+    assert {int(n.split(".")[2]) for n in decomposition if n.startswith("encoder.")} == {4, 5}
+    # the frozen encoders hold the shipped weights
+    state = load_checkpoint_file(DA_FILE)
+    assert torch.equal(nets["depth"].encoder.patch_embed.proj.weight, state["pretrained.patch_embed.proj.weight"])
+
+
+def test_relative_config_paths_resolve_upwards_and_absolute_ones_stay(tmp_path):
+    (tmp_path / "weights").mkdir()
+    (tmp_path / "weights" / "w.pth").write_bytes(b"x")
+    (tmp_path / "configs" / "sub").mkdir(parents=True)
+    config = str(tmp_path / "configs" / "sub" / "c.yaml")
+    assert resolve_config_path(config, "weights/w.pth") == str(tmp_path / "weights" / "w.pth")
+    assert resolve_config_path(config, "/abs/w.pth") == "/abs/w.pth"
+    assert resolve_config_path(config, "nowhere/w.pth") == "nowhere/w.pth"  # the loader names it later
+
+
+def test_affine_invariant_loss_is_zero_for_any_scale_and_shift_of_the_true_disparity():
+    from endoufm.training.standin import affine_invariant_loss
+
+    rng = np.random.default_rng(0)
+    depth = torch.from_numpy(rng.uniform(20.0, 150.0, (2, 12, 16)).astype(np.float32))
+    depth[0, 0, :4] = float("nan")  # invalid pixels are ignored
+    pred = 3.7 / depth + 0.05
+    assert float(affine_invariant_loss(torch.nan_to_num(pred), depth)) < 1e-5
+    # otherwise: the mean |residual| of the least-squares fit to the median/MAD-normalised GT disparity
+    noisy = torch.nan_to_num(pred) + torch.from_numpy(rng.normal(0, 0.01, (2, 12, 16)).astype(np.float32))
+    expected = []
+    for p, z in zip(noisy.numpy(), depth.numpy()):
+        m = np.isfinite(z)
+        g = 1.0 / z[m]
+        g = (g - np.median(g)) / np.mean(np.abs(g - np.median(g)))
+        A = np.stack([p[m], np.ones(m.sum())], 1)
+        coef = np.linalg.lstsq(A.astype(np.float64), g.astype(np.float64), rcond=None)[0]
+        expected.append(np.mean(np.abs(A @ coef - g)))
+    assert float(affine_invariant_loss(noisy, depth)) == pytest.approx(float(np.mean(expected)), rel=2e-3)
+
+
+def test_source_domain_is_deterministic_and_multiplicative():
+    from endoufm.datasets.source_domain import SourceDomain, render_source_views
+
+    domain = SourceDomain(height=24, width=32, views_per_scene=2)
+    a = render_source_views(domain, 3, seed=5)
+    b = render_source_views(domain, 3, seed=5)
+    assert np.array_equal(a.images, b.images) and np.array_equal(a.depth, b.depth, equal_nan=True)
+    assert not np.array_equal(a.images, render_source_views(domain, 3, seed=6).images)
+    assert np.isfinite(a.depth).mean() > 0.9 and np.nanmin(a.depth) > 0
+    product = a.reflectance.astype(np.float64) / 255.0 * (a.shading[..., None].astype(np.float64) / 255.0)
+    assert np.abs(product - a.images / 255.0).mean() < 0.01  # image = reflectance × shading (+ noise)
+
+
+def test_pretraining_script_writes_files_the_loaders_accept(tmp_path):
+    out = str(tmp_path / "standin")
+    cmd = [sys.executable, os.path.join(ROOT, "scripts", "pretrain_standin.py"), "--out", out, "--views", "8",
+           "--val_views", "4", "--depth_steps", "2", "--sam_steps", "2", "--batch_size", "2",
+           "--depth_encoder", "tiny", "--sam_encoder", "tiny", "--num_threads", "1"]
+    subprocess.run(cmd, check=True, cwd=str(tmp_path), capture_output=True, text=True)
+    with open(os.path.join(out, "standin.json")) as f:
+        manifest = json.load(f)
+    da = os.path.join(out, manifest["files"]["depth_anything"]["file"])
+    sam = os.path.join(out, manifest["files"]["medsam"]["file"])
+    assert _sha256(da) == manifest["files"]["depth_anything"]["sha256"]
+    load_depth_anything_relative(da, "tiny", "v1")
+    load_sam_encoder(SAMImageEncoder("tiny"), sam)
+    assert manifest["settings"]["domain"]["octaves"] and manifest["log"] and manifest["seconds"]["total"] > 0
+    # a second run does not replace them unasked
+    again = subprocess.run(cmd, cwd=str(tmp_path), capture_output=True, text=True)
+    assert again.returncode != 0 and "--overwrite" in again.stderr and again.stderr.count("\n") == 1
