@@ -76,6 +76,81 @@ def test_evaluate_frame_protocol_steps():
     assert fr.metrics.abs_diff == pytest.approx(140.0)
 
 
+def _metrics_by_hand(g, p):
+    """The eight metrics written out (the formulas of the paper's protocol), float64."""
+    g, p = np.asarray(g, np.float64), np.asarray(p, np.float64)
+    t = np.maximum(g / p, p / g)
+    return {"abs_rel": np.mean(np.abs(g - p) / g), "sq_rel": np.mean((g - p) ** 2 / g),
+            "rmse": np.sqrt(np.mean((g - p) ** 2)), "rmse_log": np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)),
+            "a1": np.mean(t < 1.25), "a2": np.mean(t < 1.25 ** 2), "a3": np.mean(t < 1.25 ** 3),
+            "abs_diff": np.mean(np.abs(g - p))}
+
+
+def _zero_disp_case(seed=0, shape=(20, 30)):
+    """GT 10-100 mm (a few invalid pixels) and a noisy disparity at the GT size with 7 exact zeros, 4 of them at
+    valid GT pixels."""
+    rng = np.random.default_rng(seed)
+    gt = rng.uniform(10, 100, shape).astype(np.float32)
+    gt[0, :5] = 0.0                                                  # invalid GT
+    disp = (0.01 / gt.clip(1) * rng.uniform(0.8, 1.2, shape)).astype(np.float32)
+    zeros = [(0, 0), (0, 1), (0, 2), (3, 4), (7, 7), (12, 20), (19, 29)]  # 3 at invalid GT, 4 at valid
+    for r, c in zeros:
+        disp[r, c] = 0.0
+    return gt, disp
+
+
+def test_zero_disparities_count_as_max_depth_after_median_scaling():
+    gt, disp = _zero_disp_case()
+    lo, hi = 1e-3, 150.0
+    # by hand: the same prediction with the zero pixels at the clamped depth max_depth. Their depth is "larger
+    # than any other" for the median (1e30 here) and max_depth after scaling and the clamp
+    valid = (gt > lo) & (gt < hi)
+    g, d = gt[valid].astype(np.float64), disp[valid].astype(np.float64)
+    zero = d == 0
+    depth = np.where(zero, 1e30, 1.0 / np.where(zero, 1.0, d))
+    ratio = np.median(g) / np.median(depth)
+    p = np.clip(depth * ratio, lo, hi)
+    assert np.all(p[zero] == hi) and zero.sum() == 4
+    expected = _metrics_by_hand(g, p)
+
+    ev = D.DepthEvaluator(D.EvalProtocol(lo, hi), "median", allow_zero_disp=True)
+    fr = ev.add(disp, gt, 0, "f0", keep_maps=True)
+    assert fr.status == "ok" and (fr.num_zero_disp, fr.num_zero_valid) == (7, 4)
+    assert fr.ratio == pytest.approx(ratio, rel=1e-9)
+    for k, v in expected.items():
+        assert getattr(fr.metrics, k) == pytest.approx(v, rel=1e-9, abs=1e-12), k
+    assert fr.pred_depth[3, 4] == hi and fr.abs_rel_map[3, 4] == pytest.approx(abs(hi - gt[3, 4]) / gt[3, 4])
+    ev.add(np.full((20, 30), 0.0005, np.float32), gt, 1, "f1")       # no zero
+    summary = ev.finish().summary()
+    assert (summary["zero_disp_frames"], summary["zero_disp_pixels"], summary["zero_disp_valid_pixels"]) == (1, 7, 4)
+    # without scaling too: depth 1/0 = inf, clamped to max_depth
+    fr = D.evaluate_frame(disp, gt, D.EvalProtocol(lo, hi), "none", allow_zero_disp=True)
+    p_none = np.clip(np.where(zero, hi, 1.0 / np.where(zero, 1.0, d)), lo, hi)
+    assert fr.metrics.abs_rel == pytest.approx(_metrics_by_hand(g, p_none)["abs_rel"], rel=1e-9)
+
+
+def test_zero_disparities_stay_errors_where_the_prediction_is_broken():
+    gt, disp = _zero_disp_case()
+    protocol = D.eval_protocol("scared")
+    # the checkpoint path (the default): its disparities are > 0 by construction, a zero is a fault
+    with pytest.raises(D.DepthEvalError, match=r"frame 4 \(a b\): the predicted disparity has 7 non-positive"):
+        D.evaluate_frame(disp, gt, protocol, "median", index=4, name="a b")
+    cases = [(np.zeros_like(disp), r"frame 4 \(a b\): the predicted disparity is zero everywhere \(600 pixels\)"),
+             (np.where(disp == 0, -1e-3, disp).astype(np.float32), r"frame 4 \(a b\): .* 7 negative value"),
+             (np.where(np.arange(disp.size).reshape(disp.shape) % 2 == 0, 0, disp).astype(np.float32),
+              r"frame 4 \(a b\): \d+ of the \d+ valid pixels have zero disparity \(half or more\)")]
+    for alignment in ("median", "none"):
+        for bad, message in cases[:2]:
+            with pytest.raises(D.DepthEvalError, match=message):
+                D.evaluate_frame(bad, gt, protocol, alignment, index=4, name="a b", allow_zero_disp=True)
+    with pytest.raises(D.DepthEvalError, match=cases[2][1]):
+        D.evaluate_frame(cases[2][0], gt, protocol, "median", index=4, name="a b", allow_zero_disp=True)
+    nan = disp.copy()
+    nan[5, 5] = np.nan
+    with pytest.raises(D.DepthEvalError, match="frame 4 .*non-finite"):
+        D.evaluate_frame(nan, gt, protocol, "median", index=4, name="a b", allow_zero_disp=True)
+
+
 def test_resize_is_cv2_bilinear():
     disp = np.random.default_rng(0).random((8, 10)).astype(np.float32)
     np.testing.assert_array_equal(D.resize_disparity(disp, (16, 20)),
@@ -230,6 +305,36 @@ def test_ext_disp_without_median_scaling(tmp_path, motorcycle_depth):
     assert s["ratio_median"] is None and s["ratio_std"] is None
 
 
+def test_ext_disp_with_zero_disparities_end_to_end(tmp_path):
+    gt, disp = _zero_disp_case(1)
+    split = _write_split(str(tmp_path), 2)
+    np.savez(tmp_path / "gt_depths.npz", data=np.stack([gt, gt]))
+    disps = tmp_path / "d.npy"
+    clean = np.where(disp == 0, 0.0004, disp).astype(np.float32)
+    np.save(disps, np.stack([disp, clean]))
+    out = tmp_path / "scores.json"
+    summary = evaluate_depth.main(["--ext_disp_to_eval", str(disps), "--eval_split", split,
+                                   "--output_json", str(out)])
+    valid = (gt > 1e-3) & (gt < 150)
+    g, d = gt[valid].astype(np.float64), disp[valid].astype(np.float64)
+    zero = d == 0
+    depth = np.where(zero, 1e30, 1.0 / np.where(zero, 1.0, d))
+    p = np.clip(depth * np.median(g) / np.median(depth), 1e-3, 150.0)
+    rows = list(csv.DictReader(open(tmp_path / "scores_per_image.csv")))
+    assert [(r["zero_disp"], r["zero_disp_valid"]) for r in rows] == [("7", "4"), ("0", "0")]
+    assert float(rows[0]["abs_rel"]) == pytest.approx(_metrics_by_hand(g, p)["abs_rel"], rel=1e-9)
+    saved = json.load(open(out))
+    assert list(saved) == list(D.SUMMARY_KEYS) and saved == pytest.approx(summary)
+    assert (saved["zero_disp_frames"], saved["zero_disp_pixels"], saved["zero_disp_valid_pixels"]) == (1, 7, 4)
+    # a frame that is zero everywhere is refused, naming it, and the earlier outputs stay
+    before = out.read_bytes()
+    np.save(disps, np.stack([clean, np.zeros_like(disp)]))
+    with pytest.raises(D.DepthEvalError, match=r"frame 1 \(scene1/keyframe1 2 l\): the predicted disparity is zero "
+                                               r"everywhere"):
+        evaluate_depth.main(["--ext_disp_to_eval", str(disps), "--eval_split", split, "--output_json", str(out)])
+    assert out.read_bytes() == before
+
+
 def test_ext_disp_count_and_size_errors(tmp_path):
     split = _write_split(str(tmp_path), 2)
     gt = np.full((2, 8, 10), 20.0, np.float32)
@@ -336,6 +441,7 @@ def test_model_path_end_to_end(tmp_path, tiny_opts):
                                    str(split), "--output_json", str(out), "--save_pred_disps", str(disps),
                                    "--visualize_dir", str(vis), "--batch_size", "2"])
     assert summary["num_images"] == 3 and list(json.load(open(out))) == list(D.SUMMARY_KEYS)
+    assert summary["zero_disp_pixels"] == 0  # scaled disparities are >= 1/max_depth: nothing to report
     saved = np.load(disps)
     assert saved.shape == (3, 128, 160) and saved.dtype == np.float32
     # the saved disparities are the checkpoint's scaled disparities of the dataset's frames
@@ -367,7 +473,14 @@ def test_model_path_end_to_end(tmp_path, tiny_opts):
         evaluate_depth.main(["--load_weights_folder", str(other), "--data_path", data, "--eval_split", str(split)])
 
 
-def test_baseline_path_end_to_end(tmp_path):
+def _zero_corner(out):
+    """The baseline's output with its top-left 2×3 pixels set to 0."""
+    out = out.clone()
+    out[..., :2, :3] = 0.0
+    return out
+
+
+def test_baseline_path_end_to_end(tmp_path, monkeypatch):
     from endoufm.networks.depth_anything import DepthAnythingRelative
 
     data = _tiny_scared(str(tmp_path / "data"), range(1, 3))
@@ -381,7 +494,35 @@ def test_baseline_path_end_to_end(tmp_path):
     med = evaluate_depth.main(common + ["--save_pred_disps", str(tmp_path / "da.npy")])
     assert med["num_images"] == 2 and med["ratio_median"] is not None
     assert np.load(tmp_path / "da.npy").shape == (2, 42, 56)      # Depth Anything's own input size
+    assert med["zero_disp_pixels"] == 0
     lsq = evaluate_depth.main(common + ["--baseline_alignment", "lstsq"])
     assert lsq["ratio_median"] is None and lsq["num_images"] == 2
+    # Depth Anything's head ends in a ReLU: exact zeros (here forced on 6 pixels of every frame, from outside)
+    # follow the protocol (infinite depth, max_depth after the clamp) instead of stopping at frame 0
+    import endoufm.evaluation.run_depth as R
+
+    real = R.load_depth_anything_relative
+
+    def with_zeros(*args, **kwargs):
+        net = real(*args, **kwargs)
+        net.register_forward_hook(lambda module, inputs, out: _zero_corner(out))
+        return net
+    monkeypatch.setattr(R, "load_depth_anything_relative", with_zeros)
+    out = tmp_path / "zeros.json"
+    zeros = evaluate_depth.main(common + ["--save_pred_disps", str(tmp_path / "z.npy"), "--output_json", str(out)])
+    saved = np.load(tmp_path / "z.npy")
+    assert (saved[:, :2, :3] == 0).all() and int((saved == 0).sum()) == 12
+    assert zeros["zero_disp_pixels"] == 12 and zeros["zero_disp_frames"] == 2 and zeros["num_images"] == 2
+    # the expected numbers by hand from the saved disparities: resize to the GT size, 1/d (inf at 0), median ratio,
+    # clamp
+    gt_all = np.load(tmp_path / "gt_depths.npz")["data"]
+    abs_rels = []
+    for k in range(2):
+        d = cv2.resize(saved[k], (40, 32), interpolation=cv2.INTER_LINEAR).astype(np.float64)
+        g = gt_all[k].astype(np.float64)
+        depth = np.where(d == 0, 1e30, 1.0 / np.where(d == 0, 1.0, d))
+        p = np.clip(depth * np.median(g) / np.median(depth), 1e-3, 150.0)
+        abs_rels.append(_metrics_by_hand(g, p)["abs_rel"])
+    assert zeros["abs_rel"] == pytest.approx(np.mean(abs_rels), rel=1e-6)
     with pytest.raises(D.DepthEvalError, match="needs --depth_anything_ckpt"):
         evaluate_depth.main([a for a in common if a not in ("--depth_anything_ckpt", str(ckpt))])

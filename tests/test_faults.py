@@ -432,13 +432,13 @@ def test_metrics_refuse_nonpositive_disparities_and_report_frames_with_few_valid
     assert evaluate_depth.main(["--ext_disp_to_eval", str(good), *args, "--min_valid_pixels", "1"])["num_images"] == 3
     saved = str(tmp_path / "pred.npy")
     np.save(saved, np.zeros(3, np.float32))  # an earlier --save_pred_disps file
-    for value in (0.0, -0.5):
+    for value, message in ((0.0, "is zero everywhere"), (-0.5, "has 80 negative")):
         bad = np.full((3, 8, 10), 0.05, np.float32)
         bad[1] = value
         np.save(tmp_path / "bad.npy", bad)
         before = digest(str(tmp_path))
-        with pytest.raises(DepthEvalError, match=r"frame 1 \(scene1/keyframe1 2 l\): the predicted disparity has 80 "
-                                                 r"non-positive"):
+        with pytest.raises(DepthEvalError, match=r"frame 1 \(scene1/keyframe1 2 l\): the predicted disparity "
+                                                 + message):
             evaluate_depth.main(["--ext_disp_to_eval", str(tmp_path / "bad.npy"), *args, "--save_pred_disps", saved])
         assert digest(str(tmp_path)) == before  # scores.json, its CSV and pred.npy as they were, no temporary file
 

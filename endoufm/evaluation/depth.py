@@ -7,7 +7,8 @@ Per image (``evaluate_frame``):
 
 1. the predicted *scaled* disparity (``disp_to_depth(sigmoid, min_depth, max_depth)[0]``, 0.1 … 150 by default,
    at the network's resolution) is resized to the GT size with ``cv2.resize(..., INTER_LINEAR)``;
-2. ``depth = 1 / disp``;
+2. ``depth = 1 / disp`` (a zero disparity of a baseline or an external file is an infinite depth, ``max_depth``
+   after step 5; a checkpoint's zero is an error: ``allow_zero_disp``);
 3. valid pixels: ``min_depth < gt < max_depth`` (the evaluation range: SCARED 1e-3–150 mm, Hamlyn 1–150,
    SERV-CT 1–180, EndoNeRF 1e-3–150 after rescaling each GT frame to a maximum of 150);
 4. median scaling ``ratio = median(gt) / median(pred)`` over the valid pixels (or none, or a least-squares
@@ -41,6 +42,7 @@ from ..io.images import resize_image
 __all__ = [
     "METRIC_NAMES",
     "SUMMARY_KEYS",
+    "COUNT_KEYS",
     "ALIGNMENTS",
     "DepthEvalError",
     "DepthMetrics",
@@ -58,7 +60,9 @@ __all__ = [
 ]
 
 METRIC_NAMES: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "abs_diff")
-SUMMARY_KEYS: Tuple[str, ...] = METRIC_NAMES + ("num_images", "ratio_median", "ratio_std")
+SUMMARY_KEYS: Tuple[str, ...] = METRIC_NAMES + ("num_images", "ratio_median", "ratio_std", "zero_disp_frames",
+                                                 "zero_disp_pixels", "zero_disp_valid_pixels")
+COUNT_KEYS: Tuple[str, ...] = ("num_images", "zero_disp_frames", "zero_disp_pixels", "zero_disp_valid_pixels")
 ALIGNMENTS: Tuple[str, ...] = ("median", "lstsq", "none")
 
 
@@ -196,6 +200,17 @@ def fit_scale_shift_inverse_depth(pred_disp: np.ndarray, gt_depth: np.ndarray) -
     return float(s), float(t)
 
 
+def _median_ratio(gt_v: np.ndarray, pred_v: np.ndarray, where: str) -> float:
+    """``median(gt) / median(pred)`` over the valid pixels; ``pred`` may hold inf (zero disparities), but not at
+    the median (half the valid pixels or more: the ratio would be 0 and the scaled depths NaN)."""
+    ratio = float(np.median(gt_v) / np.median(pred_v))
+    if not (math.isfinite(ratio) and ratio > 0):
+        n = int(np.count_nonzero(np.isinf(pred_v)))
+        raise DepthEvalError(f"{where}: {n} of the {pred_v.size} valid pixels have zero disparity (half or more): "
+                             "the median-scaling ratio is undefined (a broken prediction)")
+    return ratio
+
+
 @dataclass
 class FrameEvaluation:
     """Result of one frame. ``status`` is ``"ok"`` or ``"no_valid_gt"`` (then ``metrics`` is None)."""
@@ -211,17 +226,42 @@ class FrameEvaluation:
     pred_depth: Optional[np.ndarray] = field(default=None, repr=False)   # H×W at GT size, aligned + clamped
     abs_rel_map: Optional[np.ndarray] = field(default=None, repr=False)  # H×W, NaN outside the mask
     gt_depth: Optional[np.ndarray] = field(default=None, repr=False)     # H×W (after any rescaling)
+    num_zero_disp: int = 0    # zero disparities in the prediction as given (its resolution)
+    num_zero_valid: int = 0   # valid GT pixels whose resized disparity is 0 (infinite depth: max_depth)
+
+
+def _check_disparity_signs(pred_disp: np.ndarray, alignment: str, allow_zero_disp: bool, num_zero: int,
+                           where: str) -> None:
+    """Disparities for ``median`` / ``none``: > 0, or ≥ 0 and not all zero with ``allow_zero_disp``."""
+    if alignment == "lstsq":
+        return
+    if not allow_zero_disp and np.any(pred_disp <= 0):
+        n = int(np.count_nonzero(pred_disp <= 0))
+        raise DepthEvalError(f"{where}: the predicted disparity has {n} non-positive value(s) (min "
+                             f"{float(pred_disp.min()):.4g}): disparities must be > 0 (an all-zero or "
+                             "wrongly-signed prediction?)")
+    if np.any(pred_disp < 0):
+        n = int(np.count_nonzero(pred_disp < 0))
+        raise DepthEvalError(f"{where}: the predicted disparity has {n} negative value(s) (min "
+                             f"{float(pred_disp.min()):.4g}): disparities must be >= 0 (a wrongly-signed "
+                             "prediction?)")
+    if num_zero == pred_disp.size:
+        raise DepthEvalError(f"{where}: the predicted disparity is zero everywhere ({num_zero} pixels): a broken "
+                             "prediction")
 
 
 def evaluate_frame(pred_disp: np.ndarray, gt_depth: np.ndarray, protocol: EvalProtocol,
                    alignment: str = "median", index: int = 0, name: str = "",
-                   keep_maps: bool = False) -> FrameEvaluation:
+                   keep_maps: bool = False, allow_zero_disp: bool = False) -> FrameEvaluation:
     """The protocol of the module docstring on one frame.
 
     ``pred_disp``: ``h×w`` disparity (the network's scaled disparity = 1/depth up to scale, or a baseline's
     relative inverse depth), any resolution. ``gt_depth``: ``H×W`` depth (GT units; 0 / NaN / inf = invalid).
     ``alignment``: ``median`` (ratio of medians), ``lstsq`` (scale and shift in inverse depth) or ``none``.
     ``keep_maps``: also return the full-size aligned depth and the Abs Rel map (for pictures).
+    ``allow_zero_disp`` (baselines and external files; ``median`` / ``none``): a zero disparity is an infinite
+    depth, which the clamp after scaling makes ``max_depth``; the frame's counts are ``num_zero_disp`` and
+    ``num_zero_valid``. Zero everywhere, or half the valid pixels or more (no median ratio), is an error.
     """
     if alignment not in ALIGNMENTS:
         raise DepthEvalError(f"alignment must be one of {ALIGNMENTS}, got {alignment!r}")
@@ -234,11 +274,8 @@ def evaluate_frame(pred_disp: np.ndarray, gt_depth: np.ndarray, protocol: EvalPr
         raise DepthEvalError(f"{where}: expected a 2-D GT depth map, got shape {gt.shape}")
     if not np.all(np.isfinite(pred_disp)):
         raise DepthEvalError(f"{where}: the predicted disparity has non-finite values")
-    if alignment != "lstsq" and np.any(pred_disp <= 0):
-        n = int(np.count_nonzero(pred_disp <= 0))
-        raise DepthEvalError(f"{where}: the predicted disparity has {n} non-positive value(s) (min "
-                             f"{float(pred_disp.min()):.4g}): disparities must be > 0 (an all-zero or "
-                             "wrongly-signed prediction?)")
+    num_zero = int(np.count_nonzero(pred_disp == 0)) if alignment != "lstsq" else 0
+    _check_disparity_signs(pred_disp, alignment, allow_zero_disp, num_zero, where)
     if protocol.gt_rescale_max:
         finite = gt[np.isfinite(gt)]
         top = float(finite.max()) if finite.size else 0.0
@@ -249,8 +286,8 @@ def evaluate_frame(pred_disp: np.ndarray, gt_depth: np.ndarray, protocol: EvalPr
         mask = (gt > protocol.min_depth) & (gt < protocol.max_depth)
     num_valid = int(mask.sum())
     if num_valid == 0:
-        return FrameEvaluation(index, name, "no_valid_gt", 0,
-                               gt_depth=gt if keep_maps else None)
+        return FrameEvaluation(index, name, "no_valid_gt", 0, gt_depth=gt if keep_maps else None,
+                               num_zero_disp=num_zero)
 
     gt_v = gt[mask].astype(np.float64)
     disp_v = disp[mask].astype(np.float64)
@@ -262,14 +299,15 @@ def evaluate_frame(pred_disp: np.ndarray, gt_depth: np.ndarray, protocol: EvalPr
             aligned = np.maximum(scale * disp_v + shift, 1.0 / protocol.max_depth)
             pred_v = 1.0 / aligned
         else:
-            pred_v = 1.0 / disp_v
+            pred_v = 1.0 / disp_v  # inf where the disparity is 0: max_depth after the clamp
             if alignment == "median":
-                ratio = float(np.median(gt_v) / np.median(pred_v))
+                ratio = _median_ratio(gt_v, pred_v, where)
                 scale = ratio
                 pred_v = pred_v * ratio
     pred_v = np.clip(pred_v, protocol.min_depth, protocol.max_depth)
     result = FrameEvaluation(index, name, "ok", num_valid, compute_depth_metrics(gt_v, pred_v), ratio, scale,
-                             shift if alignment == "lstsq" else 0.0)
+                             shift if alignment == "lstsq" else 0.0, num_zero_disp=num_zero,
+                             num_zero_valid=int(np.count_nonzero(disp_v == 0)) if alignment != "lstsq" else 0)
     if keep_maps:
         with np.errstate(divide="ignore", invalid="ignore"):
             d = disp.astype(np.float64)
@@ -328,6 +366,9 @@ class DepthEvaluation:
         else:
             out["ratio_median"] = None
             out["ratio_std"] = None
+        out["zero_disp_frames"] = sum(1 for f in self.evaluated if f.num_zero_disp)
+        out["zero_disp_pixels"] = sum(f.num_zero_disp for f in self.evaluated)
+        out["zero_disp_valid_pixels"] = sum(f.num_zero_valid for f in self.evaluated)
         return out
 
     def write_json(self, path: str) -> None:
@@ -336,14 +377,16 @@ class DepthEvaluation:
         bad = [k for k in METRIC_NAMES if raw.get(k) is None or not math.isfinite(raw[k])]
         if bad:
             raise DepthEvalError(f"refusing to write {path}: non-finite metrics {bad}")
-        summary = {k: _json_number(v) if k != "num_images" else v for k, v in raw.items()}
+        summary = {k: _json_number(v) if k not in COUNT_KEYS else v for k, v in raw.items()}
         with atomic_write(path) as tmp, open(tmp, "w") as f:
             json.dump(summary, f, indent=2)
             f.write("\n")
 
     def write_csv(self, path: str) -> None:
-        """One row per frame: index, name, status, num_valid, ratio, scale, shift, the eight metrics."""
-        columns = ["index", "name", "status", "num_valid", "ratio", "scale", "shift", *METRIC_NAMES]
+        """One row per frame: index, name, status, num_valid, ratio, scale, shift, the eight metrics, zero_disp,
+        zero_disp_valid."""
+        columns = ["index", "name", "status", "num_valid", "ratio", "scale", "shift", *METRIC_NAMES, "zero_disp",
+                   "zero_disp_valid"]
         with atomic_write(path) as tmp, open(tmp, "w", newline="") as f:
             writer = csv.writer(f)
             writer.writerow(columns)
@@ -351,16 +394,19 @@ class DepthEvaluation:
                 values = fr.metrics.as_dict() if fr.metrics is not None else {}
                 writer.writerow([fr.index, fr.name, fr.status, fr.num_valid,
                                  *("" if not math.isfinite(v) else repr(float(v)) for v in (fr.ratio, fr.scale, fr.shift)),
-                                 *(repr(values[n]) if n in values else "" for n in METRIC_NAMES)])
+                                 *(repr(values[n]) if n in values else "" for n in METRIC_NAMES),
+                                 fr.num_zero_disp, fr.num_zero_valid])
 
 
 class DepthEvaluator:
     """Accumulates frames one by one (GT is never held whole) and produces a ``DepthEvaluation``."""
 
-    def __init__(self, protocol: EvalProtocol, alignment: str = "median", min_valid_pixels: int = 0) -> None:
+    def __init__(self, protocol: EvalProtocol, alignment: str = "median", min_valid_pixels: int = 0,
+                 allow_zero_disp: bool = False) -> None:
         if alignment not in ALIGNMENTS:
             raise DepthEvalError(f"alignment must be one of {ALIGNMENTS}, got {alignment!r}")
         self.protocol = protocol
+        self.allow_zero_disp = bool(allow_zero_disp)
         self.alignment = alignment
         self.min_valid_pixels = int(min_valid_pixels)
         self.frames: List[FrameEvaluation] = []
@@ -369,7 +415,8 @@ class DepthEvaluator:
             keep_maps: bool = False) -> FrameEvaluation:
         """Evaluate one frame; one with fewer than ``min_valid_pixels`` valid GT pixels gets status
         ``few_valid_gt`` and no metrics (reported, left out of the means)."""
-        result = evaluate_frame(pred_disp, gt_depth, self.protocol, self.alignment, index, name, keep_maps)
+        result = evaluate_frame(pred_disp, gt_depth, self.protocol, self.alignment, index, name, keep_maps,
+                                self.allow_zero_disp)
         if result.status == "ok" and result.num_valid < self.min_valid_pixels:
             result = dataclasses.replace(result, status="few_valid_gt", metrics=None)
         light = dataclasses.replace(result, pred_depth=None, abs_rel_map=None, gt_depth=None)
@@ -391,6 +438,9 @@ def format_depth_table(summary: Dict[str, Optional[float]]) -> str:
     head = " | ".join(f"{n:>8}" for n in METRIC_NAMES)
     row = " | ".join(f"{summary[n]:8.4f}" for n in METRIC_NAMES)
     lines = [head, row, f"images: {summary['num_images']}"]
+    if summary.get("zero_disp_pixels"):
+        lines.append(f"zero disparities (depth max_depth after the clamp): {summary['zero_disp_pixels']} pixels in "
+                     f"{summary['zero_disp_frames']} images, {summary['zero_disp_valid_pixels']} of them at valid GT")
     if summary.get("ratio_median") is not None:
         lines.append(f"scaling ratios | median: {summary['ratio_median']:.3f} | std (relative): "
                      f"{summary['ratio_std']:.3f}")

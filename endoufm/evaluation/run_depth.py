@@ -307,7 +307,10 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
         print(f"WARNING: {opts.dataset} GT is rescaled per frame (max {protocol.gt_rescale_max}): metrics without "
               "median scaling are not meaningful")
     frames = _open_frames(cli, opts)
-    evaluator = DepthEvaluator(protocol, alignment, getattr(cli, "min_valid_pixels", 0))
+    # baselines (Depth Anything's head ends in a ReLU) and other methods' files may hold exact zeros: infinite
+    # depth, max_depth after the clamp; a checkpoint's scaled disparities are >= 1/max_depth by construction
+    evaluator = DepthEvaluator(protocol, alignment, getattr(cli, "min_valid_pixels", 0),
+                               allow_zero_disp=bool(cli.baseline or cli.ext_disp_to_eval))
     montages = _evaluate_frames(cli, opts, frames, evaluator, device, protocol, alignment)
     evaluation = evaluator.finish()
     _report_missing(cli, evaluation, evaluator, frames, protocol)
