@@ -50,7 +50,10 @@ def add_bench_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--loss_rtol", type=float, default=None,
                    help="relative tolerance of the loss terms (default 1e-4 fp32, 2e-2 with --amp)")
     g.add_argument("--grad_rtol", type=float, default=None,
-                   help="relative tolerance ‖Δg‖/‖g‖ per trainable tensor (default 1e-3 fp32, 1e-1 with --amp)")
+                   help="relative tolerance ‖Δg‖/‖g‖ of all gradients together (default 1e-4 fp32, 5e-2 with --amp)")
+    g.add_argument("--grad_tensor_rtol", type=float, default=None,
+                   help="coarse relative tolerance per trainable tensor, ‖Δg_t‖/max(‖g_t‖, 1e-6·‖g‖) (default "
+                        "5e-2 fp32, 0.5 with --amp): catches one tensor computed wrongly")
     g.add_argument("--interleaved_steps", type=int, default=0,
                    help="also time both paths alternately in ONE extra process (this many steps each, after "
                         "--warmup): the fairest speedup on a shared CPU (reported as speedup_interleaved)")
@@ -189,13 +192,14 @@ def main(argv=None) -> dict:
     check_execution_options(opts, device, training=True)
     amp = bool(opts.amp)
     loss_rtol = opts.loss_rtol if opts.loss_rtol is not None else (2e-2 if amp else 1e-4)
-    grad_rtol = opts.grad_rtol if opts.grad_rtol is not None else (1e-1 if amp else 1e-3)
+    grad_rtol = opts.grad_rtol if opts.grad_rtol is not None else (5e-2 if amp else 1e-4)
+    tensor_rtol = opts.grad_tensor_rtol if opts.grad_tensor_rtol is not None else (0.5 if amp else 5e-2)
     load_before = load_status()
     started = time.time()
     with tempfile.TemporaryDirectory(prefix="bench_train_step_") as tmp:
         grads = {True: os.path.join(tmp, "grads_optimized.pt"), False: os.path.join(tmp, "grads_unoptimized.pt")}
         runs = run_paths(opts, tmp, grads)
-        check = compare_step_results(grads[True], grads[False], loss_rtol, grad_rtol)
+        check = compare_step_results(grads[True], grads[False], loss_rtol, grad_rtol, tensor_rtol)
         interleaved = run_interleaved(opts)
     result = summarize(opts, device, runs, check, interleaved)
     result.update({
@@ -210,7 +214,8 @@ def main(argv=None) -> dict:
     write_json(opts.output_json, result, indent=2)
     print(f"[bench_train_step] speedup {result['speedup']:.2f}x, memory ratio {result['mem_ratio']:.3f} "
           f"(step-only {result['step_mem_ratio']:.3f}), losses_match {result['losses_match']} "
-          f"(loss rel {check['loss_rel_diff']:.2e}, grad rel max {check['grad_max_rel_diff']:.2e}) "
+          f"(loss rel {check['loss_rel_diff']:.2e}, grad rel all {check['grad_global_rel_diff']:.2e}, max per "
+          f"tensor {check['grad_max_rel_diff']:.2e}) "
           f"-> {opts.output_json}", flush=True)
     return result
 

@@ -40,3 +40,6 @@ scheduler_gamma: 0.1
 seed: 314
 min_depth: 0.1
 max_depth: 150.0
+# checkpoints: weights_N without the frozen pretrained tensors (rebuilt from the *_ckpt files named; nothing is
+# left out without them); docs/training.md, "Checkpoints and disk use"
+save_trainable_only: true

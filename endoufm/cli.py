@@ -14,7 +14,7 @@ import os
 import sys
 from typing import Any, Callable, List, Optional, Sequence
 
-from .errors import EndoUFMError
+from .errors import EndoUFMError, Interrupted
 
 __all__ = ["run_cli", "debug_enabled"]
 
@@ -25,7 +25,8 @@ def debug_enabled(argv: Optional[Sequence[str]] = None) -> bool:
 
 
 def run_cli(main: Callable[..., Any], argv: Optional[Sequence[str]] = None) -> None:
-    """Run ``main(argv)`` and exit: its return code (``None`` = 0), 1 after an expected error, 130 on Ctrl-C."""
+    """Run ``main(argv)`` and exit: its return code (``None`` = 0), 1 after an expected error, 130 on Ctrl-C,
+    ``Interrupted.exit_code`` after training stopped on a signal with its state saved."""
     args: List[str] = list(sys.argv[1:] if argv is None else argv)
     debug = debug_enabled(args)
     args = [a for a in args if a != "--debug"]
@@ -33,6 +34,11 @@ def run_cli(main: Callable[..., Any], argv: Optional[Sequence[str]] = None) -> N
         os.environ["ENDOUFM_DEBUG"] = "1"
     try:
         code = main(args)
+    except Interrupted as exc:  # a stop on a signal, state saved: its one line, the signal's exit code
+        if debug:
+            raise
+        print(str(exc), file=sys.stderr)
+        sys.exit(exc.exit_code)
     except EndoUFMError as exc:
         if debug:
             raise

@@ -116,6 +116,12 @@ class ProcessGroup:
         dist.all_reduce(values)
         return values / self.world_size
 
+    def sum(self, values: torch.Tensor) -> torch.Tensor:
+        """``values`` summed over the processes (all-reduce): the Trainer's per-step fault and stop flags."""
+        if self.distributed:
+            dist.all_reduce(values)
+        return values
+
     def gather(self, obj: Any) -> List[Any]:
         """``obj`` of every process, in rank order (``[obj]`` for one process)."""
         if not self.distributed:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import errno
 
 __all__ = ["EndoUFMError", "CheckpointError", "CheckpointNotFoundError", "InputNotFoundError", "DiskFullError",
-           "NonFiniteError", "disk_error"]
+           "NonFiniteError", "Interrupted", "disk_error"]
 
 
 class EndoUFMError(Exception):
@@ -38,6 +38,16 @@ class DiskFullError(EndoUFMError, OSError):
 
 class NonFiniteError(EndoUFMError, RuntimeError):
     """A tensor, loss, image or metric that must be finite is NaN or infinite."""
+
+
+class Interrupted(EndoUFMError):
+    """Training stopped on a signal (SIGTERM from a scheduler, SIGINT from Ctrl-C) after saving its state: not an
+    error. ``run_cli`` prints the message alone (no ``error:``) and exits with ``exit_code`` (128 + the signal
+    number: 143 for SIGTERM, 130 for SIGINT, as a shell reports a process the signal ended)."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = int(exit_code)
 
 
 _FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.ENOSPC)}

@@ -186,6 +186,23 @@ def test_compare_step_results_can_fail(tmp_path):
     assert not missing["match"] and missing["missing_in_optimized"] == ["b"]
 
 
+def test_compare_step_results_global_bound_does_not_flake_on_a_small_cancelling_tensor(tmp_path):
+    # the paper-config report: one small tensor 1.4e-3 relative off, all gradients together 2.2e-7: float32
+    # summation order, not another computation; a tensor computed wrongly (O(1) off) still fails
+    big = torch.full((10000,), 1.0)
+    small = torch.tensor([1e-3, -1e-3])
+    _record(tmp_path / "ref.pt", 1.0, {"big": big, "small": small})
+    _record(tmp_path / "noise.pt", 1.0, {"big": big * (1 + 2e-7), "small": small * (1 + 1.4e-3)})
+    _record(tmp_path / "wrong.pt", 1.0, {"big": big, "small": -small})
+    ref = str(tmp_path / "ref.pt")
+    noise = compare_step_results(str(tmp_path / "noise.pt"), ref, 1e-4, 1e-4)
+    assert noise["match"] and noise["grad_max_rel_diff"] == pytest.approx(1.4e-3, rel=1e-2)
+    assert noise["grad_global_rel_diff"] < 1e-6
+    wrong = compare_step_results(str(tmp_path / "wrong.pt"), ref, 1e-4, 1e-4)
+    assert wrong["grad_global_rel_diff"] < 1e-4 and not wrong["match"]
+    assert wrong["grad_max_rel_diff_tensor"] == "small"
+
+
 SMALL = ["--config", os.path.join(ROOT, "configs", "tiny.yaml"), "--height", "64", "--width", "80",
          "--sam_input_size", "64", "80", "--device", "cpu"]
 

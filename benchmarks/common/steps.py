@@ -29,9 +29,10 @@ from .inputs import perturb_zero_init_, random_batch
 from .timing import MB, Timer, current_rss_mb, median, peak_memory_mb, ratio, reset_peak_memory
 
 __all__ = ["run_in_child", "train_steps_child", "interleaved_timing_child", "compare_step_results",
-           "GRAD_NOISE_FLOOR"]
+           "GRAD_NOISE_FLOOR", "GRAD_TENSOR_RTOL"]
 
 GRAD_NOISE_FLOOR = 1e-6  # compare_step_results: gradients below this share of the step's norm are rounding noise
+GRAD_TENSOR_RTOL = 5e-2  # compare_step_results: the coarse per-tensor bound (a wrong computation is O(1) off)
 
 
 def run_in_child(fn: Callable[..., Any], *args: Any) -> Any:
@@ -198,13 +199,19 @@ def _rel(x: float, y: float) -> float:
     return abs(x - y) / max(abs(y), 1e-30)
 
 
-def compare_step_results(path_a: str, path_b: str, loss_rtol: float, grad_rtol: float) -> Dict[str, Any]:
+def compare_step_results(path_a: str, path_b: str, loss_rtol: float, grad_rtol: float,
+                         grad_tensor_rtol: float = GRAD_TENSOR_RTOL) -> Dict[str, Any]:
     """Compare two first-step records written by ``train_steps_child`` (a = optimised, b = reference).
 
     Loss: ``|a − b| ≤ loss_rtol·|b|`` for the total and every term. Gradients: the same set of trainable
-    tensors has a gradient, and for each ``‖g_a − g_b‖ ≤ grad_rtol·max(‖g_b‖, GRAD_NOISE_FLOOR·‖g‖)``, ‖g‖
-    the norm of all of the reference's gradients: a tensor whose gradient is a millionth of the step's (e.g. a
-    CBAM spatial-attention bias at 1e-10) sits at float32 rounding level, where a relative error says nothing.
+    tensors has a gradient, and two bounds on ``Δg = g_a − g_b``:
+
+    - global, the verdict's tight one: ``‖Δg‖ ≤ grad_rtol·‖g‖`` over all gradients together (float32 summation
+      order moves the whole step by ~1e-7 relative; a different computation moves it by far more);
+    - per tensor, a coarse one: ``‖Δg_t‖ ≤ grad_tensor_rtol·max(‖g_t‖, GRAD_NOISE_FLOOR·‖g‖)``, which catches
+      one tensor computed wrongly (an O(1) relative error) without flaking on a small tensor whose gradient
+      nearly cancels (1.4e-3 relative on a disparity head's conv in float32, with the whole step at 2.2e-7).
+
     Returns the verdict (``match``) with the largest relative differences.
     """
     a = torch.load(path_a, map_location="cpu", weights_only=False)
@@ -228,14 +235,15 @@ def compare_step_results(path_a: str, path_b: str, loss_rtol: float, grad_rtol: 
         if r > worst:
             worst_name, worst = name, r
     loss_ok = all(v <= loss_rtol for v in loss_rel.values())
-    grads_ok = same_set and worst <= grad_rtol and len(gb) > 0
+    global_rel = (num ** 0.5) / max(den ** 0.5, 1e-30)
+    grads_ok = same_set and len(gb) > 0 and global_rel <= grad_rtol and worst <= grad_tensor_rtol
     return {
         "match": bool(loss_ok and grads_ok),
         "loss_rel_diff": max(loss_rel.values()),
         "loss_rel_diff_per_term": loss_rel,
         "grad_max_rel_diff": worst,
         "grad_max_rel_diff_tensor": worst_name,
-        "grad_global_rel_diff": (num ** 0.5) / max(den ** 0.5, 1e-30),
+        "grad_global_rel_diff": global_rel,
         "grad_norm": den ** 0.5,
         "num_grad_tensors": len(gb),
         "same_grad_tensors": same_set,
@@ -243,4 +251,5 @@ def compare_step_results(path_a: str, path_b: str, loss_rtol: float, grad_rtol: 
         "extra_in_optimized": sorted(set(ga) - set(gb))[:10],
         "loss_rtol": loss_rtol,
         "grad_rtol": grad_rtol,
+        "grad_tensor_rtol": grad_tensor_rtol,
     }

@@ -47,6 +47,7 @@ from .stored import (
     RESUME_MAY_CHANGE,
     RETIRED_OPTIONS,
     load_options,
+    resume_differences,
     save_options,
 )
 
@@ -55,7 +56,7 @@ __all__ = [
     "HelpFormatter", "BOOL_METAVAR", "build_parser", "new_parser", "unify_booleans", "parse_options",
     "options_from_dict", "load_config_file", "list_options", "known_actions",
     "OptionsError", "check_options", "check_values", "NUM_OUTPUT_SCALES",
-    "save_options", "load_options", "RETIRED_OPTIONS",
+    "save_options", "load_options", "RETIRED_OPTIONS", "resume_differences",
     "BOOKKEEPING_OPTIONS", "EXECUTION_OPTIONS", "RESUME_MAY_CHANGE", "GROUPING_IGNORES",
     "apply_num_threads", "resolve_device",
     "add_evaluate_depth_options", "add_evaluate_pose_options", "add_predict_options", "EVAL_STORED_DATA_KEYS",

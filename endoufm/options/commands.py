@@ -67,6 +67,19 @@ def add_evaluate_depth_options(parser) -> None:
     g.add_argument("--batch_size", type=int, default=8, help="images per forward pass")
 
 
+def _drop_option(parser: argparse.ArgumentParser, flag: str) -> None:
+    """Remove ``flag`` (a shared group's option this command has no use for) from ``parser`` and its help."""
+    action = parser._option_string_actions.get(flag)
+    if action is None:
+        return
+    for group in parser._action_groups:
+        if action in group._group_actions:
+            group._group_actions.remove(action)
+    parser._actions.remove(action)
+    for option in action.option_strings:
+        parser._option_string_actions.pop(option, None)
+
+
 def add_evaluate_pose_options(parser) -> None:
     """The options of ``evaluate_pose.py`` beyond the general and data groups (``parse_options(extra=...)``).
 
@@ -74,6 +87,7 @@ def add_evaluate_pose_options(parser) -> None:
     ``--width``, ``--num_workers``) take the checkpoint's stored values.
     """
     parser.set_defaults(**{k: None for k in EVAL_STORED_DATA_KEYS})
+    _drop_option(parser, "--seed")  # the pose protocol draws nothing at random: an accepted --seed would do nothing
     g = parser.add_argument_group("evaluate_pose")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder with opts.json and pose.pth (the model path)")

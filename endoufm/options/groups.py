@@ -226,6 +226,13 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max_steps", type=int, default=0, help="stop after this many optimiser steps (0 = no limit)")
     g.add_argument("--log_frequency", type=int, default=200, help="steps between TensorBoard logs")
     g.add_argument("--save_frequency", type=int, default=1, help="epochs between weights_N folders")
+    g.add_argument("--save_every_steps", type=int, default=0,
+                   help="also refresh models/weights_last (with the data position) every N optimiser steps inside "
+                        "an epoch, so that a SIGKILL loses at most N steps (0: at epoch ends only; SIGTERM and "
+                        "SIGINT always save at the step they arrive)")
+    g.add_argument("--keep_last_n", type=int, default=0,
+                   help="keep only the newest N weights_N folders (0: all); the one models/best.json names is "
+                        "never deleted, nor weights_last")
     g.add_argument("--selection_metric", type=str, default="auto",
                    choices=["auto", "abs_rel", "photometric_consistency", "photometric", "depth_consistency",
                             "val_loss"],

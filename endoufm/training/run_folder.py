@@ -12,6 +12,7 @@
             weights_last.old/          only after a save killed between its two renames (io.atomic_folder)
             best.json                  the epoch selected on the val split ({"epoch", "weights", "criterion",
                                        "value"}), written after the checkpoint it names
+            .weights_N.deleting-*      only while (or after a kill during) --keep_last_n deletes weights_N
 
 A run folder "holds a run" when it has ``opts.json``, ``losses.jsonl`` or ``models/`` (docs/training.md,
 "Run folders and reruns").
@@ -141,6 +142,29 @@ class RunFolder:
                 if isinstance(record, dict) and record.get("step", 0) <= last_step:
                     kept.append(line if line.endswith("\n") else line + "\n")
         write_text(self.losses_log, "".join(kept))
+
+    # ----------------------------------------------------------------------------------- disk use
+
+    def prune_epoch_folders(self, keep_last_n: int) -> List[str]:
+        """``--keep_last_n``: delete the ``weights_N`` folders older than the newest ``keep_last_n`` (0 keeps all),
+        never the one ``best.json`` names; returns the names deleted. Each is first renamed out of the layout
+        (``.weights_N.deleting-<pid>``, left over only by a kill, removed by the next call), so no reader ever
+        sees a half-deleted ``weights_N``."""
+        for name in os.listdir(self.models_dir) if os.path.isdir(self.models_dir) else []:
+            if name.startswith(".weights_") and ".deleting-" in name:
+                shutil.rmtree(os.path.join(self.models_dir, name), ignore_errors=True)
+        if keep_last_n <= 0:
+            return []
+        best = None
+        if os.path.isfile(self.best_json):
+            with open(self.best_json) as f:
+                best = json.load(f).get("weights")
+        old = [n for n in epoch_folders(self.models_dir)[:-keep_last_n] if n != best]
+        for name in old:
+            trash = os.path.join(self.models_dir, f".{name}.deleting-{os.getpid()}")
+            os.replace(os.path.join(self.models_dir, name), trash)
+            shutil.rmtree(trash, ignore_errors=True)
+        return old
 
     # ----------------------------------------------------------------------------------- selection
 

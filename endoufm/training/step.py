@@ -28,7 +28,7 @@ from .. import devices, geometry, losses
 __all__ = ["predict_poses", "source_disparities", "forward_networks", "compute_losses", "geometric_consistency_loss",
            "validation_depth_consistency", "endoufm_losses", "at_least_fp32", "monodepth2_losses",
            "validation_photometric_error", "process_batch", "mask_perturbation_rng", "options_for_epoch",
-           "EndoUFMModel"]
+           "EndoUFMModel", "snapshot_buffers", "restore_buffers", "gradients_finite"]
 
 
 def predict_poses(pose_net: nn.Module, inputs: Dict, frame_ids: List[int]) -> Dict[int, torch.Tensor]:
@@ -223,3 +223,23 @@ class EndoUFMModel(nn.Module):
 
     def forward(self, inputs: Dict):
         return process_batch(self.nets, inputs, self.opts)
+
+
+def snapshot_buffers(nets: Dict[str, nn.Module]) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+    """(buffer, copy) of every buffer of every network (BatchNorm statistics: ~10k numbers at paper size): what
+    a skipped step restores, since its forward pass updated them."""
+    return [(b, b.detach().clone()) for net in nets.values() for b in net.buffers()]
+
+
+def restore_buffers(snapshot: List[Tuple[torch.Tensor, torch.Tensor]]) -> None:
+    with torch.no_grad():
+        for buffer, saved in snapshot:
+            buffer.copy_(saved)
+
+
+def gradients_finite(params: List[nn.Parameter]) -> bool:
+    """Whether every gradient of ``params`` is finite (one fused norm per tensor)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return True
+    return bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all())

@@ -33,17 +33,21 @@ from ..checkpoints import (
 from ..datasets import build_dataset
 from ..datasets.splits import DatasetError
 from ..distributed import ProcessGroup, data_parallel
-from ..errors import CheckpointNotFoundError, NonFiniteError
+from ..errors import CheckpointNotFoundError, Interrupted, NonFiniteError
 from ..masks import perturb_label_maps
-from ..options import RESUME_MAY_CHANGE, load_options, save_options
+from ..options import RESUME_MAY_CHANGE, resume_differences, save_options
 from . import selection
+from .preemption import StopRequest, ignore_stop_signals, signal_name
 from .run_folder import TRAINING_STATE, WEIGHTS_LAST, RunFolder, RunFolderError
 from .sampling import GlobalBatchSampler, SeededSamples, seed_everything
 from .step import (
     EndoUFMModel,
+    gradients_finite,
     mask_perturbation_rng,
     options_for_epoch,
     process_batch,
+    restore_buffers,
+    snapshot_buffers,
     validation_depth_consistency,
     validation_photometric_error,
 )
@@ -53,6 +57,10 @@ __all__ = ["NonFiniteLossError", "build_lr_scheduler", "Trainer"]
 
 class NonFiniteLossError(NonFiniteError):
     """A loss term became NaN or infinite; the message names the step and the terms."""
+
+
+class _Stop(Exception):
+    """Raised between steps when every process agreed to stop on a signal (``Trainer.train`` catches it)."""
 
 
 def build_lr_scheduler(optimizer: torch.optim.Optimizer, opts: argparse.Namespace
@@ -88,6 +96,9 @@ class Trainer:
         self._build_data(datasets)
         self.epoch, self.step, self.start_batch = 0, 0, 0
         self.skipped = 0  # steps skipped with --skip_nonfinite (counted in self.step, not trained)
+        self.stop = StopRequest()  # SIGTERM / SIGINT: finish the step, save weights_last, stop (train())
+        self._stop_agreed = 0  # the signal every process agreed on at the last step (0: none)
+        self._last_saved: Optional[Tuple[int, int, int]] = None  # (epoch, step, start_batch) of weights_last
         self.best: Optional[Dict[str, Any]] = None
         self.train_loader: Optional[DataLoader] = None
         self.val_loader: Optional[DataLoader] = None
@@ -146,13 +157,27 @@ class Trainer:
         workers = self.opts.num_workers
         return DataLoader(SeededSamples(dataset), batch_size=batch_size, sampler=sampler, num_workers=workers,
                           pin_memory=devices.pin_memory(self.device), persistent_workers=workers > 0,
-                          drop_last=False)
+                          drop_last=False, worker_init_fn=ignore_stop_signals if workers > 0 else None)
 
     def set_train(self, train: bool = True) -> None:
         for net in self.nets.values():
             net.train(train)
 
     def train(self) -> List[Dict[str, float]]:
+        """Train to ``--num_epochs`` / ``--max_steps``; on SIGTERM or SIGINT stop after the step in flight with
+        ``weights_last`` saved at that step and raise ``errors.Interrupted`` (docs/training.md, "Preemption")."""
+        self.stop.install()
+        try:
+            return self._train()
+        except _Stop:
+            self._interrupted()
+            raise AssertionError("unreachable")  # _interrupted raises
+        finally:
+            self.stop.restore()
+            if self.writer is not None:
+                self.writer.close()
+
+    def _train(self) -> List[Dict[str, float]]:
         opts = self.opts
         start = time.time()
         done = False
@@ -162,10 +187,10 @@ class Trainer:
             done = self._stop_on_data_error(self.run_epoch)
             if done:
                 break
+            val = self._stop_on_data_error(self.validate)  # before the epoch counts as done: a stop in it redoes it
             self.epoch = epoch + 1
             self.scheduler.step()
             self.start_batch = 0
-            val = self._stop_on_data_error(self.validate)
             if self.is_main:
                 is_best = self._select(epoch, val)
                 if (epoch + 1) % opts.save_frequency == 0 or is_best:  # the selected epoch is always kept
@@ -173,14 +198,15 @@ class Trainer:
                 if is_best:  # the record after the checkpoint it names
                     self.folder.write_best(self.best)
                 self.save_checkpoint(self.folder.last)
+                self.folder.prune_epoch_folders(opts.keep_last_n)  # never the folder best.json names
+            if self._agree_stop():  # a signal during validation or the saves: weights_last is this state
+                raise _Stop()
         if done and self.is_main:
             self.save_checkpoint(self.folder.last)
         if self.is_main:
             skipped = f" ({self.skipped} more skipped: non-finite loss)" if self.skipped else ""
             print(f"training finished: {self.step - self.skipped} optimiser steps{skipped} in "
                   f"{time.time() - start:.1f} s; run folder {self.run_dir}")
-        if self.writer is not None:
-            self.writer.close()
         return self.history
 
     def run_epoch(self) -> bool:
@@ -203,12 +229,15 @@ class Trainer:
                 rng = mask_perturbation_rng(opts.seed, self.step)
                 inputs[("mask", 0)] = perturb_label_maps(inputs[("mask", 0)], rng)
             trained = self._train_step(inputs)
-            if trained is None:  # skipped (--skip_nonfinite)
-                continue
-            outputs, record = trained
-            bar.set_postfix(loss=f"{record['total']:.4f}", step=self.step)
-            if self.is_main and (self.step % opts.log_frequency == 0 or self.step == 1):
-                self.log("train", record, inputs, outputs)
+            if trained is not None:  # None: skipped (--skip_nonfinite)
+                outputs, record = trained
+                bar.set_postfix(loss=f"{record['total']:.4f}", step=self.step)
+                if self.is_main and (self.step % opts.log_frequency == 0 or self.step == 1):
+                    self.log("train", record, inputs, outputs)
+            if self._stop_agreed:  # every process saw the same flag in this step's all-reduce
+                raise _Stop()
+            if opts.save_every_steps and self.step % opts.save_every_steps == 0 and self.is_main:
+                self.save_checkpoint(self.folder.last)  # a SIGKILL loses at most --save_every_steps steps
         return False
 
     def _train_step(self, inputs: Dict) -> Optional[Tuple[Dict[Any, Any], Dict[str, float]]]:
@@ -216,23 +245,20 @@ class Trainer:
         for a step skipped with ``--skip_nonfinite``. A non-finite loss or gradient leaves every parameter and
         buffer as it was, then is skipped or raises :class:`NonFiniteLossError` after saving weights_last."""
         opts = self.opts
-        buffers = self._snapshot_buffers()  # the forward pass updates BatchNorm statistics
+        buffers = snapshot_buffers(self.nets)  # the forward pass updates BatchNorm statistics
         with devices.autocast(self.device, opts.amp):
             outputs, total, terms = self.step_model(inputs)
         bad = [k for k, v in terms.items() if not torch.isfinite(v.detach()).all()]
         if not torch.isfinite(total.detach()):
             bad = bad or ["total"]
         self.optimizer.zero_grad(set_to_none=True)
-        if not bad:
+        if not bad or self.distributed:  # DDP: every rank joins the backward's gradient all-reduce, then all agree
             total.backward()
-            if not self._gradients_finite():
-                bad = ["gradients"]
-        if bad:  # the step leaves every parameter and buffer as it was before it
-            self._restore_buffers(buffers)
+        loss_ranks, grad_ranks = self._agree_faults(bool(bad), not bad and not gradients_finite(self.params))
+        if loss_ranks or grad_ranks:  # the step leaves every parameter and buffer as it was before it
+            restore_buffers(buffers)
             self.optimizer.zero_grad(set_to_none=True)
-            where = f"step {self.step + 1} (epoch {self.epoch})"  # 1-based, as losses.jsonl
-            msg = (f"non-finite gradients at {where}" if bad == ["gradients"]
-                   else f"non-finite loss at {where} in {', '.join(bad)}")
+            msg = self._fault_message(bad, loss_ranks, grad_ranks)
             if opts.skip_nonfinite:
                 if self.is_main:
                     print(msg + ": step skipped (--skip_nonfinite), weights unchanged")
@@ -242,6 +268,7 @@ class Trainer:
                 return None
             if self.is_main:
                 self.save_checkpoint(self.folder.last)
+            self.group.barrier()  # no rank exits (and has torchrun end the others) before rank 0 saved
             raise NonFiniteLossError(msg + f"; the weights before this step are in {self.folder.last} "
                                      "(--skip_nonfinite skips such steps)")
         lr = self.optimizer.param_groups[0]["lr"]  # the rate this step used
@@ -253,6 +280,47 @@ class Trainer:
         if self.is_main:
             self.folder.append_losses(dict(record, step=self.step, epoch=self.epoch, lr=lr))
         return outputs, record
+
+    def _agree_faults(self, loss_bad: bool, grads_bad: bool) -> Tuple[List[int], List[int]]:
+        """The ranks with a non-finite loss and those with non-finite gradients, and the stop signal
+        (``self._stop_agreed``), the same on every process: one all-reduce before the optimiser step."""
+        w, r = self.world_size, self.rank
+        flags = torch.zeros(3 * w, dtype=torch.float64)
+        flags[r], flags[w + r], flags[2 * w + r] = float(loss_bad), float(grads_bad), float(self.stop.signum or 0)
+        if self.distributed:
+            flags = self.group.sum(flags.to(self.device)).cpu()
+        values = [int(v) for v in flags.tolist()]
+        signals = [v for v in values[2 * w:] if v]
+        if signals:
+            self.stop.request(signals[0])
+        self._stop_agreed = signals[0] if signals else 0
+        return [i for i in range(w) if values[i]], [i for i in range(w) if values[w + i]]
+
+    def _fault_message(self, bad: List[str], loss_ranks: List[int], grad_ranks: List[int]) -> str:
+        where = f"step {self.step + 1} (epoch {self.epoch})"  # 1-based, as losses.jsonl
+        if loss_ranks:
+            terms = f" in {', '.join(bad)}" if bad else ""
+            ranks = f" on rank(s) {', '.join(map(str, loss_ranks))} of {self.world_size}" if self.distributed else ""
+            return f"non-finite loss at {where}{ranks}{terms}"
+        ranks = f" on rank(s) {', '.join(map(str, grad_ranks))} of {self.world_size}" if self.distributed else ""
+        return f"non-finite gradients at {where}{ranks}"
+
+    def _agree_stop(self) -> bool:
+        """Whether any process received a stop signal (an all-reduce under DDP: every rank decides alike)."""
+        self._agree_faults(False, False)
+        return bool(self._stop_agreed)
+
+    def _interrupted(self) -> None:
+        """After every process agreed to stop: rank 0 saves ``weights_last`` at this step (unless it holds this
+        state already), every rank waits for it, then ``errors.Interrupted`` (exit code 128 + the signal)."""
+        name = signal_name(self._stop_agreed or self.stop.signum or 15)
+        if self.is_main and self._last_saved != (self.epoch, self.step, self.start_batch):
+            self.save_checkpoint(self.folder.last)
+        self.group.barrier()
+        message = f"interrupted by {name} at step {self.step}: {WEIGHTS_LAST} saved; --resume continues"
+        if not self.is_main:
+            message = f"rank {self.rank}: " + message.replace(f"{WEIGHTS_LAST} saved", f"rank 0 saved {WEIGHTS_LAST}")
+        raise Interrupted(message, 128 + int(self._stop_agreed or self.stop.signum or 15))
 
     def _reduce_terms(self, terms: Dict[str, torch.Tensor]) -> Dict[str, float]:
         """Loss terms as floats, averaged over the DDP processes (the global batch's values)."""
@@ -276,6 +344,8 @@ class Trainer:
         count = nonfinite = 0
         protocol = selection.val_depth_protocol(dataset, opts.dataset)
         for inputs in self.val_loader:
+            if self.stop.requested and not self.distributed:  # DDP: ranks hold different val shares; after it
+                raise _Stop()
             inputs = devices.move_to(inputs, self.device)
             with devices.autocast(self.device, opts.amp):
                 outputs, total, terms = process_batch(self.nets, inputs, self.model.opts)
@@ -303,11 +373,11 @@ class Trainer:
         result = {k: v / max(count, 1) for k, v in sums.items()}
         result["nonfinite_batches"] = sums["nonfinite_batches"]
         if result["nonfinite_batches"] and self.is_main:
-            print(f"WARNING: epoch {self.epoch - 1}: {int(result['nonfinite_batches'])} val batch(es) gave "
+            print(f"WARNING: epoch {self.epoch}: {int(result['nonfinite_batches'])} val batch(es) gave "
                   "non-finite outputs: left out of the means, and this epoch cannot be selected as best")
         if self.is_main:
             self.log("val", result)
-            print(selection.format_val_line(self.epoch - 1, result))
+            print(selection.format_val_line(self.epoch, result))
         self.set_train(True)
         return result
 
@@ -351,6 +421,8 @@ class Trainer:
     def save_checkpoint(self, folder: str) -> None:
         save_networks(folder, self.nets, self.opts, trainable_only=self.opts.save_trainable_only,
                       training_state=self.training_state())
+        if folder == self.folder.last:
+            self._last_saved = (self.epoch, self.step, self.start_batch)
 
     def _resume(self, which: str) -> None:
         requested = self.folder.last if which == "last" else which
@@ -392,37 +464,19 @@ class Trainer:
 
     def _check_resume_options(self, folder: str) -> None:
         """Refuse a ``--resume`` whose options differ from the run's (``folder/opts.json``) in anything but
-        ``RESUME_MAY_CHANGE``: the restored optimiser and scheduler would silently train with the old values."""
-        stored = vars(load_options(folder))
-        now = vars(self.opts)
-
-        def norm(v: Any) -> Any:
-            return [norm(x) for x in v] if isinstance(v, (list, tuple)) else v
-
-        changed = sorted(k for k in stored if k in now and k not in RESUME_MAY_CHANGE
-                         and norm(stored[k]) != norm(now[k]))
+        ``RESUME_MAY_CHANGE``: the restored optimiser and scheduler would silently train with the old values. An
+        option the older file lacks is compared with its value before it existed, or named in a notice."""
+        changed, unknown = resume_differences(folder, self.opts)
         if changed:
-            diffs = "; ".join(f"--{k} {stored[k]} (run) vs {now[k]} (now)" for k in changed[:8])
             raise RunFolderError(f"--resume: options differ from the run's {os.path.join(folder, 'opts.json')}: "
-                                 f"{diffs}. Resume with the run's values, or start a new run (another "
-                                 f"--model_name, --load_weights_folder {folder} to start from its weights). A resume "
-                                 f"may change only: {', '.join(sorted(RESUME_MAY_CHANGE - {'resume'}))}")
-
-    def _snapshot_buffers(self) -> List[Tuple[torch.Tensor, torch.Tensor]]:
-        """(buffer, copy) of every buffer of every network (BatchNorm statistics: ~10k numbers at paper size)."""
-        return [(b, b.detach().clone()) for net in self.nets.values() for b in net.buffers()]
-
-    @staticmethod
-    def _restore_buffers(snapshot: List[Tuple[torch.Tensor, torch.Tensor]]) -> None:
-        with torch.no_grad():
-            for buffer, saved in snapshot:
-                buffer.copy_(saved)
-
-    def _gradients_finite(self) -> bool:
-        grads = [p.grad for p in self.params if p.grad is not None]
-        if not grads:
-            return True
-        return bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all())
+                                 f"{'; '.join(changed[:8])}. Resume with the run's values, or start a new run "
+                                 f"(another --model_name, --load_weights_folder {folder} to start from its "
+                                 "weights). A resume may change only: "
+                                 f"{', '.join(sorted(RESUME_MAY_CHANGE - {'resume'}))}")
+        if unknown and self.is_main:
+            print(f"notice: --resume: {os.path.join(folder, 'opts.json')} predates option(s) "
+                  f"{', '.join(f'--{k} {getattr(self.opts, k)}' for k in unknown)}: they take the values shown "
+                  "(this version's); check that the run was made so")
 
     def _stop_on_data_error(self, fn):
         """Run ``fn``; a file that fails to decode mid-run stops training with its name, after ``weights_last``
