@@ -35,6 +35,7 @@ EXPECTED_GROUPS = {
     "scripts/scale_robustness.py": [],
     "benchmarks/bench_inference.py": TRAINING + ["inference benchmark"],
     "benchmarks/bench_train_step.py": TRAINING + ["benchmark"],
+    "benchmarks/checkpoint_sizes.py": TRAINING + ["checkpoint sizes"],
     "benchmarks/learning_check.py": [],
     "benchmarks/loss_diagnostics.py": [],
     "benchmarks/selection_criteria.py": [],
