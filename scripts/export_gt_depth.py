@@ -20,10 +20,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.options import parse_options  # noqa: E402
+from endoufm.options import drop_option, parse_options  # noqa: E402
 
 
 def _extra(p) -> None:
+    drop_option(p, "--seed")  # exporting GT draws nothing at random
     g = p.add_argument_group("export")
     g.add_argument("--output", type=str, default=None,
                    help="output .npz (default: gt_depths.npz beside the split file)")

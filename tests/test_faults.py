@@ -811,3 +811,15 @@ def test_paper_configs_save_trainable_only_checkpoints():
         opts = parse_options(["--config", os.path.join(ROOT, "configs", name)])
         assert opts.save_trainable_only is True and opts.keep_last_n == 0 and opts.save_every_steps == 0
     assert parse_options([]).save_trainable_only is False  # without the pretrained files nothing could be left out
+
+
+def test_commands_that_draw_nothing_at_random_refuse_seed(capsys):
+    import evaluate_pose
+
+    from endoufm.options import add_predict_options
+
+    for main in (evaluate_pose.main, lambda argv: parse_options(argv, groups=("general",), extra=add_predict_options)):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--seed", "3", "--input", "x", "--load_weights_folder", "w"])
+        assert exit_info.value.code == 2 and "unrecognized arguments: --seed 3" in capsys.readouterr().err
+    assert parse_options(["--seed", "3"]).seed == 3  # training still has it

@@ -25,6 +25,7 @@ from .commands import (
     add_evaluate_depth_options,
     add_evaluate_pose_options,
     add_predict_options,
+    drop_option,
 )
 from .groups import EVAL_DEPTH_GROUPS, EVAL_POSE_GROUPS, GROUPS, MASK_GROUPS, TRAIN_GROUPS, parse_bool
 from .parser import (
@@ -60,5 +61,5 @@ __all__ = [
     "BOOKKEEPING_OPTIONS", "EXECUTION_OPTIONS", "RESUME_MAY_CHANGE", "GROUPING_IGNORES",
     "apply_num_threads", "resolve_device",
     "add_evaluate_depth_options", "add_evaluate_pose_options", "add_predict_options", "EVAL_STORED_DATA_KEYS",
-    "CAMERA_PRESETS",
+    "CAMERA_PRESETS", "drop_option",
 ]

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 __all__ = ["EVAL_STORED_DATA_KEYS", "CAMERA_PRESETS", "add_evaluate_depth_options",
-           "add_evaluate_pose_options", "add_predict_options"]
+           "add_evaluate_pose_options", "add_predict_options", "drop_option"]
 
 EVAL_STORED_DATA_KEYS = ("data_path", "dataset", "layout", "img_ext", "height", "width", "eval_split", "num_workers",
                          "hamlyn_crop", "hamlyn_intrinsics", "endonerf_depth_scaling", "endonerf_mask_tools")
@@ -67,7 +67,7 @@ def add_evaluate_depth_options(parser) -> None:
     g.add_argument("--batch_size", type=int, default=8, help="images per forward pass")
 
 
-def _drop_option(parser: argparse.ArgumentParser, flag: str) -> None:
+def drop_option(parser: argparse.ArgumentParser, flag: str) -> None:
     """Remove ``flag`` (a shared group's option this command has no use for) from ``parser`` and its help."""
     action = parser._option_string_actions.get(flag)
     if action is None:
@@ -87,7 +87,7 @@ def add_evaluate_pose_options(parser) -> None:
     ``--width``, ``--num_workers``) take the checkpoint's stored values.
     """
     parser.set_defaults(**{k: None for k in EVAL_STORED_DATA_KEYS})
-    _drop_option(parser, "--seed")  # the pose protocol draws nothing at random: an accepted --seed would do nothing
+    drop_option(parser, "--seed")  # the pose protocol draws nothing at random: an accepted --seed would do nothing
     g = parser.add_argument_group("evaluate_pose")
     g.add_argument("--load_weights_folder", type=str, default=None,
                    help="weights_N folder with opts.json and pose.pth (the model path)")
@@ -108,6 +108,7 @@ def add_evaluate_pose_options(parser) -> None:
 
 
 def add_predict_options(p: argparse.ArgumentParser) -> None:
+    drop_option(p, "--seed")  # prediction draws nothing at random
     g = p.add_argument_group("predict")
     g.add_argument("--input", type=str, required=True, help="an image, a folder of images, or a video file")
     g.add_argument("--load_weights_folder", type=str, required=True,
