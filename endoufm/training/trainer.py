@@ -4,7 +4,8 @@ logging (TensorBoard, ``losses.jsonl``), checkpoints and the resume rules, and t
 
 One step is ``training.step``; the data order ``training.sampling``; model selection on the val split
 ``training.selection``; the run folder ``<log_dir>/<model_name>/`` and its files ``training.run_folder``; the
-process group ``endoufm.distributed``. See docs/training.md.
+signal flag ``training.preemption``; the process group ``endoufm.distributed``. Each step ends with one
+all-reduce of the fault and stop flags, so DDP ranks skip, stop or save together. See docs/training.md.
 """
 
 from __future__ import annotations
