@@ -489,6 +489,8 @@ def test_model_path_checks_the_gt_aspect_and_saves_predictions_atomically_outsid
 BAD_OPTIONS = [
     (["--batch_size", "0"], r"^--batch_size: expected a value >= 1, got 0$"),
     (["--batch_size", "-2"], r"^--batch_size: expected a value >= 1, got -2$"),
+    (["--save_every_steps", "-1"], r"^--save_every_steps: expected a value >= 0, got -1$"),
+    (["--keep_last_n", "-3"], r"^--keep_last_n: expected a value >= 0, got -3$"),
     (["--frame_ids", "0"], r"^--frame_ids: training needs at least one source frame"),
     (["--frame_ids", "-1", "0"], r"^--frame_ids: expected the target frame 0 first"),
     (["--scales", "0", "4"], r"^--scales: expected distinct values among 0\.\.3 .*got \[0, 4\]"),
