@@ -770,9 +770,13 @@ def test_resume_of_an_older_run_compares_missing_options_with_their_earlier_valu
         return resumed
 
     before = digest(run)
-    # sync_bn was added defaulting to true; the first DDP trainer normalised per process: a silent change
-    with pytest.raises(RunFolderError, match=r"--sync_bn False \(run: made before the option existed\) vs True"):
-        Trainer(old_run(["sync_bn"]))
+    # sync_bn was added defaulting to true; the first DDP trainer normalised per process: a silent change under
+    # DDP (refused there), none for one process (accepted, no notice)
+    from endoufm.options import resume_differences
+
+    changed, unknown = resume_differences(os.path.dirname(stored_path), old_run(["sync_bn"]))
+    assert changed == ["--sync_bn False (run: made before the option existed) vs True (now)"] and unknown == []
+    assert resume_differences(os.path.dirname(stored_path), old_run(["sync_bn"]), ["sync_bn"]) == ([], [])
     # the retired --scheduler_step_size 5 decayed at 5, 10, 15 (of 20 epochs); --lr_milestones [10] would not
     with pytest.raises(RunFolderError, match=r"--lr_milestones \[5, 10, 15\] \(run: made before the option "
                                              r"existed\) vs \[10\] \(now\)"):

@@ -102,18 +102,21 @@ def _norm(v: Any) -> Any:
     return [_norm(x) for x in v] if isinstance(v, (list, tuple)) else v
 
 
-def resume_differences(folder: str, now: argparse.Namespace) -> Tuple[List[str], List[str]]:
+def resume_differences(folder: str, now: argparse.Namespace, ignore: Iterable[str] = ()
+                       ) -> Tuple[List[str], List[str]]:
     """What a ``--resume`` from ``folder`` (its ``opts.json``) would change: (``--name run vs now`` for each
-    option that differs from the run's, outside ``RESUME_MAY_CHANGE``, an option the stored file lacks compared
-    with its value before the option existed; the options the file lacks whose earlier value is unknown)."""
+    option that differs from the run's, outside ``RESUME_MAY_CHANGE`` and ``ignore`` (options that change nothing
+    in this resume, e.g. ``sync_bn`` for one process), an option the stored file lacks compared with its value
+    before the option existed; the options the file lacks whose earlier value is unknown)."""
+    ignored = RESUME_MAY_CHANGE | set(ignore)
     stored = vars(load_options(folder))
     with open(os.path.join(folder, "opts.json") if os.path.isdir(folder) else folder) as f:
         raw = json.load(f)
     current = vars(now)
     changed = [f"--{k} {stored[k]} (run) vs {current[k]} (now)" for k in sorted(raw)
-               if k in stored and k in current and k not in RESUME_MAY_CHANGE and _norm(stored[k]) != _norm(current[k])]
+               if k in stored and k in current and k not in ignored and _norm(stored[k]) != _norm(current[k])]
     unknown = []
-    for k in sorted(set(current) - set(raw) - RESUME_MAY_CHANGE):
+    for k in sorted(set(current) - set(raw) - ignored):
         known, before = _before_the_option(k, raw, current)
         value = current[k]
         if k == "lr_milestones" and known:  # milestones at or past the last epoch change nothing

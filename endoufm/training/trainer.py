@@ -465,9 +465,10 @@ class Trainer:
 
     def _check_resume_options(self, folder: str) -> None:
         """Refuse a ``--resume`` whose options differ from the run's (``folder/opts.json``) in anything but
-        ``RESUME_MAY_CHANGE``: the restored optimiser and scheduler would silently train with the old values. An
-        option the older file lacks is compared with its value before it existed, or named in a notice."""
-        changed, unknown = resume_differences(folder, self.opts)
+        ``RESUME_MAY_CHANGE`` (and ``--sync_bn`` for one process): the restored optimiser and scheduler would silently
+        train with the old values. An option the older file lacks is compared with its value before it existed, or
+        named in a notice."""
+        changed, unknown = resume_differences(folder, self.opts, () if self.distributed else ("sync_bn",))
         if changed:
             raise RunFolderError(f"--resume: options differ from the run's {os.path.join(folder, 'opts.json')}: "
                                  f"{'; '.join(changed[:8])}. Resume with the run's values, or start a new run "
