@@ -37,6 +37,7 @@ EXPECTED_GROUPS = {
     "benchmarks/ablations_miniature.py": [],
     "benchmarks/bench_inference.py": TRAINING + ["inference benchmark"],
     "benchmarks/bench_train_step.py": TRAINING + ["benchmark"],
+    "benchmarks/checkpoint_sizes.py": TRAINING + ["checkpoint sizes"],
     "benchmarks/learning_check.py": [],
     "benchmarks/loss_diagnostics.py": [],
     "benchmarks/selection_criteria.py": [],

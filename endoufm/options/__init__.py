@@ -25,6 +25,7 @@ from .commands import (
     add_evaluate_depth_options,
     add_evaluate_pose_options,
     add_predict_options,
+    drop_option,
 )
 from .groups import EVAL_DEPTH_GROUPS, EVAL_POSE_GROUPS, GROUPS, MASK_GROUPS, TRAIN_GROUPS, parse_bool
 from .parser import (
@@ -47,6 +48,7 @@ from .stored import (
     RESUME_MAY_CHANGE,
     RETIRED_OPTIONS,
     load_options,
+    resume_differences,
     save_options,
 )
 
@@ -55,9 +57,9 @@ __all__ = [
     "HelpFormatter", "BOOL_METAVAR", "build_parser", "new_parser", "unify_booleans", "parse_options",
     "options_from_dict", "load_config_file", "list_options", "known_actions",
     "OptionsError", "check_options", "check_values", "NUM_OUTPUT_SCALES",
-    "save_options", "load_options", "RETIRED_OPTIONS",
+    "save_options", "load_options", "RETIRED_OPTIONS", "resume_differences",
     "BOOKKEEPING_OPTIONS", "EXECUTION_OPTIONS", "RESUME_MAY_CHANGE", "GROUPING_IGNORES",
     "apply_num_threads", "resolve_device",
     "add_evaluate_depth_options", "add_evaluate_pose_options", "add_predict_options", "EVAL_STORED_DATA_KEYS",
-    "CAMERA_PRESETS",
+    "CAMERA_PRESETS", "drop_option",
 ]
