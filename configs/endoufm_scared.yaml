@@ -1,6 +1,8 @@
 # EndoUFM on SCARED, the paper's settings (REFERENCE §2-6; the authors' code where it differs from the text,
 # see docs/paper_vs_code.md). Point --data_path at your SCARED folder and the three *_ckpt options at the
-# pretrained files (Depth Anything V1 ViT-B, MedSAM ViT-B, torchvision ResNet-18).
+# pretrained files (Depth Anything V1 ViT-B, MedSAM ViT-B, torchvision ResNet-18): training refuses to start
+# without them (require_pretrained; the authors' code always loads them) unless --random_init names the networks
+# meant to start random. Batch 8 as the paper text (the authors' default is 4): docs/paper_vs_code.md.
 dataset: scared
 layout: af
 split: endovis
@@ -38,5 +40,7 @@ num_epochs: 30
 lr_milestones: [10]
 scheduler_gamma: 0.1
 seed: 314
+require_pretrained: true
+flip_cx: false  # the authors leave K unchanged on flip (cx = 0.5 on SCARED: the same)
 min_depth: 0.1
 max_depth: 150.0

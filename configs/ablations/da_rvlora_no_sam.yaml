@@ -5,3 +5,4 @@ res_dsc_blocks: []
 decomp_adapter: none
 decomp_decoder_train: all
 lambda_mes: 0.0
+random_init: [decomposition]  # the random SAM ViT-B is on purpose (the paper configs require pretrained files)

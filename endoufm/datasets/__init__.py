@@ -7,6 +7,7 @@ it runs the start-up check (``dataset.check()``) unless ``check=False``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from typing import Any, Dict, Optional, Sequence, Type
 
 import numpy as np
@@ -64,7 +65,10 @@ def split_lines(opts: argparse.Namespace, split: str):
     value = opts.eval_split if split == "test" else opts.split
     path = split_file_path(value, split)
     if path is None:
-        return None, DATASETS[dataset].list_all_lines(opts.data_path)
+        lines = DATASETS[dataset].list_all_lines(opts.data_path)
+        if dataset == "servct" and getattr(opts, "servct_view", "left") == "right":  # the authors' view
+            lines = [dataclasses.replace(line, side="r") for line in lines]
+        return None, lines
     return path, read_split_file(path)
 
 
@@ -84,10 +88,12 @@ def dataset_from_lines(opts: argparse.Namespace, lines: Sequence[SplitLine], spl
     elif dataset == "endonerf":
         kwargs["depth_scaling"] = opts.endonerf_depth_scaling
         kwargs["mask_tools"] = opts.endonerf_mask_tools
-    return cls(opts.data_path, lines, split_file, opts.height, opts.width,
-               list(frame_ids) if frame_ids is not None else list(opts.frame_ids), is_train,
-               img_ext=getattr(opts, "img_ext", ".png"), use_masks=use_masks,
-               mask_dir=getattr(opts, "mask_dir", None), check_depth=check_depth, **kwargs)
+    ds = cls(opts.data_path, lines, split_file, opts.height, opts.width,
+             list(frame_ids) if frame_ids is not None else list(opts.frame_ids), is_train,
+             img_ext=getattr(opts, "img_ext", ".png"), use_masks=use_masks,
+             mask_dir=getattr(opts, "mask_dir", None), check_depth=check_depth, **kwargs)
+    ds.flip_cx = bool(getattr(opts, "flip_cx", True))
+    return ds
 
 
 def build_dataset(opts: argparse.Namespace, split: str, is_train: bool, check: bool = True,

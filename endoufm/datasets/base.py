@@ -67,6 +67,7 @@ class MonoDataset(Dataset):
     """
 
     name = "dataset"
+    flip_cx = True  # mirror cx on a horizontal flip (--flip_cx; the authors' loaders leave K unchanged)
     num_scales = NUM_OUTPUT_SCALES  # every sample carries all 4, whatever --scales says (the loss is at full size)
 
     def __init__(self, data_path: str, lines: Sequence[SplitLine], split_file: Optional[str], height: int,
@@ -267,7 +268,7 @@ class MonoDataset(Dataset):
                     labels = labels[:, ::-1]
                 sample[("mask", f)] = torch.from_numpy(np.ascontiguousarray(labels))
         K = self.K_normalised(line).copy()
-        if do_flip:
+        if do_flip and self.flip_cx:
             K[0, 2] = 1.0 - K[0, 2]
         for s in range(self.num_scales):
             K_s = normalised_K_to_scale(K, self.width, self.height, s)

@@ -58,7 +58,27 @@ __all__ = [
 ]
 
 METRIC_NAMES: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "abs_diff")
-SUMMARY_KEYS: Tuple[str, ...] = METRIC_NAMES + ("num_images", "ratio_median", "ratio_std")
+SUMMARY_KEYS: Tuple[str, ...] = METRIC_NAMES + ("num_images", "ratio_median", "ratio_std", "ci95", "bootstrap")
+CI_LEVEL = 0.95
+
+
+def bootstrap_ci(values: np.ndarray, samples: int, seed: int, level: float = CI_LEVEL,
+                 chunk: int = 200) -> Tuple[np.ndarray, np.ndarray]:
+    """Percentile bootstrap interval of the column means of ``values`` (frames × metrics): ``samples``
+    resamplings of the frames with replacement (``numpy.random.default_rng(seed)``), the ``(1 − level) / 2`` and
+    ``(1 + level) / 2`` quantiles of their means. Returns ``(low, high)``, one entry per column."""
+    values = np.asarray(values, dtype=np.float64)
+    n = values.shape[0]
+    if samples < 1 or n == 0:
+        raise DepthEvalError(f"bootstrap needs at least one sample and one frame (got {samples}, {n})")
+    rng = np.random.default_rng(seed)
+    means = []
+    for start in range(0, samples, chunk):
+        idx = rng.integers(0, n, size=(min(chunk, samples - start), n))
+        means.append(values[idx].mean(axis=1))
+    means = np.concatenate(means, axis=0)
+    tail = (1.0 - level) / 2.0
+    return np.quantile(means, tail, axis=0), np.quantile(means, 1.0 - tail, axis=0)
 ALIGNMENTS: Tuple[str, ...] = ("median", "lstsq", "none")
 
 
@@ -299,6 +319,8 @@ class DepthEvaluation:
     frames: List[FrameEvaluation]
     protocol: EvalProtocol
     alignment: str
+    bootstrap_samples: int = 0  # 95 % intervals of the means over frames (0: none)
+    seed: int = 0
 
     @property
     def evaluated(self) -> List[FrameEvaluation]:
@@ -328,6 +350,13 @@ class DepthEvaluation:
         else:
             out["ratio_median"] = None
             out["ratio_std"] = None
+        out["ci95"], out["bootstrap"] = None, None
+        if self.bootstrap_samples > 0:
+            table = np.array([[f.metrics.as_dict()[n] for n in METRIC_NAMES] for f in self.evaluated])
+            low, high = bootstrap_ci(table, self.bootstrap_samples, self.seed)
+            out["ci95"] = {n: [float(lo), float(hi)] for n, lo, hi in zip(METRIC_NAMES, low, high)}
+            out["bootstrap"] = {"level": CI_LEVEL, "samples": int(self.bootstrap_samples), "seed": int(self.seed),
+                                "over": "test frames (percentile bootstrap of the per-frame means)"}
         return out
 
     def write_json(self, path: str) -> None:
@@ -336,7 +365,7 @@ class DepthEvaluation:
         bad = [k for k in METRIC_NAMES if raw.get(k) is None or not math.isfinite(raw[k])]
         if bad:
             raise DepthEvalError(f"refusing to write {path}: non-finite metrics {bad}")
-        summary = {k: _json_number(v) if k != "num_images" else v for k, v in raw.items()}
+        summary = {k: v if k in ("num_images", "ci95", "bootstrap") else _json_number(v) for k, v in raw.items()}
         with atomic_write(path) as tmp, open(tmp, "w") as f:
             json.dump(summary, f, indent=2)
             f.write("\n")
@@ -376,8 +405,9 @@ class DepthEvaluator:
         self.frames.append(light)
         return result
 
-    def finish(self) -> DepthEvaluation:
-        ev = DepthEvaluation(list(self.frames), self.protocol, self.alignment)
+    def finish(self, bootstrap_samples: int = 0, seed: int = 0) -> DepthEvaluation:
+        """The evaluation; ``bootstrap_samples`` > 0 adds 95 % intervals of the means (seeded by ``seed``)."""
+        ev = DepthEvaluation(list(self.frames), self.protocol, self.alignment, int(bootstrap_samples), int(seed))
         if not ev.evaluated:
             few = f" (or at least --min_valid_pixels {self.min_valid_pixels})" if self.min_valid_pixels > 1 else ""
             raise DepthEvalError(
@@ -390,7 +420,14 @@ def format_depth_table(summary: Dict[str, Optional[float]]) -> str:
     """A monodepth2-style table of the metrics, plus counts and ratios."""
     head = " | ".join(f"{n:>8}" for n in METRIC_NAMES)
     row = " | ".join(f"{summary[n]:8.4f}" for n in METRIC_NAMES)
-    lines = [head, row, f"images: {summary['num_images']}"]
+    lines = [head, row]
+    if summary.get("ci95"):
+        ci = summary["ci95"]
+        lines.append(" | ".join(f"{ci[n][0]:8.4f}" for n in METRIC_NAMES) + "   <- 95 % interval, low")
+        lines.append(" | ".join(f"{ci[n][1]:8.4f}" for n in METRIC_NAMES) + "   <- 95 % interval, high")
+        lines.append(f"(bootstrap over the {summary['num_images']} frames: {summary['bootstrap']['samples']} "
+                     f"resamplings, seed {summary['bootstrap']['seed']})")
+    lines.append(f"images: {summary['num_images']}")
     if summary.get("ratio_median") is not None:
         lines.append(f"scaling ratios | median: {summary['ratio_median']:.3f} | std (relative): "
                      f"{summary['ratio_std']:.3f}")

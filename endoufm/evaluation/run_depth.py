@@ -298,6 +298,8 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
                              + (f" (got {', '.join(modes)})" if modes else ""))
     if cli.visualize_every < 1:
         raise DepthEvalError(f"--visualize_every must be >= 1, got {cli.visualize_every}")
+    if cli.bootstrap_samples < 0:
+        raise DepthEvalError(f"--bootstrap_samples must be >= 0, got {cli.bootstrap_samples}")
     opts = _options(cli)
     device = resolve_device(opts)
     apply_num_threads(cli)
@@ -309,7 +311,7 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
     frames = _open_frames(cli, opts)
     evaluator = DepthEvaluator(protocol, alignment, getattr(cli, "min_valid_pixels", 0))
     montages = _evaluate_frames(cli, opts, frames, evaluator, device, protocol, alignment)
-    evaluation = evaluator.finish()
+    evaluation = evaluator.finish(cli.bootstrap_samples, cli.seed)
     _report_missing(cli, evaluation, evaluator, frames, protocol)
     summary = evaluation.summary()
     context = (f"{opts.dataset}, split {frames.split_file}, range ({protocol.min_depth}, {protocol.max_depth}), "

@@ -122,18 +122,19 @@ BASE_CONFIGS = {"scared": "configs/endoufm_scared.yaml", "hamlyn": "configs/endo
 SEEDS: Tuple[int, ...] = (314, 315, 316)
 
 # The paper (and the authors' code) evaluates every dataset with depth capped at 150 mm and a minimum of 1e-3;
-# the project's defaults for SERV-CT / Hamlyn follow AF-SfMLearner (1-180 / 1-150). The zero-shot commands
-# pass the paper's range explicitly.
+# the project's defaults for SERV-CT / Hamlyn follow AF-SfMLearner (1-180 / 1-150). The paper's Hamlyn and
+# zero-shot commands pass the paper's range explicitly, and SERV-CT is evaluated on the right view as the authors.
 PAPER_RANGE = ("--eval_min_depth", "0.001", "--eval_max_depth", "150")
 
 EVALUATIONS: Dict[str, Evaluation] = {
     "depth_scared": Evaluation("depth_scared", "evaluate_depth.py",
                                ("--dataset", "scared", "--data_path", "$SCARED", "--eval_split", "endovis")),
     "depth_hamlyn": Evaluation("depth_hamlyn", "evaluate_depth.py",
-                               ("--dataset", "hamlyn", "--data_path", "$HAMLYN", "--eval_split", "hamlyn")),
-    "depth_servct": Evaluation("depth_servct", "evaluate_depth.py",
-                               ("--dataset", "servct", "--data_path", "$SERVCT", "--eval_split", "all")
+                               ("--dataset", "hamlyn", "--data_path", "$HAMLYN", "--eval_split", "hamlyn")
                                + PAPER_RANGE),
+    "depth_servct": Evaluation("depth_servct", "evaluate_depth.py",
+                               ("--dataset", "servct", "--data_path", "$SERVCT", "--eval_split", "all",
+                                "--servct_view", "right") + PAPER_RANGE),
     "depth_endonerf": Evaluation("depth_endonerf", "evaluate_depth.py",
                                  ("--dataset", "endonerf", "--data_path", "$ENDONERF", "--eval_split", "all")
                                  + PAPER_RANGE),
@@ -207,17 +208,20 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
                      "branch (after SAM blocks 2, 5, 8, 11). Blocks 0-8 of SAM are frozen, so the block-2 module "
                      "puts the autograd graph back into blocks 3-8 (slower, more memory than the final model)."),
     # Table VII: adapters
-    Experiment("lora", "plain LoRA in the depth ViT (ref: alpha 1, s = 0.25)", overlay=_abl("lora")),
-    Experiment("vera", "VeRA in the depth ViT (shared frozen A, B; trainable vectors)", overlay=_abl("vera")),
-    Experiment("dvlora", "DV-LoRA in the depth ViT (A, B for 20,000 steps, then the vectors)", overlay=_abl("dvlora")),
+    Experiment("lora", "plain LoRA in the depth ViT and the SAM encoder (ref: alpha 1, s = 0.25)",
+               overlay=_abl("lora")),
+    Experiment("vera", "VeRA in the depth ViT and the SAM encoder (shared frozen A, B; trainable vectors)",
+               overlay=_abl("vera")),
+    Experiment("dvlora", "DV-LoRA in the depth ViT and the SAM encoder as the authors' trainer runs it (u, v never "
+               "train; EndoDAC's 20,000-step switch: --dvlora_train_vectors true)", overlay=_abl("dvlora")),
     Experiment("init_uniform", "RVLoRA with a, b initialised uniform", overlay=_abl("init_uniform")),
     Experiment("init_kaiming_normal", "RVLoRA with a, b initialised Kaiming normal",
                overlay=_abl("init_kaiming_normal")),
     Experiment("targets_attn", "RVLoRA on the attention qkv only", overlay=_abl("targets_attn")),
     Experiment("targets_attn_mlp", "RVLoRA on attention qkv and the MLPs", overlay=_abl("targets_attn_mlp")),
     # Table IX: rank
-    Experiment("rank2", "RVLoRA rank 2 (alpha = rank as the authors: s = 1)", overlay=_abl("rank2")),
-    Experiment("rank8", "RVLoRA rank 8 (alpha = rank as the authors: s = 1)", overlay=_abl("rank8")),
+    Experiment("rank2", "RVLoRA rank 2 in both ViTs (alpha = rank as the authors: s = 1)", overlay=_abl("rank2")),
+    Experiment("rank8", "RVLoRA rank 8 in both ViTs (alpha = rank as the authors: s = 1)", overlay=_abl("rank8")),
     # Table X: Res-DSC count
     Experiment("res_dsc2", "2 Res-DSC (after the 6th and 12th blocks = 0-based 5, 11)", overlay=_abl("res_dsc2")),
     Experiment("res_dsc12", "12 Res-DSC (after every block)", overlay=_abl("res_dsc12")),

@@ -5,7 +5,8 @@ With s = alpha / r, A (r×in), B (out×r), u (r), v (out):
 - LoRA   (Hu et al.):      h = W0·x + b0 + s · B·A·x                       trains A, B
 - RVLoRA (EndoUFM eq. 2):  h = W0·x + b0 + s · diag(v)·B·diag(u)·A·x       trains A, B; u, v frozen random
 - DV-LoRA (EndoDAC):       same formula; trains A, B for ``warmup_steps`` steps (u, v frozen), then A, B
-                           freeze and u, v train (``set_step``)
+                           freeze and u, v train (``set_step``); ``warmup_steps=None``: never switches
+                           (u, v never train, as the EndoUFM authors' trainer runs it)
 - VeRA   (Kopiczko et al.): h = W0·x + b0 + s · diag(b)·B·diag(d)·A·x      A, B frozen random, shared by
                            all adapted layers of the same shape in one ``attach_adapters`` call; trains
                            d (r, init 0.1) and b (out, init 0)
@@ -207,18 +208,21 @@ class DVLoRALinear(_VectorLoRA):
     kind = "dvlora"
 
     def __init__(self, base: nn.Linear, rank: int, alpha: float, init: str = "kaiming_uniform",
-                 warmup_steps: int = 20000) -> None:
+                 warmup_steps: Optional[int] = 20000) -> None:
         super().__init__(base, rank, alpha, init)
-        if int(warmup_steps) != warmup_steps or warmup_steps < 0:
+        if warmup_steps is not None and (int(warmup_steps) != warmup_steps or warmup_steps < 0):
             raise ValueError(f"dvlora_warmup_steps must be a non-negative integer, got {warmup_steps!r}")
-        self.warmup_steps = int(warmup_steps)
+        self.warmup_steps = None if warmup_steps is None else int(warmup_steps)
         self.phase = "matrices"
 
     def trainable_parameters(self) -> List[nn.Parameter]:
+        if self.warmup_steps is None:  # never switches (the EndoUFM authors' trainer): u, v never train
+            return [self.lora_A, self.lora_B]
         return [self.lora_A, self.lora_B, self.vec_u, self.vec_v]
 
     def set_step(self, step: int) -> None:
-        self.phase = "matrices" if step < self.warmup_steps else "vectors"
+        switched = self.warmup_steps is not None and step >= self.warmup_steps
+        self.phase = "vectors" if switched else "matrices"
         train_matrices = self.phase == "matrices"
         for p, train in ((self.lora_A, train_matrices), (self.lora_B, train_matrices),
                          (self.vec_u, not train_matrices), (self.vec_v, not train_matrices)):
@@ -274,7 +278,7 @@ def _replace(root: nn.Module, name: str, new: nn.Module) -> None:
 
 
 def attach_adapters(root: nn.Module, linear_names: Sequence[str], kind: str, rank: int, alpha: float,
-                    init: str = "kaiming_uniform", dvlora_warmup_steps: int = 20000) -> Dict[str, Adapter]:
+                    init: str = "kaiming_uniform", dvlora_warmup_steps: Optional[int] = 20000) -> Dict[str, Adapter]:
     """Replace each named ``nn.Linear`` of ``root`` (dotted names, e.g. "blocks.3.mlp.fc1") by an adapter.
 
     ``kind`` ∈ {none, lora, vera, dvlora, rvlora}; "none" attaches nothing and returns {}. VeRA's frozen

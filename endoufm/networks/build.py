@@ -24,7 +24,8 @@ from .decomposition import DecompositionNet
 from .depth_net import ADAPTER_TARGETS, DepthNet, depth_taps
 from .pose import POSE_PRESETS, PoseNet
 from .pretrained.depth_anything import load_depth_anything_checkpoint
-from .pretrained.resnet import load_resnet_pose_encoder
+from .pretrained.resnet import load_resnet_depth_encoder, load_resnet_pose_encoder
+from .resnet_depth import INPUT_NORMS, ResNetDepthNet
 from .pretrained.sam import load_sam_encoder
 from .sam_encoder import SAM_PRESETS, SAMImageEncoder
 from .vit import VIT_PRESETS, set_attention_impl
@@ -78,10 +79,33 @@ def _check_blocks(option: str, blocks, depth: int, encoder: str) -> list:
     return blocks
 
 
+def dvlora_switch_step(opts: argparse.Namespace) -> Optional[int]:
+    """The step at which DV-LoRA switches from A, B to u, v: ``--dvlora_warmup_steps``, or None (never: the
+    EndoUFM authors' trainer) with ``--dvlora_train_vectors false``."""
+    return opts.dvlora_warmup_steps if getattr(opts, "dvlora_train_vectors", True) else None
+
+
+def build_resnet_depth_net(opts: argparse.Namespace) -> nn.Module:
+    """``--depth_net resnet18``: monodepth2's ResnetEncoder(18) + DepthDecoder, the torchvision ImageNet file
+    of ``--depth_resnet_ckpt`` loaded strictly into the encoder. Every parameter trains (not the unused fc)."""
+    norm = getattr(opts, "resnet_input_norm", "monodepth2")
+    if norm not in INPUT_NORMS:
+        raise ValueError(f"option resnet_input_norm: {norm!r} is not one of {list(INPUT_NORMS)}")
+    net = ResNetDepthNet(norm)
+    if getattr(opts, "depth_resnet_ckpt", None):
+        load_resnet_depth_encoder(net, opts.depth_resnet_ckpt)
+    return freeze_for_training(net)
+
+
 def build_depth_net(opts: argparse.Namespace) -> nn.Module:
-    """DepthNet from the depth options: ViT + Res-DSC + DPT + heads, the Depth Anything checkpoint loaded
+    """The depth network of ``--depth_net``: ``build_resnet_depth_net`` for resnet18, else DepthNet from the depth options: ViT + Res-DSC + DPT + heads, the Depth Anything checkpoint loaded
     (strictly, before the adapters attach), adapters attached, attention implementation set, trainable
     tensors marked. Bad option values raise ValueError naming the option."""
+    kind = getattr(opts, "depth_net", "depth_anything")
+    if kind == "resnet18":
+        return build_resnet_depth_net(opts)
+    if kind != "depth_anything":
+        raise ValueError(f"option depth_net: {kind!r} is not one of ['depth_anything', 'resnet18']")
     encoder = opts.depth_encoder
     if encoder not in VIT_PRESETS:
         raise ValueError(f"option depth_encoder: {encoder!r} is not one of {sorted(VIT_PRESETS)}")
@@ -113,7 +137,7 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
         load_depth_anything_checkpoint(net, opts.depth_anything_ckpt)
     net.attach_adapters(opts.depth_adapter, rank=opts.adapter_rank, alpha=opts.adapter_alpha,
                         targets=opts.adapter_targets, init=opts.adapter_init,
-                        dvlora_warmup_steps=opts.dvlora_warmup_steps)
+                        dvlora_warmup_steps=dvlora_switch_step(opts))
     set_depth_execution(net, opts.optimized)
     return freeze_for_training(net)
 
@@ -139,7 +163,7 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
     net = DecompositionNet(
         encoder, sam_input_size=size, adapter=opts.decomp_adapter, adapter_rank=opts.decomp_adapter_rank,
         adapter_alpha=opts.decomp_adapter_alpha, adapter_init=opts.adapter_init,
-        adapter_blocks=opts.decomp_adapter_blocks, dvlora_warmup_steps=opts.dvlora_warmup_steps,
+        adapter_blocks=opts.decomp_adapter_blocks, dvlora_warmup_steps=dvlora_switch_step(opts),
         res_dsc_blocks=res_dsc_blocks, decoder_train=opts.decomp_decoder_train,
         optimized=opts.optimized, input_resize=opts.decomp_input_resize, checkpoint_sam=opts.checkpoint_sam)
     if getattr(opts, "sam_attention", "auto") != "auto":
@@ -152,7 +176,10 @@ def build_pose_net(opts: argparse.Namespace) -> nn.Module:
     conv1 duplicated and halved). Every parameter trains."""
     if opts.pose_encoder not in POSE_PRESETS:
         raise ValueError(f"option pose_encoder: {opts.pose_encoder!r} is not one of {sorted(POSE_PRESETS)}")
-    net = PoseNet(opts.pose_encoder)
+    norm = getattr(opts, "pose_input_norm", "none")
+    if norm not in INPUT_NORMS:
+        raise ValueError(f"option pose_input_norm: {norm!r} is not one of {list(INPUT_NORMS)}")
+    net = PoseNet(opts.pose_encoder, input_norm=norm)
     if opts.pose_ckpt:
         load_resnet_pose_encoder(net, opts.pose_ckpt)
     return freeze_for_training(net)

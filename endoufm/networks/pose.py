@@ -25,6 +25,8 @@ from torch import nn
 from torchvision import models as tv_models
 from torchvision.models.resnet import BasicBlock
 
+from .resnet_depth import normalise_input
+
 __all__ = ["PoseEncoderConfig", "POSE_PRESETS", "BasicBlock", "ResNetPairEncoder", "PoseDecoder", "PoseNet"]
 
 
@@ -121,11 +123,14 @@ class PoseNet(nn.Module):
     """``PoseNet(a, b)`` on two ``B×3×H×W`` frames in [0, 1] → ``(axisangle B×3, translation B×3)``.
 
     The caller orders the pair (monodepth2: ``[I_f, I_0]`` for f < 0, then invert; ``[I_0, I_f]`` for f > 0).
-    Every parameter trains.
+    Every parameter trains. ``input_norm``: "none" ([0, 1] frames, IID-SfMLearner / EndoUFM) or "monodepth2"
+    (``(x − 0.45) / 0.225``, monodepth2's ResnetEncoder, for pose files of repositories that keep it).
     """
 
-    def __init__(self, config: "PoseEncoderConfig | str" = "resnet18") -> None:
+    def __init__(self, config: "PoseEncoderConfig | str" = "resnet18", input_norm: str = "none") -> None:
         super().__init__()
+        normalise_input(torch.zeros(1), input_norm)  # checks the value
+        self.input_norm = input_norm
         if isinstance(config, str):
             if config not in POSE_PRESETS:
                 raise ValueError(f"unknown pose encoder preset {config!r}; expected one of {sorted(POSE_PRESETS)}")
@@ -138,7 +143,7 @@ class PoseNet(nn.Module):
         if a.shape != b.shape or a.dim() != 4 or a.shape[1] != 3:
             raise ValueError(f"PoseNet expects two B×3×H×W frames of one shape, got {tuple(a.shape)} and "
                              f"{tuple(b.shape)}")
-        return self.decoder(self.encoder(torch.cat([a, b], dim=1)))
+        return self.decoder(self.encoder(normalise_input(torch.cat([a, b], dim=1), self.input_norm)))
 
     def trainable_parameters(self) -> List[nn.Parameter]:
         return list(self.parameters())

@@ -65,6 +65,9 @@ def add_evaluate_depth_options(parser) -> None:
                         "means, like a frame without GT (--on_missing_gt); 1 = every frame with any valid pixel, "
                         "as the authors' code")
     g.add_argument("--batch_size", type=int, default=8, help="images per forward pass")
+    g.add_argument("--bootstrap_samples", type=int, default=1000,
+                   help="95 %% bootstrap interval of every metric over the test frames (the JSON's ci95 and the "
+                        "printed table), this many resamplings drawn from --seed; 0 = none")
 
 
 def add_evaluate_pose_options(parser) -> None:

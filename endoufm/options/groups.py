@@ -70,6 +70,12 @@ def add_data_options(p: argparse.ArgumentParser) -> None:
                    help="EndoNeRF GT depth: rescaled to max 150 per frame (the authors) or as stored")
     g.add_argument("--endonerf_mask_tools", type=parse_bool, default=False,
                    help="EndoNeRF: exclude tool pixels (masks/) from the evaluation (the authors keep them)")
+    g.add_argument("--servct_view", type=str, default="left", choices=["left", "right"],
+                   help="SERV-CT view of --eval_split all: left (Left_rectified + DepthL) or right "
+                        "(Right_rectified + DepthR, the authors' evaluation)")
+    g.add_argument("--flip_cx", type=parse_bool, default=True,
+                   help="mirror the principal point (cx -> 1 - cx) of a horizontally flipped training sample "
+                        "(false: K unchanged on flip, as the authors' loaders; the same when cx = 0.5)")
 
 
 def add_training_data_options(p: argparse.ArgumentParser) -> None:
@@ -94,6 +100,15 @@ def add_backbone_options(p: argparse.ArgumentParser) -> None:
 
 def add_depth_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("depth network")
+    g.add_argument("--depth_net", type=str, default="depth_anything", choices=["depth_anything", "resnet18"],
+                   help="depth network: depth_anything (EndoUFM's ViT + adapters + Res-DSC + DPT) or resnet18 "
+                        "(monodepth2's ResnetEncoder(18) + DepthDecoder, as AF-/IID-SfMLearner; the depth-network "
+                        "options of the ViT do not apply to it)")
+    g.add_argument("--depth_resnet_ckpt", type=str, default=None,
+                   help="--depth_net resnet18: torchvision ImageNet resnet18-*.pth for its encoder; none = random")
+    g.add_argument("--resnet_input_norm", type=str, default="monodepth2", choices=["monodepth2", "none"],
+                   help="--depth_net resnet18: input normalisation of its encoder: monodepth2 "
+                        "((x - 0.45) / 0.225, monodepth2's ResnetEncoder) or none ([0, 1] input)")
     g.add_argument("--depth_adapter", type=str, default="rvlora",
                    choices=["rvlora", "lora", "vera", "dvlora", "none"], help="adapter of the depth ViT")
     g.add_argument("--adapter_rank", type=int, default=4, help="adapter rank r (depth ViT)")
@@ -121,7 +136,10 @@ def add_finetuning_options(p: argparse.ArgumentParser) -> None:
                    choices=["kaiming_uniform", "kaiming_normal", "uniform"],
                    help="initialisation of the a/b (u/v) vectors of RVLoRA / DV-LoRA")
     g.add_argument("--dvlora_warmup_steps", type=int, default=20000,
-                   help="DV-LoRA: steps training A,B before they freeze and u,v train (ref: 20000)")
+                   help="DV-LoRA: steps training A,B before they freeze and u,v train (EndoDAC: 20000)")
+    g.add_argument("--dvlora_train_vectors", type=parse_bool, default=True,
+                   help="DV-LoRA: switch to training u, v after --dvlora_warmup_steps (EndoDAC's paper); false: "
+                        "A, B train throughout and u, v never train, as the EndoUFM authors' trainer runs it")
     g.add_argument("--train_dpt", type=parse_bool, default=False,
                    help="train the DPT reassemble/fusion layers (ref: false, frozen)")
     g.add_argument("--train_depth_encoder", type=parse_bool, default=False,
@@ -163,6 +181,9 @@ def add_pose_options(p: argparse.ArgumentParser) -> None:
                    help="torchvision ImageNet resnet18-*.pth for the pose encoder; none = random weights")
     g.add_argument("--pose_encoder", type=str, default="resnet18", choices=["resnet18", "tiny"],
                    help="pose encoder ('tiny' = test-size model)")
+    g.add_argument("--pose_input_norm", type=str, default="none", choices=["none", "monodepth2"],
+                   help="input normalisation of the pose encoder: none ([0, 1], IID-SfMLearner / EndoUFM) or "
+                        "monodepth2 ((x - 0.45) / 0.225, monodepth2's ResnetEncoder)")
 
 
 def add_loss_options(p: argparse.ArgumentParser) -> None:
@@ -237,7 +258,17 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                         "training objective); 'auto' = abs_rel when the val split has depth GT, else "
                         "photometric_consistency (docs/training.md)")
     g.add_argument("--load_weights_folder", type=str, default=None,
-                   help="weights_N folder to initialise the networks from (fine-tuning)")
+                   help="weights_N folder to initialise the networks from (fine-tuning); a converted folder "
+                        "(scripts/convert_checkpoint.py) may hold only some networks: the others are built as "
+                        "without it")
+    g.add_argument("--require_pretrained", type=parse_bool, default=False,
+                   help="refuse to train when a pretrained-checkpoint option of a network is missing "
+                        "(--depth_anything_ckpt / --depth_resnet_ckpt, --medsam_ckpt, --pose_ckpt), as the "
+                        "authors' code always loads them; the paper configs set it")
+    g.add_argument("--random_init", type=str, nargs="*", default=[],
+                   choices=["depth", "decomposition", "pose", "all"],
+                   help="networks that start from random weights on purpose under --require_pretrained "
+                        "(e.g. decomposition for the no-SAM ablations; all = every one)")
     g.add_argument("--resume", type=str, nargs="?", const="last", default=None,
                    help="continue a run: a weights_N folder, or no value for <run>/models/weights_last")
     g.add_argument("--overwrite", action="store_true",

@@ -1,4 +1,4 @@
-"""torchvision ImageNet ResNet-18 (``resnet18-*.pth``) → the 6-channel pose encoder, strictly.
+"""torchvision ImageNet ResNet-18 (``resnet18-*.pth``) → the 6-channel pose encoder or the ResNet-18 depth net, strictly.
 
 ``conv1.weight`` (64×3×7×7) is duplicated along the input channels and halved (64×6×7×7), so that the
 encoder on ``[x, x]`` equals the ImageNet trunk on ``x``. ``fc.*`` is ignored by name; ``*.num_batches_tracked``
@@ -15,7 +15,7 @@ from torch import nn
 
 from .common import load_checkpoint_file, load_strict
 
-__all__ = ["IGNORED_PREFIXES", "expand_conv1", "load_resnet_pose_encoder"]
+__all__ = ["IGNORED_PREFIXES", "expand_conv1", "load_resnet_pose_encoder", "load_resnet_depth_encoder"]
 
 IGNORED_PREFIXES = ("fc.",)
 
@@ -49,3 +49,15 @@ def load_resnet_pose_encoder(pose: nn.Module, checkpoint: Union[str, Mapping[str
     absent_counters = [k for k in own if k.endswith(".num_batches_tracked") and k not in state]
     load_strict(encoder, state, source, ignore_missing=absent_counters)
     return ignored
+
+
+def load_resnet_depth_encoder(depth: nn.Module, checkpoint: Union[str, Mapping[str, torch.Tensor]],
+                              source: str = "") -> None:
+    """Load a torchvision ResNet-18 state dict (file or dict) into a ``ResNetDepthNet``'s encoder (the
+    torchvision module itself, ``fc`` included), strictly; ``*.num_batches_tracked`` may be absent."""
+    resnet = depth.encoder.encoder
+    if isinstance(checkpoint, str):
+        source = source or checkpoint
+        checkpoint = load_checkpoint_file(checkpoint)
+    absent_counters = [k for k in resnet.state_dict() if k.endswith(".num_batches_tracked") and k not in checkpoint]
+    load_strict(resnet, checkpoint, source or "ResNet state dict", ignore_missing=absent_counters)

@@ -28,14 +28,54 @@ import numpy as np
 import torch
 from torch import nn
 
-from .errors import CheckpointError, CheckpointNotFoundError, EndoUFMError, NonFiniteError, disk_error
-from .io.atomic import atomic_folder
-from .networks.build import build_networks
-from .networks.pretrained.common import CheckpointKeyError, load_strict
-from .options import load_options, save_options
+from ..errors import CheckpointError, CheckpointNotFoundError, EndoUFMError, NonFiniteError, disk_error
+from ..io.atomic import atomic_folder, write_json
+from ..networks.build import build_networks
+from ..networks.pretrained.common import CheckpointKeyError, load_strict
+from ..options import load_options, save_options
 
 PRETRAINED_OPTIONS = {"depth": "depth_anything_ckpt", "decomposition": "medsam_ckpt", "pose": "pose_ckpt"}
 NETWORK_NAMES = ("depth", "decomposition", "pose", "adjust")
+
+
+def pretrained_option(name: str, opts: argparse.Namespace) -> Optional[str]:
+    """The option naming network ``name``'s pretrained file (``--depth_resnet_ckpt`` for ``--depth_net
+    resnet18``), or None for a network without one (Φ_L)."""
+    if name == "depth" and getattr(opts, "depth_net", "depth_anything") == "resnet18":
+        return "depth_resnet_ckpt"
+    return PRETRAINED_OPTIONS.get(name)
+
+
+CONVERSION_RECORD = "conversion.json"  # written by checkpoints.convert: where a converted folder came from
+
+
+def missing_pretrained(opts: argparse.Namespace, skip: Iterable[str] = ()) -> list:
+    """The pretrained-checkpoint options (``--depth_anything_ckpt`` …) that ``--require_pretrained`` needs and
+    ``opts`` leaves unset, for the networks not in ``skip`` (loaded from elsewhere) nor in ``--random_init``."""
+    if not getattr(opts, "require_pretrained", False):
+        return []
+    random = set(getattr(opts, "random_init", None) or [])
+    if "all" in random:
+        return []
+    return [f"--{option}" for name in NETWORK_NAMES if name not in set(skip) and name not in random
+            for option in [pretrained_option(name, opts)] if option and not getattr(opts, option, None)]
+
+
+def folder_networks(folder: str) -> Tuple[list, bool]:
+    """``(networks with a <name>.pth in folder, whether the folder is a converted one)``; a training
+    ``--load_weights_folder`` that is not converted must hold all four (CheckpointNotFoundError otherwise)."""
+    if not os.path.isdir(folder):
+        raise CheckpointNotFoundError(f"weights folder not found: {folder}")
+    present = [n for n in NETWORK_NAMES if os.path.isfile(os.path.join(folder, f"{n}.pth"))]
+    converted = os.path.isfile(os.path.join(folder, CONVERSION_RECORD))
+    if not converted and len(present) != len(NETWORK_NAMES):
+        absent = [n for n in NETWORK_NAMES if n not in present]
+        raise CheckpointNotFoundError(f"{folder} has no {', '.join(f'{n}.pth' for n in absent)} (a training "
+                                      "weights folder holds every network; a folder written by "
+                                      "scripts/convert_checkpoint.py may hold fewer)")
+    if not present:
+        raise CheckpointNotFoundError(f"{folder} holds no network file ({', '.join(NETWORK_NAMES)}.pth)")
+    return present, converted
 
 
 def _unwrap(net: nn.Module) -> nn.Module:
@@ -93,15 +133,18 @@ def nonfinite_tensors(obj: Any, prefix: str = "") -> list:
 
 
 def save_networks(folder: str, nets: Dict[str, nn.Module], opts: argparse.Namespace,
-                  trainable_only: bool = False, training_state: Optional[Dict[str, Any]] = None) -> str:
+                  trainable_only: bool = False, training_state: Optional[Dict[str, Any]] = None,
+                  extra_json: Optional[Dict[str, Any]] = None) -> str:
     """Write ``folder`` (a ``weights_N``) atomically: options, one file per network, optional training state.
 
-    Refuses (``NonFiniteError``, nothing written) when a tensor to be saved holds NaN or inf; a failed write
+    ``extra_json``: further JSON files written inside the same atomic replacement (``{file name: data}``, e.g.
+    the converter's ``conversion.json``). Refuses (``NonFiniteError``, nothing written) when a tensor to be saved holds NaN or inf; a failed write
     (full disk) raises ``DiskFullError`` naming the file, and the previous ``folder`` stays as it was.
     """
     states = {}
     for name, net in nets.items():
-        source = getattr(opts, PRETRAINED_OPTIONS.get(name, ""), None) if name in PRETRAINED_OPTIONS else None
+        option = pretrained_option(name, opts)
+        source = getattr(opts, option, None) if option else None
         states[name] = network_state(net, trainable_only, source)
     bad = [f"{name}.{k}" for name, state in states.items() for k in nonfinite_tensors(state)]
     if training_state is not None:
@@ -119,6 +162,9 @@ def save_networks(folder: str, nets: Dict[str, nn.Module], opts: argparse.Namesp
             if training_state is not None:
                 path = os.path.join(tmp, "training_state.pth")
                 torch.save(training_state, path)
+            for file_name, data in (extra_json or {}).items():
+                path = os.path.join(tmp, file_name)
+                write_json(path, data, indent=2)
         except EndoUFMError:
             raise
         except (OSError, RuntimeError) as exc:
@@ -196,7 +242,7 @@ def load_networks(folder: str, names: Iterable[str] = ("depth",), device: Any = 
                                     f"{sorted(f[:-4] for f in os.listdir(folder) if f.endswith('.pth'))})")
         obj = load_torch_file(path)
         needs_base = _own_tensors(obj) is not None and bool(obj["base_weights"])
-        opt = PRETRAINED_OPTIONS.get(name)
+        opt = pretrained_option(name, opts)
         if opt is not None and not needs_base:
             setattr(build_opts, opt, None)  # the file holds every tensor: the pretrained weights are overwritten
         elif opt is not None and getattr(opts, opt):
