@@ -256,3 +256,24 @@ def test_compare_encoder_reports_loaded_and_random_groups():
     report = compare_with_official(loaded, official)
     assert report["vit_loaded"].startswith("yes") and report["dpt_loaded"].startswith("no")
     assert report["only_in_authors_file"] == [] and report["only_in_official_file"] == []
+
+
+def test_training_fine_tunes_from_a_converted_folder_holding_some_networks(tmp_path, tiny_opts):
+    from endoufm.training.trainer import Trainer
+
+    nets, values = _tiny_authors_folder(str(tmp_path / "authors"))
+    convert_folder("endoufm_authors", str(tmp_path / "authors"), str(tmp_path / "ours"), 64, 96)
+    opts = copy.copy(tiny_opts)
+    for k, v in values.items():
+        setattr(opts, k, v)
+    opts.adapter_targets, opts.log_dir, opts.model_name, opts.device = "mlp", str(tmp_path / "runs"), "ft", "cpu"
+    opts.load_weights_folder = str(tmp_path / "ours")
+    trainer = Trainer(opts, datasets={"train": list(range(8)), "val": list(range(2))})
+    assert trainer.loaded_networks == ["depth", "pose", "adjust"]
+    for name in ("depth", "pose", "adjust"):
+        ours = trainer.nets[name].state_dict()
+        assert all(torch.equal(ours[k], v) for k, v in nets[name].state_dict().items()), name
+    # a training folder (not converted) must hold every network
+    os.remove(tmp_path / "ours" / "conversion.json")
+    with pytest.raises(Exception, match="has no decomposition.pth"):
+        Trainer(opts, datasets={"train": list(range(8)), "val": list(range(2))})

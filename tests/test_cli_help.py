@@ -23,6 +23,7 @@ EXPECTED_GROUPS = {
     "evaluate_depth.py": ["general", "data", "Depth Anything backbone", "evaluation", "evaluate_depth"],
     "evaluate_pose.py": ["general", "data", "evaluate_pose"],
     "scripts/predict.py": ["general", "predict"],
+    "scripts/convert_checkpoint.py": [],
     "scripts/count_params.py": TRAINING + ["count_params"],
     "scripts/export_gt_depth.py": ["general", "data", "export"],
     "scripts/generate_masks.py": ["general", "data", "training data", "masks"],
