@@ -91,6 +91,10 @@ def build_resnet_depth_net(opts: argparse.Namespace) -> nn.Module:
     norm = getattr(opts, "resnet_input_norm", "monodepth2")
     if norm not in INPUT_NORMS:
         raise ValueError(f"option resnet_input_norm: {norm!r} is not one of {list(INPUT_NORMS)}")
+    bad = [f"--{k} {getattr(opts, k)}" for k in ("height", "width") if getattr(opts, k, 0) % 32]
+    if bad:
+        raise ValueError(f"depth_net resnet18 needs an input size in multiples of 32 (five stride-2 stages, as "
+                         f"monodepth2), got {', '.join(bad)}")
     net = ResNetDepthNet(norm)
     if getattr(opts, "depth_resnet_ckpt", None):
         load_resnet_depth_encoder(net, opts.depth_resnet_ckpt)
