@@ -4,8 +4,8 @@
 The authors load the official file with ``strict=False`` into modules named ``encoder.*``, while the file's ViT
 keys are ``pretrained.*``: if that is the file they used, only the DPT loaded and their ViT trained from random
 weights (it is frozen in their training, so it stayed random). Their released ``depth_model.pth`` settles it: a
-ViT group equal to the official tensors (relative difference 0) was loaded; one at a relative difference near
-√2 (two independent random draws of one scale) or at any other large value was not. The adapters' own tensors,
+ViT group equal to the official tensors (relative difference 0) was loaded; one at a relative difference of
+order 1 (unrelated tensors) was not. The adapters' own tensors,
 Res-DSC and the four new heads have no official counterpart and are not compared; nor are the official
 ``output_conv1/2`` (replaced by the heads).
 """
