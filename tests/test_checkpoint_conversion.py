@@ -277,3 +277,31 @@ def test_training_fine_tunes_from_a_converted_folder_holding_some_networks(tmp_p
     os.remove(tmp_path / "ours" / "conversion.json")
     with pytest.raises(Exception, match="has no decomposition.pth"):
         Trainer(opts, datasets={"train": list(range(8)), "val": list(range(2))})
+
+
+def test_evaluate_depth_and_predict_run_on_a_converted_folder(tmp_path):
+    import numpy as np
+
+    import evaluate_depth
+    from test_eval_depth import _tiny_scared
+
+    _tiny_authors_folder(str(tmp_path / "authors"))
+    convert_folder("endoufm_authors", str(tmp_path / "authors"), str(tmp_path / "ours"), 64, 80)
+    data = _tiny_scared(str(tmp_path / "data"), range(1, 4))
+    split = tmp_path / "split"
+    split.mkdir()
+    (split / "test_files.txt").write_text("".join(f"dataset1/keyframe1\t{f}\tl\n" for f in range(1, 4)))
+    np.savez(split / "gt_depths.npz", data=np.random.default_rng(0).uniform(10, 100, (3, 64, 80)).astype(np.float32))
+    summary = evaluate_depth.main(["--load_weights_folder", str(tmp_path / "ours"), "--data_path", data,
+                                   "--eval_split", str(split / "test_files.txt"), "--num_threads", "1",
+                                   "--num_workers", "0"])
+    assert summary["num_images"] == 3 and summary["ci95"]["abs_rel"][0] <= summary["abs_rel"]
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("predict", os.path.join(ROOT, "scripts", "predict.py"))
+    predict = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(predict)
+    frame = os.path.join(data, "dataset1", "keyframe1", "image_02", "data", "0000000001.png")
+    predict.main(["--load_weights_folder", str(tmp_path / "ours"), "--input", frame, "--output_dir",
+                  str(tmp_path / "pred")])
+    assert os.listdir(tmp_path / "pred")

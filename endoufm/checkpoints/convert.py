@@ -237,8 +237,9 @@ def convert_folder(source: str, folder: str, out: str, height: Optional[int] = N
         if meta.get("use_stereo"):
             notes.append("encoder.pth says use_stereo: trained with a stereo pair (metric scale); evaluation "
                          "median-scales all the same")
-    if height % 32 or width % 32:
-        raise OptionsError(f"--height/--width {height}x{width}: the converted networks need multiples of 32")
+    multiple = 32 if source == "monodepth2" else 16  # ResNet-18 depth net: 5 stride-2 stages; ViT: 16-px tokens
+    if height % multiple or width % multiple:
+        raise OptionsError(f"--height/--width {height}x{width}: the converted networks need multiples of {multiple}")
     opts = options_from_dict({**values, "height": height, "width": width})
     names = [n for n in NETWORK_NAMES if n in plan]
     nets = build_seeded(opts, names)
