@@ -41,6 +41,9 @@ def test_paper_configs_refuse_to_train_without_the_pretrained_files(tmp_path, co
     assert missing_pretrained(opts) == ["--depth_anything_ckpt", "--pose_ckpt"]
     opts.random_init = ["all"]
     assert missing_pretrained(opts) == []
+    opts.random_init, opts.loss_variant = [], "monodepth2"
+    assert missing_pretrained(opts) == ["--depth_anything_ckpt", "--pose_ckpt"]
+    opts.loss_variant = "endoufm"
     opts.random_init, opts.depth_net = [], "resnet18"
     assert missing_pretrained(opts)[0] == "--depth_resnet_ckpt"
     assert missing_pretrained(_config("tiny.yaml")) == []  # test configs keep random weights without asking

@@ -51,12 +51,15 @@ CONVERSION_RECORD = "conversion.json"  # written by checkpoints.convert: where a
 
 def missing_pretrained(opts: argparse.Namespace, skip: Iterable[str] = ()) -> list:
     """The pretrained-checkpoint options (``--depth_anything_ckpt`` …) that ``--require_pretrained`` needs and
-    ``opts`` leaves unset, for the networks not in ``skip`` (loaded from elsewhere) nor in ``--random_init``."""
+    ``opts`` leaves unset, for the networks not in ``skip`` (loaded from elsewhere) nor in ``--random_init`` (nor
+    the decomposition net under ``--loss_variant monodepth2``, which does not run it)."""
     if not getattr(opts, "require_pretrained", False):
         return []
     random = set(getattr(opts, "random_init", None) or [])
     if "all" in random:
         return []
+    if getattr(opts, "loss_variant", "endoufm") == "monodepth2":  # the control never runs the decomposition net
+        random.add("decomposition")
     return [f"--{option}" for name in NETWORK_NAMES if name not in set(skip) and name not in random
             for option in [pretrained_option(name, opts)] if option and not getattr(opts, option, None)]
 
