@@ -57,6 +57,8 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
         raise OptionsError("--out: required unless --compare_encoder is given (nothing to do)")
     if args.compare_encoder and args.source != "endoufm_authors":
         raise OptionsError("--compare_encoder: compares the authors' depth_model.pth; use --from endoufm_authors")
+    if args.out and os.path.abspath(args.out) == os.path.abspath(args.input):
+        raise OptionsError("--out: must not be the --input folder (the conversion replaces --out)")
     if args.out and os.path.exists(args.out) and not args.overwrite:
         raise OptionsError(f"--out {args.out} exists; pass --overwrite to replace it")
     import torch  # after parsing: --help does not load torch

@@ -305,3 +305,14 @@ def test_evaluate_depth_and_predict_run_on_a_converted_folder(tmp_path):
     predict.main(["--load_weights_folder", str(tmp_path / "ours"), "--input", frame, "--output_dir",
                   str(tmp_path / "pred")])
     assert os.listdir(tmp_path / "pred")
+
+
+def test_compare_encoder_pairs_every_official_tensor_with_the_authors_layout():
+    from endoufm.checkpoints.compare import compare_with_official
+
+    authors = _tensors(_keys("endoufm_authors_depth_model.json")["rvlora"])
+    official = _tensors(_keys("depth_anything_v1_vitb14.json"))
+    report = compare_with_official(authors, official)
+    assert report["only_in_authors_file"] == [] and report["only_in_official_file"] == []
+    compared = sum(r["tensors"] for r in report["groups"])
+    assert compared == len([k for k in official if ".output_conv" not in k])  # all but the replaced head
