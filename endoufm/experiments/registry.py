@@ -320,8 +320,9 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
                    Row("Layers: MLPs only (Ours)", OURS, run="endoufm_scared"),
                ), label_header="Setting",
         notes="The three groups share the final model's rows; bold is computed over the whole table. The adapter "
-              "changes apply to the depth ViT only (the SAM branch keeps RVLoRA r 4 on its last 3 blocks): the "
-              "paper does not say that the SAM adapter changed too."),
+              "types (LoRA, VeRA, DV-LoRA) and the a, b initialisations change the SAM encoder's adapters too, as "
+              "the authors' one --lora_type drives both (--adapter_init is shared); the adapted layers (attention "
+              "/ MLP) change in the depth ViT only (the SAM branch adapts mlp.lin1/lin2 of its last 3 blocks)."),
     PaperTable("zeroshot_lora", "VIII", "tabpretrainedlora", "LoRA vs RVLoRA, trained on SCARED, tested zero-shot",
                DEPTH_COLUMNS, (
                    Row("SERV-CT: LoRA", (0.103, 1.620, 10.923, 0.129, 0.902, 0.989, 1.000), run="lora",
