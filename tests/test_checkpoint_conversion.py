@@ -281,9 +281,9 @@ def test_training_fine_tunes_from_a_converted_folder_holding_some_networks(tmp_p
 
 def test_evaluate_depth_and_predict_run_on_a_converted_folder(tmp_path):
     import numpy as np
+    from test_eval_depth import _tiny_scared
 
     import evaluate_depth
-    from test_eval_depth import _tiny_scared
 
     _tiny_authors_folder(str(tmp_path / "authors"))
     convert_folder("endoufm_authors", str(tmp_path / "authors"), str(tmp_path / "ours"), 64, 80)

@@ -5,11 +5,9 @@ paper's evaluation ranges and SERV-CT view."""
 from __future__ import annotations
 
 import os
-import shlex
 
 import numpy as np
 import pytest
-import torch
 
 from endoufm.options import GROUPS, OptionsError, build_parser, load_config_file, options_from_dict
 
@@ -150,8 +148,9 @@ def test_bootstrap_intervals_are_seeded_and_cover_the_mean():
 def test_evaluate_depth_reports_the_intervals_in_json_and_table(tmp_path, tiny_opts, capsys):
     import json
 
-    import evaluate_depth
     from test_eval_depth import _tiny_scared, _tiny_weights
+
+    import evaluate_depth
 
     weights = _tiny_weights(tmp_path / "weights_0", tiny_opts)
     data = _tiny_scared(str(tmp_path / "data"), range(1, 5))

@@ -25,8 +25,8 @@ from .depth_net import ADAPTER_TARGETS, DepthNet, depth_taps
 from .pose import POSE_PRESETS, PoseNet
 from .pretrained.depth_anything import load_depth_anything_checkpoint
 from .pretrained.resnet import load_resnet_depth_encoder, load_resnet_pose_encoder
-from .resnet_depth import INPUT_NORMS, ResNetDepthNet
 from .pretrained.sam import load_sam_encoder
+from .resnet_depth import INPUT_NORMS, ResNetDepthNet
 from .sam_encoder import SAM_PRESETS, SAMImageEncoder
 from .vit import VIT_PRESETS, set_attention_impl
 
@@ -102,9 +102,10 @@ def build_resnet_depth_net(opts: argparse.Namespace) -> nn.Module:
 
 
 def build_depth_net(opts: argparse.Namespace) -> nn.Module:
-    """The depth network of ``--depth_net``: ``build_resnet_depth_net`` for resnet18, else DepthNet from the depth options: ViT + Res-DSC + DPT + heads, the Depth Anything checkpoint loaded
-    (strictly, before the adapters attach), adapters attached, attention implementation set, trainable
-    tensors marked. Bad option values raise ValueError naming the option."""
+    """The depth network of ``--depth_net``: ``build_resnet_depth_net`` for resnet18, else DepthNet from the depth
+    options: ViT + Res-DSC + DPT + heads, the Depth Anything checkpoint loaded (strictly, before the adapters
+    attach), adapters attached, attention implementation set, trainable tensors marked. Bad option values raise
+    ValueError naming the option."""
     kind = getattr(opts, "depth_net", "depth_anything")
     if kind == "resnet18":
         return build_resnet_depth_net(opts)
