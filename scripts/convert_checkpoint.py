@@ -29,7 +29,8 @@ if ROOT not in sys.path:
 from endoufm.options import OptionsError, new_parser, unify_booleans  # noqa: E402
 
 
-def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
+def build_parser():
+    """The command's options (also what the experiments' prepare lines are checked against)."""
     p = new_parser(__doc__)
     p.add_argument("--from", dest="source", required=True, choices=["endoufm_authors", "monodepth2"],
                    help="layout of the input folder")
@@ -52,7 +53,11 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
     p.add_argument("--compare_json", default=None, help="write the --compare_encoder report to this JSON file")
     p.add_argument("--num_threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")
-    args = unify_booleans(p).parse_args(argv)
+    return unify_booleans(p)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
+    args = build_parser().parse_args(argv)
     if args.out is None and args.compare_encoder is None:
         raise OptionsError("--out: required unless --compare_encoder is given (nothing to do)")
     if args.compare_encoder and args.source != "endoufm_authors":

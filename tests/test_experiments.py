@@ -221,6 +221,10 @@ def test_prepare_commands_parse_with_the_scripts_options(exp):
     parser = build_parser(MASK_GROUPS, extra=generate_masks._extra)
     for line in exp.prepare:
         cmd = _substitute(shlex.split(line))
+        if cmd[1] == "scripts/convert_checkpoint.py":  # a released method: converted, then evaluated
+            args = _load_script(os.path.join(ROOT, "scripts", "convert_checkpoint.py")).build_parser().parse_args(cmd[2:])
+            assert not exp.trains and args.out == _substitute(list(exp.eval_args))[1]
+            continue
         assert cmd[:2] == ["python", "scripts/generate_masks.py"]
         args = parser.parse_args(cmd[2:])
         assert args.degrade and args.source_mask_dir and args.mask_dir

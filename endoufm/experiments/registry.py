@@ -185,9 +185,28 @@ NO_SAM_NOTE = ("The paper's 'SegmentAnything ✗' rows most likely use IID-SfMLe
                "ViT-B with random weights (no --medsam_ckpt), no adapter, and the whole decomposition decoder "
                "trained (decomp_decoder_train: all) so that the decomposition can still be learned.")
 
+RELEASED_NOTE = ("The method's released SCARED weights, converted (docs/evaluation.md, \"Released "
+                 "checkpoints\") and evaluated with this project's protocol, so every method's row comes from one "
+                 "script. Put the release's weights_N files (encoder.pth, depth.pth; pose_encoder.pth, pose.pth for "
+                 "the pose table) in $CKPT/{name}/. monodepth2's ResnetEncoder normalises its input ((x - 0.45) / "
+                 "0.225), the converter's default for this layout; add --input_norm none to the prepare line if "
+                 "the release was trained on [0, 1] frames.")
+
+
+def _released(name: str, summary: str) -> Experiment:
+    folder = f"$CKPT/converted/{name}"
+    return Experiment(name, summary, trains=False, eval_args=("--load_weights_folder", folder),
+                      prepare=(f"python scripts/convert_checkpoint.py --from monodepth2 --input \"$CKPT/{name}\" "
+                               f"--out \"{folder}\" --overwrite",), notes=RELEASED_NOTE.format(name=name))
+
+
 EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("endoufm_scared", "EndoUFM, the paper's SCARED configuration (the final model of every table)"),
     Experiment("endoufm_hamlyn", "EndoUFM, the paper's Hamlyn configuration", dataset="hamlyn"),
+    _released("af_sfmlearner", "AF-SfMLearner's released weights (ResNet-18 depth and pose nets, monodepth2 layout), "
+              "evaluated as they are"),
+    _released("iid_sfmlearner", "IID-SfMLearner's released weights (ResNet-18 depth net, monodepth2 layout), evaluated "
+              "as they are"),
     Experiment("depth_anything_zeroshot", "Depth Anything V1 ViT-B as released, no training (zero-shot baseline, "
                "relative inverse depth, median scaling)", trains=False,
                eval_args=("--baseline", "depth_anything", "--depth_anything_ckpt", CKPT_ARGS["depth_anything_ckpt"])),
@@ -250,8 +269,10 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
     PaperTable("scared", "II", "tabscared", "SCARED (train and test on SCARED) and depth-network size",
                DEPTH_COLUMNS + PARAM_COLUMNS, (
                    Row("Monodepth2", (0.065, 0.560, 5.682, 0.092, 0.959, 0.996, 0.999, 14.84, 14.84)),
-                   Row("AF-SfMLearner", (0.060, 0.443, 4.964, 0.082, 0.973, 0.998, 1.000, 14.84, 14.84)),
-                   Row("IID-SfMLearner", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999, 14.84, 14.84)),
+                   Row("AF-SfMLearner", (0.060, 0.443, 4.964, 0.082, 0.973, 0.998, 1.000, 14.84, 14.84),
+                       run="af_sfmlearner"),
+                   Row("IID-SfMLearner", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999, 14.84, 14.84),
+                       run="iid_sfmlearner"),
                    Row("MonoPCC", (0.053, 0.368, 4.616, 0.075, 0.981, 0.998, 1.000, None, None)),
                    Row("Depth Anything Model", (0.086, 0.927, 6.956, 0.112, 0.929, 0.993, 0.999, 97.50, 97.50),
                        run="depth_anything_zeroshot"),
@@ -272,8 +293,10 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
              "(docs/datasets.md), so these numbers are not directly comparable."),
     PaperTable("servct", "IV", "tabservct", "SCARED → SERV-CT (zero-shot)", DEPTH_COLUMNS, (
         Row("Monodepth2", (0.149, 3.808, 17.361, 0.200, 0.736, 0.936, 0.993)),
-        Row("AF-SfMLearner", (0.124, 2.233, 13.125, 0.155, 0.845, 0.985, 1.000)),
-        Row("IID-SfMLearner", (0.138, 1.762, 9.054, 0.166, 0.805, 0.988, 1.000)),
+        Row("AF-SfMLearner", (0.124, 2.233, 13.125, 0.155, 0.845, 0.985, 1.000), run="af_sfmlearner",
+            result="depth_servct"),
+        Row("IID-SfMLearner", (0.138, 1.762, 9.054, 0.166, 0.805, 0.988, 1.000), run="iid_sfmlearner",
+            result="depth_servct"),
         Row("MonoPCC", (0.089, 1.141, 9.527, 0.113, 0.927, 0.999, 1.000)),
         Row("Depth Anything Model", (0.125, 2.984, 13.163, 0.145, 0.850, 0.970, 0.995), run="depth_anything_zeroshot",
             result="depth_servct"),
@@ -283,8 +306,10 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
     )),
     PaperTable("endonerf", "V", "tabendonerf", "SCARED → EndoNeRF (zero-shot)", DEPTH_COLUMNS, (
         Row("Monodepth2", (0.223, 5.484, 19.417, 0.278, 0.543, 0.885, 0.993)),
-        Row("AF-SfMLearner", (0.249, 6.898, 21.388, 0.308, 0.571, 0.815, 0.971)),
-        Row("IID-SfMLearner", (0.225, 5.760, 19.958, 0.286, 0.542, 0.881, 0.994)),
+        Row("AF-SfMLearner", (0.249, 6.898, 21.388, 0.308, 0.571, 0.815, 0.971), run="af_sfmlearner",
+            result="depth_endonerf"),
+        Row("IID-SfMLearner", (0.225, 5.760, 19.958, 0.286, 0.542, 0.881, 0.994), run="iid_sfmlearner",
+            result="depth_endonerf"),
         Row("MonoPCC", (0.210, 5.070, 19.250, 0.274, 0.547, 0.891, 0.995)),
         Row("Depth Anything Model", (0.230, 5.669, 21.061, 0.266, 0.504, 0.923, 0.995), run="depth_anything_zeroshot",
             result="depth_endonerf"),
@@ -293,7 +318,7 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
             result="depth_endonerf"),
     )),
     PaperTable("ablation", "VI", "tabablation", "Ablation of the modules (SCARED)", DEPTH_COLUMNS, (
-        Row("✗ ✗ ✗ · ✗ ✗ ✗ · ✗", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999)),
+        Row("✗ ✗ ✗ · ✗ ✗ ✗ · ✗", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999), run="iid_sfmlearner"),
         Row("✓ ✗ ✗ · ✗ ✗ ✗ · ✗", (0.085, 0.915, 7.182, 0.116, 0.936, 0.991, 0.996), run="da_frozen_no_sam"),
         Row("✓ ✓ ✗ · ✗ ✗ ✗ · ✗", (0.052, 0.352, 4.363, 0.072, 0.979, 0.998, 1.000), run="da_rvlora_no_sam"),
         Row("✓ ✓ ✓ · ✗ ✗ ✗ · ✗", (0.051, 0.335, 4.305, 0.071, 0.982, 0.998, 1.000), run="da_full_no_sam"),
@@ -303,7 +328,8 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
         Row("✓ ✓ ✓ · ✓ ✓ ✗ · ✓", OURS, run="endoufm_scared"),
     ), label_header=SAM_MODULES,
         notes="Row 1 (no foundation model at all) is IID-SfMLearner (its numbers equal Table II's IID row): a "
-              "ResNet depth and decomposition network this code does not contain; rerun IID-SfMLearner's code."),
+              "ResNet depth and decomposition network whose decomposition half this code does not contain; the "
+              "row evaluates IID-SfMLearner's released weights (experiment iid_sfmlearner)."),
     PaperTable("adapters", "VII", "tablora", "Adapter method, a/b initialisation and adapted layers (SCARED)",
                DEPTH_COLUMNS, (
                    Row("LoRA methods: LoRA", (0.050, 0.321, 4.182, 0.070, 0.980, 0.998, 1.000), run="lora"),
@@ -350,7 +376,7 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
         Row("0.01", (0.050, 0.330, 4.223, 0.070, 0.981, 0.998, 1.000), run="mes_1e-2"),
     ), label_header="λ_mes"),
     PaperTable("pose", "XII", "tabpose", "Pose: 5-frame ATE on SCARED sequences", POSE_COLUMNS, (
-        Row("AF-SfMLearner", (0.0440, 0.0558, 0.0544)),
+        Row("AF-SfMLearner", (0.0440, 0.0558, 0.0544), run="af_sfmlearner", result="pose_sequence1"),
         Row("MonoPCC", (0.0596, 0.0617, 0.0825)),
         Row("EndoDAC", (0.0439, 0.0577, 0.0529)),
         Row("Ours (EndoUFM)", (0.0424, 0.0537, 0.0516), run="endoufm_scared", result="pose_sequence1"),

@@ -217,7 +217,7 @@ def template(name: str) -> str:
 def _commands_block(exp: Experiment) -> str:
     lines = ["```bash"]
     if exp.prepare:
-        lines.append("# once, before training")
+        lines.append("# once, before training" if exp.trains else "# once, before evaluating")
         lines += list(exp.prepare)
     if exp.trains:
         lines.append(f"for SEED in {' '.join(map(str, SEEDS))}; do")
