@@ -193,16 +193,25 @@ RELEASED_NOTE = ("The method's released SCARED weights, converted (docs/evaluati
                  "the release was trained on [0, 1] frames.")
 
 
-def _released(name: str, summary: str) -> Experiment:
+AUTHORS_RELEASED_NOTE = ("The EndoUFM authors' released depth_model.pth (their README's link), converted "
+                         "(docs/evaluation.md, \"Released checkpoints\": adapter, rank and Res-DSC blocks read from "
+                         "its keys) and evaluated with this project's protocol: does it give the paper's numbers "
+                         "here? Put the file in $CKPT/endoufm_authors/. It holds the depth network only, so the "
+                         "pose table has no row for it.")
+
+
+def _released(name: str, summary: str, source: str = "monodepth2", notes: str = RELEASED_NOTE) -> Experiment:
     folder = f"$CKPT/converted/{name}"
     return Experiment(name, summary, trains=False, eval_args=("--load_weights_folder", folder),
-                      prepare=(f"python scripts/convert_checkpoint.py --from monodepth2 --input \"$CKPT/{name}\" "
-                               f"--out \"{folder}\" --overwrite",), notes=RELEASED_NOTE.format(name=name))
+                      prepare=(f"python scripts/convert_checkpoint.py --from {source} --input \"$CKPT/{name}\" "
+                               f"--out \"{folder}\" --overwrite",), notes=notes.format(name=name))
 
 
 EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("endoufm_scared", "EndoUFM, the paper's SCARED configuration (the final model of every table)"),
     Experiment("endoufm_hamlyn", "EndoUFM, the paper's Hamlyn configuration", dataset="hamlyn"),
+    _released("endoufm_authors", "the EndoUFM authors' released depth_model.pth, evaluated as it is",
+              source="endoufm_authors", notes=AUTHORS_RELEASED_NOTE),
     _released("af_sfmlearner", "AF-SfMLearner's released weights (ResNet-18 depth and pose nets, monodepth2 layout), "
               "evaluated as they are"),
     _released("iid_sfmlearner", "IID-SfMLearner's released weights (ResNet-18 depth net, monodepth2 layout), evaluated "
@@ -278,7 +287,10 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
                        run="depth_anything_zeroshot"),
                    Row("EndoDAC", (0.051, 0.355, 4.442, 0.073, 0.979, 0.998, 1.000, 99.09, 1.66)),
                    Row("Ours (EndoUFM)", OURS + (99.10, 1.67), run="endoufm_scared"),
-               ), notes="Total/Train. (M) of our rows come from scripts/count_params.py (eval/params.json)."),
+                   Row("Ours, the authors' released weights", OURS + (99.10, 1.67), run="endoufm_authors"),
+               ), notes="Total/Train. (M) of our rows come from scripts/count_params.py (eval/params.json). The row "
+                        "\"Ours, the authors' released weights\" is not in the paper: it repeats the paper's "
+                        "numbers for the checkpoint the authors released (experiment endoufm_authors)."),
     PaperTable("hamlyn", "III", "tabhamlyn", "Hamlyn (train and test on Hamlyn)", DEPTH_COLUMNS, (
         Row("Monodepth2", (0.094, 0.718, 5.566, 0.118, 0.921, 0.997, 0.999)),
         Row("AF-SfMLearner", (0.087, 0.656, 5.134, 0.108, 0.925, 0.998, 0.999)),
@@ -303,6 +315,8 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
         Row("EndoDAC", (0.082, 1.088, 9.208, 0.109, 0.934, 0.998, 1.000)),
         Row("Ours (EndoUFM)", (0.072, 0.826, 8.098, 0.095, 0.962, 0.999, 1.000), run="endoufm_scared",
             result="depth_servct"),
+        Row("Ours, the authors' released weights", (0.072, 0.826, 8.098, 0.095, 0.962, 0.999, 1.000),
+            run="endoufm_authors", result="depth_servct"),
     )),
     PaperTable("endonerf", "V", "tabendonerf", "SCARED → EndoNeRF (zero-shot)", DEPTH_COLUMNS, (
         Row("Monodepth2", (0.223, 5.484, 19.417, 0.278, 0.543, 0.885, 0.993)),
@@ -316,6 +330,8 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
         Row("EndoDAC", (0.161, 3.017, 16.061, 0.203, 0.725, 0.974, 0.998)),
         Row("Ours (EndoUFM)", (0.163, 2.926, 15.818, 0.207, 0.728, 0.976, 0.997), run="endoufm_scared",
             result="depth_endonerf"),
+        Row("Ours, the authors' released weights", (0.163, 2.926, 15.818, 0.207, 0.728, 0.976, 0.997),
+            run="endoufm_authors", result="depth_endonerf"),
     )),
     PaperTable("ablation", "VI", "tabablation", "Ablation of the modules (SCARED)", DEPTH_COLUMNS, (
         Row("✗ ✗ ✗ · ✗ ✗ ✗ · ✗", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999), run="iid_sfmlearner"),
