@@ -316,3 +316,14 @@ def test_compare_encoder_pairs_every_official_tensor_with_the_authors_layout():
     assert report["only_in_authors_file"] == [] and report["only_in_official_file"] == []
     compared = sum(r["tensors"] for r in report["groups"])
     assert compared == len([k for k in official if ".output_conv" not in k])  # all but the replaced head
+
+
+def test_pose_files_of_older_pytorch_without_batchnorm_counters_load():
+    files = _keys("monodepth2_layout.json")
+    state = {**_tensors(files["pose_encoder.pth"], "pose_encoder."), **_tensors(files["pose.pth"], "pose.")}
+    state = {k: v for k, v in state.items() if not k.endswith("num_batches_tracked")}
+    net = _build({}, ("pose",))["pose"]
+    layouts.load_layout(net, state, layouts.MONODEPTH2_POSE, "pose files")
+    state.pop("pose_encoder.encoder.layer1.0.bn1.running_var")
+    with pytest.raises(CheckpointKeyError, match="encoder.layer1.0.bn1.running_var"):
+        layouts.load_layout(net, state, layouts.MONODEPTH2_POSE, "pose files")

@@ -4,8 +4,9 @@ A layout is a list of rules ``(their template, our template)``: ``{b}`` matches 
 or layer index), ``{rest}`` the remainder of a key. The first rule that matches renames a key; our adapters keep
 their wrapped linear under ``base.`` and their vectors as 1-D tensors (theirs: ``X.weight`` and ``r×1`` /
 ``out×1`` columns), which ``to_ours`` / ``to_theirs`` add and remove. Loading is strict: every key of a file maps
-onto a tensor of our network and every tensor of our network is filled, with the same shape; anything else is
-one ``CheckpointKeyError`` line naming the missing, left-over and mis-shaped keys. Keys a layout declares
+onto a tensor of our network and every tensor of our network is filled, with the same shape (BatchNorm's
+``num_batches_tracked`` counters may be absent, as in files of older PyTorch releases); anything else is one
+``CheckpointKeyError`` line naming the missing, left-over and mis-shaped keys. Keys a layout declares
 unused (``dropped``: e.g. SAM's prompt encoder, torchvision's ``fc`` the pose net never uses) are reported,
 not loaded.
 
@@ -93,6 +94,9 @@ def to_ours(state: Mapping[str, torch.Tensor], layout: Layout, own: Mapping[str,
             extra.append(key)
             continue
         out[name] = value
+    for k in own:  # BatchNorm step counters: absent from files of older PyTorch releases, unused by the forward
+        if k not in out and k.endswith(".num_batches_tracked"):
+            out[k] = own[k]
     missing = [k for k in own if k not in out]
     shapes = [f"{k} {tuple(v.shape)} vs {tuple(own[k].shape)}" for k, v in out.items()
               if tuple(v.shape) != tuple(own[k].shape)]
