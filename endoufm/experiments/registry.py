@@ -122,18 +122,19 @@ BASE_CONFIGS = {"scared": "configs/endoufm_scared.yaml", "hamlyn": "configs/endo
 SEEDS: Tuple[int, ...] = (314, 315, 316)
 
 # The paper (and the authors' code) evaluates every dataset with depth capped at 150 mm and a minimum of 1e-3;
-# the project's defaults for SERV-CT / Hamlyn follow AF-SfMLearner (1-180 / 1-150). The zero-shot commands
-# pass the paper's range explicitly.
+# the project's defaults for SERV-CT / Hamlyn follow AF-SfMLearner (1-180 / 1-150). The paper's Hamlyn and
+# zero-shot commands pass the paper's range explicitly, and SERV-CT is evaluated on the right view as the authors.
 PAPER_RANGE = ("--eval_min_depth", "0.001", "--eval_max_depth", "150")
 
 EVALUATIONS: Dict[str, Evaluation] = {
     "depth_scared": Evaluation("depth_scared", "evaluate_depth.py",
                                ("--dataset", "scared", "--data_path", "$SCARED", "--eval_split", "endovis")),
     "depth_hamlyn": Evaluation("depth_hamlyn", "evaluate_depth.py",
-                               ("--dataset", "hamlyn", "--data_path", "$HAMLYN", "--eval_split", "hamlyn")),
-    "depth_servct": Evaluation("depth_servct", "evaluate_depth.py",
-                               ("--dataset", "servct", "--data_path", "$SERVCT", "--eval_split", "all")
+                               ("--dataset", "hamlyn", "--data_path", "$HAMLYN", "--eval_split", "hamlyn")
                                + PAPER_RANGE),
+    "depth_servct": Evaluation("depth_servct", "evaluate_depth.py",
+                               ("--dataset", "servct", "--data_path", "$SERVCT", "--eval_split", "all",
+                                "--servct_view", "right") + PAPER_RANGE),
     "depth_endonerf": Evaluation("depth_endonerf", "evaluate_depth.py",
                                  ("--dataset", "endonerf", "--data_path", "$ENDONERF", "--eval_split", "all")
                                  + PAPER_RANGE),
@@ -184,9 +185,37 @@ NO_SAM_NOTE = ("The paper's 'SegmentAnything ✗' rows most likely use IID-SfMLe
                "ViT-B with random weights (no --medsam_ckpt), no adapter, and the whole decomposition decoder "
                "trained (decomp_decoder_train: all) so that the decomposition can still be learned.")
 
+RELEASED_NOTE = ("The method's released SCARED weights, converted (docs/evaluation.md, \"Released "
+                 "checkpoints\") and evaluated with this project's protocol, so every method's row comes from one "
+                 "script. Put the release's weights_N files (encoder.pth, depth.pth; pose_encoder.pth, pose.pth for "
+                 "the pose table) in $CKPT/{name}/. monodepth2's ResnetEncoder normalises its input ((x - 0.45) / "
+                 "0.225), the converter's default for this layout; add --input_norm none to the prepare line if "
+                 "the release was trained on [0, 1] frames.")
+
+
+AUTHORS_RELEASED_NOTE = ("The EndoUFM authors' released depth_model.pth (their README's link), converted "
+                         "(docs/evaluation.md, \"Released checkpoints\": adapter, rank and Res-DSC blocks read from "
+                         "its keys) and evaluated with this project's protocol: does it give the paper's numbers "
+                         "here? Put the file in $CKPT/endoufm_authors/. It holds the depth network only, so the "
+                         "pose table has no row for it.")
+
+
+def _released(name: str, summary: str, source: str = "monodepth2", notes: str = RELEASED_NOTE) -> Experiment:
+    folder = f"$CKPT/converted/{name}"
+    return Experiment(name, summary, trains=False, eval_args=("--load_weights_folder", folder),
+                      prepare=(f"python scripts/convert_checkpoint.py --from {source} --input \"$CKPT/{name}\" "
+                               f"--out \"{folder}\" --overwrite",), notes=notes.format(name=name))
+
+
 EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("endoufm_scared", "EndoUFM, the paper's SCARED configuration (the final model of every table)"),
     Experiment("endoufm_hamlyn", "EndoUFM, the paper's Hamlyn configuration", dataset="hamlyn"),
+    _released("endoufm_authors", "the EndoUFM authors' released depth_model.pth, evaluated as it is",
+              source="endoufm_authors", notes=AUTHORS_RELEASED_NOTE),
+    _released("af_sfmlearner", "AF-SfMLearner's released weights (ResNet-18 depth and pose nets, monodepth2 layout), "
+              "evaluated as they are"),
+    _released("iid_sfmlearner", "IID-SfMLearner's released weights (ResNet-18 depth net, monodepth2 layout), evaluated "
+              "as they are"),
     Experiment("depth_anything_zeroshot", "Depth Anything V1 ViT-B as released, no training (zero-shot baseline, "
                "relative inverse depth, median scaling)", trains=False,
                eval_args=("--baseline", "depth_anything", "--depth_anything_ckpt", CKPT_ARGS["depth_anything_ckpt"])),
@@ -207,17 +236,20 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
                      "branch (after SAM blocks 2, 5, 8, 11). Blocks 0-8 of SAM are frozen, so the block-2 module "
                      "puts the autograd graph back into blocks 3-8 (slower, more memory than the final model)."),
     # Table VII: adapters
-    Experiment("lora", "plain LoRA in the depth ViT (ref: alpha 1, s = 0.25)", overlay=_abl("lora")),
-    Experiment("vera", "VeRA in the depth ViT (shared frozen A, B; trainable vectors)", overlay=_abl("vera")),
-    Experiment("dvlora", "DV-LoRA in the depth ViT (A, B for 20,000 steps, then the vectors)", overlay=_abl("dvlora")),
+    Experiment("lora", "plain LoRA in the depth ViT and the SAM encoder (ref: alpha 1, s = 0.25)",
+               overlay=_abl("lora")),
+    Experiment("vera", "VeRA in the depth ViT and the SAM encoder (shared frozen A, B; trainable vectors)",
+               overlay=_abl("vera")),
+    Experiment("dvlora", "DV-LoRA in the depth ViT and the SAM encoder as the authors' trainer runs it (u, v never "
+               "train; EndoDAC's 20,000-step switch: --dvlora_train_vectors true)", overlay=_abl("dvlora")),
     Experiment("init_uniform", "RVLoRA with a, b initialised uniform", overlay=_abl("init_uniform")),
     Experiment("init_kaiming_normal", "RVLoRA with a, b initialised Kaiming normal",
                overlay=_abl("init_kaiming_normal")),
     Experiment("targets_attn", "RVLoRA on the attention qkv only", overlay=_abl("targets_attn")),
     Experiment("targets_attn_mlp", "RVLoRA on attention qkv and the MLPs", overlay=_abl("targets_attn_mlp")),
     # Table IX: rank
-    Experiment("rank2", "RVLoRA rank 2 (alpha = rank as the authors: s = 1)", overlay=_abl("rank2")),
-    Experiment("rank8", "RVLoRA rank 8 (alpha = rank as the authors: s = 1)", overlay=_abl("rank8")),
+    Experiment("rank2", "RVLoRA rank 2 in both ViTs (alpha = rank as the authors: s = 1)", overlay=_abl("rank2")),
+    Experiment("rank8", "RVLoRA rank 8 in both ViTs (alpha = rank as the authors: s = 1)", overlay=_abl("rank8")),
     # Table X: Res-DSC count
     Experiment("res_dsc2", "2 Res-DSC (after the 6th and 12th blocks = 0-based 5, 11)", overlay=_abl("res_dsc2")),
     Experiment("res_dsc12", "12 Res-DSC (after every block)", overlay=_abl("res_dsc12")),
@@ -246,14 +278,19 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
     PaperTable("scared", "II", "tabscared", "SCARED (train and test on SCARED) and depth-network size",
                DEPTH_COLUMNS + PARAM_COLUMNS, (
                    Row("Monodepth2", (0.065, 0.560, 5.682, 0.092, 0.959, 0.996, 0.999, 14.84, 14.84)),
-                   Row("AF-SfMLearner", (0.060, 0.443, 4.964, 0.082, 0.973, 0.998, 1.000, 14.84, 14.84)),
-                   Row("IID-SfMLearner", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999, 14.84, 14.84)),
+                   Row("AF-SfMLearner", (0.060, 0.443, 4.964, 0.082, 0.973, 0.998, 1.000, 14.84, 14.84),
+                       run="af_sfmlearner"),
+                   Row("IID-SfMLearner", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999, 14.84, 14.84),
+                       run="iid_sfmlearner"),
                    Row("MonoPCC", (0.053, 0.368, 4.616, 0.075, 0.981, 0.998, 1.000, None, None)),
                    Row("Depth Anything Model", (0.086, 0.927, 6.956, 0.112, 0.929, 0.993, 0.999, 97.50, 97.50),
                        run="depth_anything_zeroshot"),
                    Row("EndoDAC", (0.051, 0.355, 4.442, 0.073, 0.979, 0.998, 1.000, 99.09, 1.66)),
                    Row("Ours (EndoUFM)", OURS + (99.10, 1.67), run="endoufm_scared"),
-               ), notes="Total/Train. (M) of our rows come from scripts/count_params.py (eval/params.json)."),
+                   Row("Ours, the authors' released weights", OURS + (99.10, 1.67), run="endoufm_authors"),
+               ), notes="Total/Train. (M) of our rows come from scripts/count_params.py (eval/params.json). The row "
+                        "\"Ours, the authors' released weights\" is not in the paper: it repeats the paper's "
+                        "numbers for the checkpoint the authors released (experiment endoufm_authors)."),
     PaperTable("hamlyn", "III", "tabhamlyn", "Hamlyn (train and test on Hamlyn)", DEPTH_COLUMNS, (
         Row("Monodepth2", (0.094, 0.718, 5.566, 0.118, 0.921, 0.997, 0.999)),
         Row("AF-SfMLearner", (0.087, 0.656, 5.134, 0.108, 0.925, 0.998, 0.999)),
@@ -268,28 +305,36 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
              "(docs/datasets.md), so these numbers are not directly comparable."),
     PaperTable("servct", "IV", "tabservct", "SCARED → SERV-CT (zero-shot)", DEPTH_COLUMNS, (
         Row("Monodepth2", (0.149, 3.808, 17.361, 0.200, 0.736, 0.936, 0.993)),
-        Row("AF-SfMLearner", (0.124, 2.233, 13.125, 0.155, 0.845, 0.985, 1.000)),
-        Row("IID-SfMLearner", (0.138, 1.762, 9.054, 0.166, 0.805, 0.988, 1.000)),
+        Row("AF-SfMLearner", (0.124, 2.233, 13.125, 0.155, 0.845, 0.985, 1.000), run="af_sfmlearner",
+            result="depth_servct"),
+        Row("IID-SfMLearner", (0.138, 1.762, 9.054, 0.166, 0.805, 0.988, 1.000), run="iid_sfmlearner",
+            result="depth_servct"),
         Row("MonoPCC", (0.089, 1.141, 9.527, 0.113, 0.927, 0.999, 1.000)),
         Row("Depth Anything Model", (0.125, 2.984, 13.163, 0.145, 0.850, 0.970, 0.995), run="depth_anything_zeroshot",
             result="depth_servct"),
         Row("EndoDAC", (0.082, 1.088, 9.208, 0.109, 0.934, 0.998, 1.000)),
         Row("Ours (EndoUFM)", (0.072, 0.826, 8.098, 0.095, 0.962, 0.999, 1.000), run="endoufm_scared",
             result="depth_servct"),
+        Row("Ours, the authors' released weights", (0.072, 0.826, 8.098, 0.095, 0.962, 0.999, 1.000),
+            run="endoufm_authors", result="depth_servct"),
     )),
     PaperTable("endonerf", "V", "tabendonerf", "SCARED → EndoNeRF (zero-shot)", DEPTH_COLUMNS, (
         Row("Monodepth2", (0.223, 5.484, 19.417, 0.278, 0.543, 0.885, 0.993)),
-        Row("AF-SfMLearner", (0.249, 6.898, 21.388, 0.308, 0.571, 0.815, 0.971)),
-        Row("IID-SfMLearner", (0.225, 5.760, 19.958, 0.286, 0.542, 0.881, 0.994)),
+        Row("AF-SfMLearner", (0.249, 6.898, 21.388, 0.308, 0.571, 0.815, 0.971), run="af_sfmlearner",
+            result="depth_endonerf"),
+        Row("IID-SfMLearner", (0.225, 5.760, 19.958, 0.286, 0.542, 0.881, 0.994), run="iid_sfmlearner",
+            result="depth_endonerf"),
         Row("MonoPCC", (0.210, 5.070, 19.250, 0.274, 0.547, 0.891, 0.995)),
         Row("Depth Anything Model", (0.230, 5.669, 21.061, 0.266, 0.504, 0.923, 0.995), run="depth_anything_zeroshot",
             result="depth_endonerf"),
         Row("EndoDAC", (0.161, 3.017, 16.061, 0.203, 0.725, 0.974, 0.998)),
         Row("Ours (EndoUFM)", (0.163, 2.926, 15.818, 0.207, 0.728, 0.976, 0.997), run="endoufm_scared",
             result="depth_endonerf"),
+        Row("Ours, the authors' released weights", (0.163, 2.926, 15.818, 0.207, 0.728, 0.976, 0.997),
+            run="endoufm_authors", result="depth_endonerf"),
     )),
     PaperTable("ablation", "VI", "tabablation", "Ablation of the modules (SCARED)", DEPTH_COLUMNS, (
-        Row("✗ ✗ ✗ · ✗ ✗ ✗ · ✗", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999)),
+        Row("✗ ✗ ✗ · ✗ ✗ ✗ · ✗", (0.058, 0.430, 4.808, 0.080, 0.972, 0.998, 0.999), run="iid_sfmlearner"),
         Row("✓ ✗ ✗ · ✗ ✗ ✗ · ✗", (0.085, 0.915, 7.182, 0.116, 0.936, 0.991, 0.996), run="da_frozen_no_sam"),
         Row("✓ ✓ ✗ · ✗ ✗ ✗ · ✗", (0.052, 0.352, 4.363, 0.072, 0.979, 0.998, 1.000), run="da_rvlora_no_sam"),
         Row("✓ ✓ ✓ · ✗ ✗ ✗ · ✗", (0.051, 0.335, 4.305, 0.071, 0.982, 0.998, 1.000), run="da_full_no_sam"),
@@ -299,7 +344,8 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
         Row("✓ ✓ ✓ · ✓ ✓ ✗ · ✓", OURS, run="endoufm_scared"),
     ), label_header=SAM_MODULES,
         notes="Row 1 (no foundation model at all) is IID-SfMLearner (its numbers equal Table II's IID row): a "
-              "ResNet depth and decomposition network this code does not contain; rerun IID-SfMLearner's code."),
+              "ResNet depth and decomposition network whose decomposition half this code does not contain; the "
+              "row evaluates IID-SfMLearner's released weights (experiment iid_sfmlearner)."),
     PaperTable("adapters", "VII", "tablora", "Adapter method, a/b initialisation and adapted layers (SCARED)",
                DEPTH_COLUMNS, (
                    Row("LoRA methods: LoRA", (0.050, 0.321, 4.182, 0.070, 0.980, 0.998, 1.000), run="lora"),
@@ -316,8 +362,9 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
                    Row("Layers: MLPs only (Ours)", OURS, run="endoufm_scared"),
                ), label_header="Setting",
         notes="The three groups share the final model's rows; bold is computed over the whole table. The adapter "
-              "changes apply to the depth ViT only (the SAM branch keeps RVLoRA r 4 on its last 3 blocks): the "
-              "paper does not say that the SAM adapter changed too."),
+              "types (LoRA, VeRA, DV-LoRA) and the a, b initialisations change the SAM encoder's adapters too, as "
+              "the authors' one --lora_type drives both (--adapter_init is shared); the adapted layers (attention "
+              "/ MLP) change in the depth ViT only (the SAM branch adapts mlp.lin1/lin2 of its last 3 blocks)."),
     PaperTable("zeroshot_lora", "VIII", "tabpretrainedlora", "LoRA vs RVLoRA, trained on SCARED, tested zero-shot",
                DEPTH_COLUMNS, (
                    Row("SERV-CT: LoRA", (0.103, 1.620, 10.923, 0.129, 0.902, 0.989, 1.000), run="lora",
@@ -345,7 +392,7 @@ PAPER_TABLES: Dict[str, PaperTable] = {t.key: t for t in (
         Row("0.01", (0.050, 0.330, 4.223, 0.070, 0.981, 0.998, 1.000), run="mes_1e-2"),
     ), label_header="λ_mes"),
     PaperTable("pose", "XII", "tabpose", "Pose: 5-frame ATE on SCARED sequences", POSE_COLUMNS, (
-        Row("AF-SfMLearner", (0.0440, 0.0558, 0.0544)),
+        Row("AF-SfMLearner", (0.0440, 0.0558, 0.0544), run="af_sfmlearner", result="pose_sequence1"),
         Row("MonoPCC", (0.0596, 0.0617, 0.0825)),
         Row("EndoDAC", (0.0439, 0.0577, 0.0529)),
         Row("Ours (EndoUFM)", (0.0424, 0.0537, 0.0516), run="endoufm_scared", result="pose_sequence1"),
