@@ -821,7 +821,6 @@ def test_paper_configs_save_trainable_only_checkpoints():
 
 def test_commands_that_draw_nothing_at_random_refuse_seed(capsys):
     import evaluate_pose
-
     from endoufm.options import add_predict_options
 
     for main in (evaluate_pose.main, lambda argv: parse_options(argv, groups=("general",), extra=add_predict_options)):

@@ -9,6 +9,7 @@ from .folders import (
     PRETRAINED_OPTIONS,
     build_seeded,
     folder_networks,
+    initial_networks,
     load_network_state,
     load_networks,
     load_torch_file,
@@ -22,6 +23,7 @@ from .folders import (
     set_rng_state,
 )
 
-__all__ = ["CONVERSION_RECORD", "folder_networks", "missing_pretrained", "NETWORK_NAMES", "PRETRAINED_OPTIONS", "build_seeded", "load_network_state", "load_networks",
+__all__ = ["CONVERSION_RECORD", "folder_networks", "initial_networks", "missing_pretrained", "NETWORK_NAMES",
+           "PRETRAINED_OPTIONS", "build_seeded", "load_network_state", "load_networks",
            "load_torch_file", "network_state", "nonfinite_tensors", "pretrained_base_keys", "pretrained_option",
            "rng_state", "save_networks", "set_rng_state"]

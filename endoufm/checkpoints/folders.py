@@ -32,7 +32,7 @@ from ..errors import CheckpointError, CheckpointNotFoundError, EndoUFMError, Non
 from ..io.atomic import atomic_folder, write_json
 from ..networks.build import build_networks
 from ..networks.pretrained.common import CheckpointKeyError, load_strict
-from ..options import load_options, save_options
+from ..options import OptionsError, load_options, save_options
 
 PRETRAINED_OPTIONS = {"depth": "depth_anything_ckpt", "decomposition": "medsam_ckpt", "pose": "pose_ckpt"}
 NETWORK_NAMES = ("depth", "decomposition", "pose", "adjust")
@@ -79,6 +79,25 @@ def folder_networks(folder: str) -> Tuple[list, bool]:
     if not present:
         raise CheckpointNotFoundError(f"{folder} holds no network file ({', '.join(NETWORK_NAMES)}.pth)")
     return present, converted
+
+
+def initial_networks(opts: argparse.Namespace, report: bool = True) -> list:
+    """Before any training work: the networks ``--load_weights_folder`` provides (a converted folder may hold
+    only some; ``report`` prints which), and ``--require_pretrained``'s refusal (``OptionsError`` naming the
+    missing options) when another network would start from random weights without ``--random_init``."""
+    loaded: list = []
+    if opts.load_weights_folder:
+        loaded, converted = folder_networks(opts.load_weights_folder)
+        if converted and len(loaded) < len(NETWORK_NAMES) and report:
+            others = [n for n in NETWORK_NAMES if n not in loaded]
+            print(f"{opts.load_weights_folder} (converted) holds {', '.join(loaded)}; "
+                  f"{', '.join(others)} built from the options")
+    missing = missing_pretrained(opts, skip=loaded)
+    if missing:
+        raise OptionsError(f"--require_pretrained (the paper configs): {', '.join(missing)} not given; the "
+                           "authors' code always loads them. Pass the files, or --random_init NET ... (or "
+                           "all) to train those networks from random weights on purpose")
+    return loaded
 
 
 def _unwrap(net: nn.Module) -> nn.Module:

@@ -34,7 +34,7 @@ from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 
-from .synthetic import (HEIGHT_PERIOD_MM, LOOK_DOWN, SurfaceScene, first_hit, periodic_lookup, rot_x, rot_z)
+from .synthetic import HEIGHT_PERIOD_MM, LOOK_DOWN, SurfaceScene, first_hit, periodic_lookup, rot_x, rot_z
 
 __all__ = ["SOURCE_OCTAVES", "SourceDomain", "SourceViews", "render_source_views"]
 

@@ -25,10 +25,9 @@ from .. import devices
 from ..checkpoints import (
     NETWORK_NAMES,
     build_seeded,
-    folder_networks,
+    initial_networks,
     load_network_state,
     load_torch_file,
-    missing_pretrained,
     rng_state,
     save_networks,
     set_rng_state,
@@ -38,7 +37,7 @@ from ..datasets.splits import DatasetError
 from ..distributed import ProcessGroup, data_parallel
 from ..errors import CheckpointNotFoundError, Interrupted, NonFiniteError
 from ..masks import perturb_label_maps
-from ..options import RESUME_MAY_CHANGE, OptionsError, load_options, resume_differences, save_options
+from ..options import RESUME_MAY_CHANGE, resume_differences, save_options
 from . import selection
 from .preemption import StopRequest, ignore_stop_signals, signal_name
 from .run_folder import TRAINING_STATE, WEIGHTS_LAST, RunFolder, RunFolderError
@@ -88,7 +87,7 @@ class Trainer:
             torch.set_num_threads(opts.num_threads)
         torch.set_flush_denormal(True)  # saturated sigmoids make denormals that slow CPU steps 2-3x
         seed_everything(opts.seed)
-        self.loaded_networks = self._check_initialisation()
+        self.loaded_networks = initial_networks(opts, report=self.group.is_main)
 
         self.folder = RunFolder.of(opts.log_dir, opts.model_name)
         self.run_dir, self.models_dir = self.folder.run_dir, self.folder.models_dir
@@ -116,25 +115,6 @@ class Trainer:
                 self.folder.trim_losses_log(self.step)
             self.writer = SummaryWriter(self.run_dir)
         self.history: List[Dict[str, float]] = []  # per-step losses of this process (tests, resume checks)
-
-    def _check_initialisation(self) -> List[str]:
-        """Before any work: the networks ``--load_weights_folder`` provides (a converted folder may hold only
-        some), and ``--require_pretrained``'s refusal (one error naming the missing options) when another network
-        would start from random weights without ``--random_init`` saying so."""
-        opts = self.opts
-        loaded: List[str] = []
-        if opts.load_weights_folder:
-            loaded, converted = folder_networks(opts.load_weights_folder)
-            if converted and len(loaded) < len(NETWORK_NAMES) and self.group.is_main:
-                others = [n for n in NETWORK_NAMES if n not in loaded]
-                print(f"{opts.load_weights_folder} (converted) holds {', '.join(loaded)}; "
-                      f"{', '.join(others)} built from the options")
-        missing = missing_pretrained(opts, skip=loaded)
-        if missing:
-            raise OptionsError(f"--require_pretrained (the paper configs): {', '.join(missing)} not given; the "
-                               "authors' code always loads them. Pass the files, or --random_init NET ... (or "
-                               "all) to train those networks from random weights on purpose")
-        return loaded
 
     def _build_model(self) -> None:
         """The networks (seeded build order, then ``--load_weights_folder``), the optimiser and scheduler, and
