@@ -119,6 +119,8 @@ def run_one(args, name: str, extra: List[str], seed: int) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from scripts import demo  # the stand-in's baseline options (after parsing: --help stays fast)
+
     table = rows(args.steps)
     names = args.rows or list(table)
     unknown = [n for n in names if n not in table]
@@ -136,6 +138,7 @@ def main(argv=None) -> int:
             os.makedirs(os.path.dirname(js), exist_ok=True)
             results["zero_shot"][alignment] = _json_out(
                 [sys.executable, "evaluate_depth.py", "--config", CONFIG, "--baseline", "depth_anything",
+                 *demo.RECIPES["standin"]["baseline"],
                  "--baseline_alignment", alignment, "--data_path", os.path.abspath(args.data), "--eval_split", split,
                  "--output_json", js, "--num_threads", str(args.num_threads)], js)["abs_rel"]
     done = {(r["row"], r["seed"]) for r in results["runs"]}

@@ -96,7 +96,10 @@ def zero_shot(config: str, data_path: str, eval_split: str, alignment: str) -> D
     in-process) on the test split."""
     from endoufm.evaluation.run_depth import run_depth_evaluation  # --help: no torch
 
-    argv = ["--config", config, "--baseline", "depth_anything", "--baseline_alignment", alignment,
+    from scripts import demo  # the stand-in's baseline options (its pretraining input size)
+
+    argv = ["--config", config, "--baseline", "depth_anything", *demo.RECIPES["standin"]["baseline"],
+            "--baseline_alignment", alignment,
             "--data_path", data_path, "--eval_split", eval_split, "--num_threads", "1"]
     cli = parse_options(argv, groups=("general", "data", "depth", "eval"), extra=add_evaluate_depth_options)
     with contextlib.redirect_stdout(io.StringIO()):

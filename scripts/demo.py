@@ -63,7 +63,9 @@ def run(cmd, quiet: bool = False, stage: str = "") -> None:
 
 RECIPES = {
     # the paper's regime on the shipped stand-ins (docs/standin.md); schedule and lr from the config
-    "standin": {"config": "configs/tiny_standin.yaml", "model": "tiny_standin", "steps": 160, "extra": []},
+    # --baseline_size: the zero-shot stand-in's input, as it was pretrained (pretrained/standin.json)
+    "standin": {"config": "configs/tiny_standin.yaml", "model": "tiny_standin", "steps": 160, "extra": [],
+                "baseline": ["--baseline_size", "112"]},
     # the previous releases' demo: random weights, so the whole depth network trains (docs/training.md)
     "random": {"config": "configs/tiny.yaml", "model": "tiny", "steps": 450, "lr_milestones": [7],
                "extra": ["--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4",
@@ -195,7 +197,7 @@ def evaluate_baseline(args: argparse.Namespace, out: str, config: str, data: str
     js = os.path.join(out, f"depth_{name}.json")
     alignment = name.rsplit("_", 1)[1]
     run([sys.executable, "evaluate_depth.py", "--config", config, "--baseline", "depth_anything",
-         "--baseline_alignment", alignment, "--data_path", data, "--eval_split", os.path.join(data, "splits"),
+         *RECIPES[args.recipe]["baseline"], "--baseline_alignment", alignment, "--data_path", data, "--eval_split", os.path.join(data, "splits"),
          "--output_json", js, *threads], quiet=True, stage="4 depth evaluation")
     with open(js) as f:
         return json.load(f)

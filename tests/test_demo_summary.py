@@ -45,3 +45,20 @@ def test_demo_summary_tables_montages_and_trajectory(tmp_path):
         assert f"| {label} | {value} |" in text
     assert "2.1000 ± 0.5000 mm" in text and "1.500 mm" in text and "![trajectory](trajectory.png)" in text
     assert "(vis_weights_3/00001_montage.png)" in text
+
+
+def test_demo_verdict_compares_selected_and_last_with_the_median_scaled_zero_shot():
+    import argparse
+
+    demo = _demo()
+    results = {"zero_shot_median": {"abs_rel": 0.30}, "zero_shot_lstsq": {"abs_rel": 0.08},
+               "weights_2": {"abs_rel": 0.24}, "weights_last": {"abs_rel": 0.27}}
+    v = demo.verdict(argparse.Namespace(recipe="standin"), results, "weights_2")
+    assert v["ratio_last"] == round(0.27 / 0.30, 4) and v["ratio_selected"] == round(0.24 / 0.30, 4)
+    assert not v["passed"]  # last 0.9 > 0.85 although selected 0.8 passes: both must
+    results["weights_last"]["abs_rel"] = 0.25
+    assert demo.verdict(argparse.Namespace(recipe="standin"), results, "weights_2")["passed"]
+    # the random recipe: last vs the untrained weights, bar 0.8
+    random = {"weights_init": {"abs_rel": 0.2}, "weights_5": {"abs_rel": 0.1}, "weights_last": {"abs_rel": 0.17}}
+    assert not demo.verdict(argparse.Namespace(recipe="random"), random, "weights_5")["passed"]
+    assert "FAILS" in demo.verdict_line(demo.verdict(argparse.Namespace(recipe="random"), random, "weights_5"))

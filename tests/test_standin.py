@@ -89,11 +89,12 @@ def test_tiny_standin_config_names_the_files_from_any_directory_with_the_papers_
         return ".lora_" in name or ".vec_" in name
 
     depth = _trainable(nets["depth"])
-    # RVLoRA (A, B, u, v) + Res-DSC + the four disparity heads; no ViT or DPT tensor
+    # RVLoRA (A, B; its random vectors u, v stay frozen) + Res-DSC + the four disparity heads; no ViT or DPT tensor
     assert all(n.startswith(("res_dsc.", "disp_heads.")) or (n.startswith("encoder.") and adapter_own(n))
                for n in depth), sorted(depth)
     assert {n.split(".")[0] for n in depth} == {"encoder", "res_dsc", "disp_heads"}
-    assert {n.rsplit(".", 1)[1] for n in depth if n.startswith("encoder.")} == {"lora_A", "lora_B", "vec_u", "vec_v"}
+    assert {n.rsplit(".", 1)[1] for n in depth if n.startswith("encoder.")} == {"lora_A", "lora_B"}
+    assert any(n.endswith(".vec_u") for n, _ in nets["depth"].named_parameters())
     decomposition = _trainable(nets["decomposition"])
     # its adapters (on the last 2 blocks) and the two heads; the reassemble/fusion stays random and frozen
     assert all((n.startswith("encoder.") and adapter_own(n)) or n.startswith(("reflectance_head.", "shading_head."))
