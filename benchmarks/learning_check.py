@@ -47,7 +47,13 @@ if ROOT not in sys.path:
 
 from endoufm.io.atomic import write_json  # noqa: E402
 from endoufm.io.npz_stream import NpzStreamReader  # noqa: E402
-from endoufm.options import add_evaluate_depth_options, new_parser, parse_options, unify_booleans  # noqa: E402
+from endoufm.options import (  # noqa: E402
+    EVAL_DEPTH_GROUPS,
+    add_evaluate_depth_options,
+    new_parser,
+    parse_options,
+    unify_booleans,
+)
 from endoufm.training.run_folder import WEIGHTS_LAST, RunFolder, epoch_folders, weights_folders  # noqa: E402
 
 RECIPES = {
@@ -95,13 +101,12 @@ def zero_shot(config: str, data_path: str, eval_split: str, alignment: str) -> D
     """The zero-shot Depth Anything stand-in of ``config`` (``evaluate_depth.py --baseline depth_anything``,
     in-process) on the test split."""
     from endoufm.evaluation.run_depth import run_depth_evaluation  # --help: no torch
-
     from scripts import demo  # the stand-in's baseline options (its pretraining input size)
 
     argv = ["--config", config, "--baseline", "depth_anything", *demo.RECIPES["standin"]["baseline"],
             "--baseline_alignment", alignment,
             "--data_path", data_path, "--eval_split", eval_split, "--num_threads", "1"]
-    cli = parse_options(argv, groups=("general", "data", "depth", "eval"), extra=add_evaluate_depth_options)
+    cli = parse_options(argv, groups=EVAL_DEPTH_GROUPS, extra=add_evaluate_depth_options)
     with contextlib.redirect_stdout(io.StringIO()):
         return run_depth_evaluation(cli)
 

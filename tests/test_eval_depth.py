@@ -324,7 +324,11 @@ def test_ext_disp_with_zero_disparities_end_to_end(tmp_path):
     assert [(r["zero_disp"], r["zero_disp_valid"]) for r in rows] == [("7", "4"), ("0", "0")]
     assert float(rows[0]["abs_rel"]) == pytest.approx(_metrics_by_hand(g, p)["abs_rel"], rel=1e-9)
     saved = json.load(open(out))
-    assert list(saved) == list(D.SUMMARY_KEYS) and saved == pytest.approx(summary)
+    nested = ("ci95", "bootstrap")  # the bootstrap interval (issue #22): dictionaries
+    assert list(saved) == list(D.SUMMARY_KEYS)
+    assert {k: v for k, v in saved.items() if k not in nested} == pytest.approx(
+        {k: v for k, v in summary.items() if k not in nested})
+    assert saved["ci95"] == summary["ci95"]
     assert (saved["zero_disp_frames"], saved["zero_disp_pixels"], saved["zero_disp_valid_pixels"]) == (1, 7, 4)
     # a frame that is zero everywhere is refused, naming it, and the earlier outputs stay
     before = out.read_bytes()
