@@ -111,10 +111,10 @@ def _flat_scene(wetness: float):
 
 def _centre_radiance(scene, distance_mm: float, lighting: str) -> float:
     """Render a 16×20 view straight down from ``distance_mm``; undo gamma and the shoulder at the centre pixel."""
-    from endoufm.datasets.synthetic import _LOOK_DOWN, _pixel_rays, render_view
+    from endoufm.datasets.synthetic import LOOK_DOWN, _pixel_rays, render_view
 
     pose = np.eye(4)
-    pose[:3, :3] = _LOOK_DOWN
+    pose[:3, :3] = LOOK_DOWN
     pose[:3, 3] = (2.0, 2.0, distance_mm)
     image, points = render_view(scene, pose, _pixel_rays(16, 20), None, lighting)
     assert abs(points[8, 10, 2] - distance_mm) < 1e-3  # the centre ray hits the plane at the camera's height
