@@ -6,7 +6,7 @@ stand-in; it records each run's trainable parameter count and time. docs/experim
 miniature") has the table this wrote and how to read it.
 
     python scripts/demo.py --out demo --steps 1      # once: the demo's data (or any SCARED-layout folder)
-    python benchmarks/ablations_miniature.py --data demo/data --steps 160 --seeds 1 2 \\
+    python benchmarks/ablations_miniature.py --data demo/data --steps 40 --seeds 1 2 \\
         --output_json ablations_miniature.json [--rows endoufm lora rank2 ...] [--num_threads 2]
 
 Rows (``ROWS``): the PEFT method of the depth ViT (frozen = no adapter, LoRA, VeRA, DV-LoRA, RVLoRA = EndoUFM),
@@ -62,7 +62,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
     p = new_parser(__doc__)
     p.add_argument("--data", required=True, help="SCARED-layout dataset with splits/ (train, val, test, gt_depths)")
-    p.add_argument("--steps", type=int, default=160, help="training steps per run")
+    p.add_argument("--steps", type=int, default=40, help="training steps per run (the demo's)")
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="training seeds (train.py --seed)")
     p.add_argument("--rows", nargs="+", default=None, help="rows to run (default: all)")
     p.add_argument("--out", default="/tmp/ablations_miniature", help="folder for the run folders")

@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""The paper in miniature, end to end, on 2 CPU cores in about 5 minutes (docs/training.md, "The demo"):
+"""The paper in miniature, end to end, on 2 CPU cores in about 6 minutes (docs/training.md, "The demo in the
+paper's regime"):
 
 1. render a small synthetic endoscopy dataset in SCARED's layout (``scripts/make_synthetic.py``), with its
    split files, depth GT (``gt_depths.npz``) and pose GT (``gt_poses_sequence1.npz``);
@@ -64,7 +65,7 @@ def run(cmd, quiet: bool = False, stage: str = "") -> None:
 RECIPES = {
     # the paper's regime on the shipped stand-ins (docs/standin.md); schedule and lr from the config
     # --baseline_size: the zero-shot stand-in's input, as it was pretrained (pretrained/standin.json)
-    "standin": {"config": "configs/tiny_standin.yaml", "model": "tiny_standin", "steps": 160, "extra": [],
+    "standin": {"config": "configs/tiny_standin.yaml", "model": "tiny_standin", "steps": 40, "extra": [],
                 "baseline": ["--baseline_size", "112"]},
     # the previous releases' demo: random weights, so the whole depth network trains (docs/training.md)
     "random": {"config": "configs/tiny.yaml", "model": "tiny", "steps": 450, "lr_milestones": [7],
@@ -85,7 +86,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--recipe", default="standin", choices=sorted(RECIPES),
                    help="standin: configs/tiny_standin.yaml on the shipped stand-ins (the paper's regime); random: "
                         "configs/tiny.yaml, random weights, the whole depth network trained")
-    p.add_argument("--steps", type=int, default=None, help="training steps (default: standin 160, random 450)")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: standin 40, random 450)")
     p.add_argument("--sequences", type=int, default=4, help="synthetic sequences (the last one is the test one)")
     p.add_argument("--frames", type=int, default=60, help="frames per synthetic sequence")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic data")
