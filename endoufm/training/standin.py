@@ -94,7 +94,7 @@ def affine_invariant_loss(pred: torch.Tensor, depth: torch.Tensor) -> torch.Tens
 
 def _batch(views: SourceViews, idx: np.ndarray, rng: np.random.Generator, augment: bool):
     """(images B×3×H×W in [0, 1], depth B×H×W, reflectance B×3×H×W, shading B×1×H×W) of views ``idx``,
-    with a random horizontal flip and brightness/contrast jitter when ``augment``."""
+    with a random horizontal flip and a random gain (0.75–1.25) on the image when ``augment``."""
     def t(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a))
 
