@@ -7,12 +7,17 @@ miniature") has the table this wrote and how to read it.
 
     python scripts/demo.py --out demo --steps 1      # once: the demo's data (or any SCARED-layout folder)
     python benchmarks/ablations_miniature.py --data demo/data --steps 40 --seeds 1 2 \\
-        --output_json ablations_miniature.json [--rows endoufm lora rank2 ...] [--num_threads 2]
+        --output_json ablations_miniature.json [--rows endoufm lora rank2 ...] [--num_threads 2] \\
+        [--table_md table.md]
+    python benchmarks/ablations_miniature.py --data demo/data --output_json ablations_miniature.json \\
+        --rows none --table_md table.md      # the table of the runs already there
 
 Rows (``ROWS``): the PEFT method of the depth ViT (frozen = no adapter, LoRA, VeRA, DV-LoRA, RVLoRA = EndoUFM),
 the rank (2 / 4 / 8), Res-DSC off, L_mes off, the random decomposition encoder instead of the MedSAM stand-in,
 and full fine-tuning of the depth ViT and DPT. The overlays are the paper ablations' own (``configs/ablations/``)
-where one exists; DV-LoRA's switch is scaled as the run is (a third of the steps, EndoDAC's 20,000 of ~57,000).
+where one exists; DV-LoRA runs EndoDAC's switch (``--dvlora_train_vectors true``: the overlay alone is the authors'
+trainer, whose u, v never train, so that row would be RVLoRA's network exactly), scaled as the run is (a third of
+the steps, EndoDAC's 20,000 of ~57,000).
 Heavy (minutes per run on 2 CPU cores): a benchmark, not a test. Results are appended run by run to
 ``--output_json`` (a rerun skips the runs already there).
 """
@@ -31,7 +36,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from endoufm.io.atomic import write_json  # noqa: E402
+from endoufm.io.atomic import write_json, write_text  # noqa: E402
 
 CONFIG = "configs/tiny_standin.yaml"
 
@@ -47,7 +52,10 @@ def rows(steps: int) -> Dict[str, List[str]]:
         "frozen": ["--depth_adapter", "none"],                     # PEFT: none (the ViT frozen, Res-DSC kept)
         "lora": _overlay("lora"),
         "vera": _overlay("vera"),
-        "dvlora": _overlay("dvlora") + ["--dvlora_warmup_steps", str(max(1, steps // 3))],
+        # EndoDAC's switch (u, v train after A, B), scaled to the run: the overlay alone is the authors' trainer,
+        # where u, v never train and the row is RVLoRA's network exactly (configs/ablations/dvlora.yaml)
+        "dvlora": _overlay("dvlora") + ["--dvlora_train_vectors", "true",
+                                        "--dvlora_warmup_steps", str(max(1, steps // 3))],
         "rank2": _overlay("rank2"),
         "rank8": _overlay("rank8"),
         "no_res_dsc": ["--res_dsc_blocks"],
@@ -55,6 +63,50 @@ def rows(steps: int) -> Dict[str, List[str]]:
         "random_decomposition_encoder": ["--medsam_ckpt", ""],    # the SAM ViT with random weights
         "full_finetuning": ["--train_depth_encoder", "true", "--train_dpt", "true", "--depth_adapter", "none"],
     }
+
+
+ROW_TEXT = {
+    "endoufm": "EndoUFM (RVLoRA r4 on the MLPs, Res-DSC, MedSAM stand-in, L_mes)",
+    "frozen": "PEFT: none (ViT frozen, no adapter; Res-DSC and heads train)",
+    "lora": "PEFT: LoRA", "vera": "PEFT: VeRA", "dvlora": "PEFT: DV-LoRA (u, v train after a third of the steps)",
+    "rank2": "rank 2", "rank8": "rank 8",
+    "no_res_dsc": "Res-DSC off", "no_mes": "L_mes off (λ_mes 0)",
+    "random_decomposition_encoder": "random decomposition encoder (no MedSAM stand-in)",
+    "full_finetuning": "full fine-tuning (ViT + DPT train, no adapter)",
+}
+"""What each row of ``rows`` changes, in the table's words."""
+
+
+def markdown_table(results: dict) -> str:
+    """The miniature table of a results JSON (rows in ``ROW_TEXT``'s order): per row the last AbsRel of each
+    seed, their mean, its ratio to EndoUFM's mean, the mean selected AbsRel, the trainable parameters and the
+    seconds per run."""
+    by_row: Dict[str, List[dict]] = {}
+    for r in results["runs"]:
+        by_row.setdefault(r["row"], []).append(r)
+    seeds = sorted({r["seed"] for r in results["runs"]})
+    ref = by_row.get("endoufm")
+    ref_mean = sum(r["abs_rel_last"] for r in ref) / len(ref) if ref else None
+    head = ["row", *[f"last, seed {s}" for s in seeds], "last, mean", "× EndoUFM", "selected, mean",
+            "trainable", "s / run"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    order = [n for n in ROW_TEXT if n in by_row] + [n for n in by_row if n not in ROW_TEXT]
+    for name in order:
+        runs = by_row[name]
+        per_seed = {r["seed"]: r for r in runs}
+        last = sum(r["abs_rel_last"] for r in runs) / len(runs)
+        selected = sum(r["abs_rel_selected"] for r in runs) / len(runs)
+        cells = [ROW_TEXT.get(name, name), *[f"{per_seed[s]['abs_rel_last']:.3f}" if s in per_seed else "—"
+                                             for s in seeds],
+                 f"{last:.3f}", f"{last / ref_mean:.2f}" if ref_mean else "—", f"{selected:.3f}",
+                 f"{runs[0]['trainable_parameters']:,}", f"{sum(r['train_seconds'] for r in runs) / len(runs):.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    zs = results.get("zero_shot", {})
+    if zs:
+        lines.append("")
+        lines.append("Zero-shot stand-in on the same test frames: AbsRel " + ", ".join(
+            f"{v:.3f} ({k})" for k, v in zs.items()) + ".")
+    return "\n".join(lines) + "\n"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -67,7 +119,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--rows", nargs="+", default=None, help="rows to run (default: all)")
     p.add_argument("--out", default="/tmp/ablations_miniature", help="folder for the run folders")
     p.add_argument("--num_threads", type=int, default=2)
-    p.add_argument("--output_json", required=True)
+    p.add_argument("--output_json", required=True, help="results, appended run by run (a rerun skips done runs)")
+    p.add_argument("--table_md", default=None,
+                   help="also write the markdown table of --output_json's runs here (with --rows none: no training)")
     return p.parse_args(argv)
 
 
@@ -119,10 +173,10 @@ def run_one(args, name: str, extra: List[str], seed: int) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from scripts import demo  # the stand-in's baseline options (after parsing: --help stays fast)
+    from scripts import demo  # the zero-shot stand-in's command (after parsing: --help stays fast)
 
     table = rows(args.steps)
-    names = args.rows or list(table)
+    names = [] if args.rows == ["none"] else (args.rows or list(table))
     unknown = [n for n in names if n not in table]
     if unknown:
         raise SystemExit(f"ablations_miniature: unknown row(s) {unknown}; rows: {', '.join(table)}")
@@ -137,10 +191,9 @@ def main(argv=None) -> int:
             js = os.path.join(os.path.abspath(args.out), f"zero_shot_{alignment}.json")
             os.makedirs(os.path.dirname(js), exist_ok=True)
             results["zero_shot"][alignment] = _json_out(
-                [sys.executable, "evaluate_depth.py", "--config", CONFIG, "--baseline", "depth_anything",
-                 *demo.RECIPES["standin"]["baseline"],
-                 "--baseline_alignment", alignment, "--data_path", os.path.abspath(args.data), "--eval_split", split,
-                 "--output_json", js, "--num_threads", str(args.num_threads)], js)["abs_rel"]
+                [sys.executable, "evaluate_depth.py", *demo.zero_shot_argv(
+                    CONFIG, os.path.abspath(args.data), split, alignment, ["--num_threads", str(args.num_threads)],
+                    js)], js)["abs_rel"]
     done = {(r["row"], r["seed"]) for r in results["runs"]}
     for name in names:
         for seed in args.seeds:
@@ -152,6 +205,9 @@ def main(argv=None) -> int:
             print(f"{name} seed {seed}: last {r['abs_rel_last']:.4f}, selected {r['abs_rel_selected']:.4f} "
                   f"({r['selected']}), {r['trainable_parameters']} trainable, {r['train_seconds']:.0f} s", flush=True)
     write_json(args.output_json, results, indent=2)
+    if args.table_md:
+        write_text(args.table_md, markdown_table(results))
+        print(f"-> wrote {args.table_md}")
     return 0
 
 

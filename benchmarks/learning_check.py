@@ -39,14 +39,11 @@ import subprocess
 import sys
 from typing import Dict, List, Optional
 
-import numpy as np
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from endoufm.io.atomic import write_json  # noqa: E402
-from endoufm.io.npz_stream import NpzStreamReader  # noqa: E402
 from endoufm.options import (  # noqa: E402
     EVAL_DEPTH_GROUPS,
     add_evaluate_depth_options,
@@ -66,18 +63,6 @@ RECIPES = {
 DEFAULT_MAX_RATIO = {"standin": 0.85, "random": 0.8}
 
 
-def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
-    """Median-scaled AbsRel of a constant depth map on every frame of ``gt_file`` (the no-learning level)."""
-    from endoufm.evaluation.depth import DepthEvaluator, eval_protocol  # torch: kept out of --help
-
-    evaluator = DepthEvaluator(eval_protocol(dataset), "median")
-    with NpzStreamReader(gt_file, key="data") as gt:
-        for i in range(len(gt)):
-            depth = np.asarray(gt[i], np.float32)
-            evaluator.add(np.ones_like(depth), depth, i)
-    return float(evaluator.finish().summary()["abs_rel"])
-
-
 def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Optional[str],
                      names: Optional[List[str]] = None) -> Dict[str, Dict[str, float]]:
     """Median-scaled depth metrics of each weights folder (``evaluate_depth.py`` in-process)."""
@@ -90,7 +75,7 @@ def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Opti
             argv += ["--data_path", data_path]
         if eval_split:
             argv += ["--eval_split", eval_split]
-        cli = parse_options(argv, groups=("general", "data", "depth", "eval"), extra=add_evaluate_depth_options)
+        cli = parse_options(argv, groups=EVAL_DEPTH_GROUPS, extra=add_evaluate_depth_options)
         with contextlib.redirect_stdout(io.StringIO()):
             results[name] = run_depth_evaluation(cli)
         print(f"  {name}: AbsRel {results[name]['abs_rel']:.4f}", flush=True)
@@ -101,11 +86,9 @@ def zero_shot(config: str, data_path: str, eval_split: str, alignment: str) -> D
     """The zero-shot Depth Anything stand-in of ``config`` (``evaluate_depth.py --baseline depth_anything``,
     in-process) on the test split."""
     from endoufm.evaluation.run_depth import run_depth_evaluation  # --help: no torch
-    from scripts import demo  # the stand-in's baseline options (its pretraining input size)
+    from scripts import demo  # the zero-shot stand-in's command (demo.zero_shot_argv)
 
-    argv = ["--config", config, "--baseline", "depth_anything", *demo.RECIPES["standin"]["baseline"],
-            "--baseline_alignment", alignment,
-            "--data_path", data_path, "--eval_split", eval_split, "--num_threads", "1"]
+    argv = demo.zero_shot_argv(config, data_path, eval_split, alignment, ["--num_threads", "1"])
     cli = parse_options(argv, groups=EVAL_DEPTH_GROUPS, extra=add_evaluate_depth_options)
     with contextlib.redirect_stdout(io.StringIO()):
         return run_depth_evaluation(cli)
@@ -199,6 +182,8 @@ def check_data(args, train_extra: List[str]) -> dict:
             raise SystemExit(f"learning_check: {os.path.join(splits, need)} not found (--data needs a split "
                              "folder with train/val/test_files.txt and gt_depths.npz)")
     run_dir = train_on_data(args, data, splits, train_extra)
+    from endoufm.evaluation.run_depth import constant_depth_abs_rel  # --help: no torch
+
     constant = constant_depth_abs_rel(gt_file)
     print(f"constant depth: AbsRel {constant:.4f}; evaluating {run_dir}/models/weights_*", flush=True)
     reference, zero_shots = constant, {}

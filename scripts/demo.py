@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The paper in miniature, end to end, on 2 CPU cores in about 6 minutes (docs/training.md, "The demo in the
+"""The paper in miniature, end to end, on 2 CPU cores in about 4 minutes (docs/training.md, "The demo in the
 paper's regime"):
 
 1. render a small synthetic endoscopy dataset in SCARED's layout (``scripts/make_synthetic.py``), with its
@@ -14,7 +14,9 @@ paper's regime"):
    depth_anything``; median scaling, and least-squares scale-and-shift), of the epoch the validation split
    selected (``models/best.json``) and of the last weights, and pose (``evaluate_pose.py``) of the selected
    weights; print the numbers, each labelled, and the verdict (selected and last ≤ 0.85 × the zero-shot
-   AbsRel with median scaling, the paper's protocol), and write ``<out>/summary.md`` (metrics tables,
+   AbsRel with median scaling, the paper's protocol) beside the constant-depth level (a map with no relief:
+   the stand-in's median-scaled zero-shot is above it, so read the check with it), and write
+   ``<out>/summary.md`` (metrics tables,
    montages of a few frames, the trajectory plot): open it first.
 
 ``--recipe random`` runs the previous releases' demo instead: ``configs/tiny.yaml`` with random weights and
@@ -43,6 +45,7 @@ if ROOT not in sys.path:
 from endoufm.io.atomic import write_json, write_text  # noqa: E402  (no torch: --help stays fast)
 from endoufm.training.run_folder import best_weights_folder  # noqa: E402  (no torch either)
 
+CONSTANT_LABEL = "constant depth (no relief: the no-learning level)"
 STAGE_SECONDS: dict = {}
 """Wall-clock seconds of each stage of this demo run (``run(..., stage=...)``), in the order they ran."""
 
@@ -138,8 +141,11 @@ def main(argv=None) -> dict:
     trajectory = os.path.join(out, "trajectory.png")
     pose = evaluate_pose(out, data, os.path.join(run_dir, "models", selected), selected, trajectory, threads)
     summary = summarize(args, results, pose, selected, start)
+    from endoufm.evaluation.run_depth import constant_depth_abs_rel  # torch: after parsing
+
+    summary["abs_rel_constant_depth"] = constant_depth_abs_rel(os.path.join(split, "gt_depths.npz"))
     md = write_summary(out, evaluated, labels, results, pose, selected, trajectory, args.steps, summary["seconds"],
-                       recipe["config"], summary["verdict"])
+                       recipe["config"], summary["verdict"], summary["abs_rel_constant_depth"])
     report(args, out, evaluated, labels, results, pose, selected, summary, md, trajectory)
     if args.summary_json:
         write_json(args.summary_json, summary, indent=2)
@@ -192,14 +198,24 @@ def evaluate_depth(args: argparse.Namespace, out: str, folder: str, name: str, t
         return json.load(f)
 
 
+def zero_shot_argv(config: str, data: str, split: str, alignment: str, threads: list,
+                   output_json: str = "") -> list:
+    """``evaluate_depth.py``'s options for the zero-shot Depth Anything stand-in of ``config`` (``--baseline
+    depth_anything`` with the config's checkpoint and encoder, the stand-in's input size, ``alignment`` median |
+    lstsq) on ``split``: the one owner of that command (the demo, ``benchmarks/learning_check.py`` and
+    ``benchmarks/ablations_miniature.py`` run it)."""
+    return ["--config", config, "--baseline", "depth_anything", *RECIPES["standin"]["baseline"],
+            "--baseline_alignment", alignment, "--data_path", data, "--eval_split", split,
+            *(["--output_json", output_json] if output_json else []), *threads]
+
+
 def evaluate_baseline(args: argparse.Namespace, out: str, config: str, data: str, name: str, threads: list) -> dict:
-    """Stage 4 for the zero-shot stand-in: ``evaluate_depth.py --baseline depth_anything`` with the config's
-    checkpoint, encoder and input size, aligned as ``name`` says (median | lstsq); returns its summary JSON."""
+    """Stage 4 for the zero-shot stand-in (``zero_shot_argv``), aligned as ``name`` says (zero_shot_median |
+    zero_shot_lstsq); returns its summary JSON."""
     js = os.path.join(out, f"depth_{name}.json")
-    alignment = name.rsplit("_", 1)[1]
-    run([sys.executable, "evaluate_depth.py", "--config", config, "--baseline", "depth_anything",
-         *RECIPES[args.recipe]["baseline"], "--baseline_alignment", alignment, "--data_path", data, "--eval_split", os.path.join(data, "splits"),
-         "--output_json", js, *threads], quiet=True, stage="4 depth evaluation")
+    run([sys.executable, "evaluate_depth.py",
+         *zero_shot_argv(config, data, os.path.join(data, "splits"), name.rsplit("_", 1)[1], threads, js)],
+        quiet=True, stage="4 depth evaluation")
     with open(js) as f:
         return json.load(f)
 
@@ -265,6 +281,7 @@ def report(args, out, evaluated, labels, results, pose, selected, summary, md, t
     print(f"AbsRel / delta<1.25 on the synthetic test split after {args.steps} steps:")
     for name in evaluated:
         print(f"  {labels[name]:52s} AbsRel {results[name]['abs_rel']:.4f}   delta<1.25 {results[name]['a1']:.3f}")
+    print(f"  {CONSTANT_LABEL:52s} AbsRel {summary['abs_rel_constant_depth']:.4f}")
     print(verdict_line(summary["verdict"]))
     print(f"pose of the selected weights ({selected}): 5-frame ATE {pose['ate_mean']:.4f} mm, trajectory RMSE "
           f"{pose['trajectory_rmse']:.3f} mm, direction cosine {summary['direction_cosine_median']:.3f}")
@@ -276,7 +293,8 @@ def report(args, out, evaluated, labels, results, pose, selected, summary, md, t
 
 
 def write_summary(out: str, evaluated, labels, results, pose, selected: str, trajectory: str, steps: int,
-                  seconds: float, config: str = "configs/tiny_standin.yaml", check: dict = None) -> str:
+                  seconds: float, config: str = "configs/tiny_standin.yaml", check: dict = None,
+                  constant: float = None) -> str:
     """``<out>/summary.md``: the depth table of every evaluated weights folder (and the zero-shot stand-in), the
     learning check, the pose numbers (mm), the montages of the selected weights' best / median / worst
     visualised frames and the trajectory plot."""
@@ -289,6 +307,8 @@ def write_summary(out: str, evaluated, labels, results, pose, selected: str, tra
         r = results[name]
         lines.append(f"| {labels[name]} | {r['abs_rel']:.4f} | {r['sq_rel']:.4f} | {r['rmse']:.3f} | {r['a1']:.3f} "
                      f"| {r['num_images']} |")
+    if constant is not None:
+        lines.append(f"| {CONSTANT_LABEL} | {constant:.4f} | | | | |")
     if check:
         lines += ["", verdict_line(check) + "."]
     lines += ["", f"## Pose ({selected}, test sequence)", "",

@@ -11,7 +11,7 @@ hills, other focal lengths — unlike the target scenes) and pretrains, seeded:
 
 and writes ``standin.json`` beside them (settings, source domain, log, seconds, SHA-256 of each file).
 
-    python scripts/pretrain_standin.py --out pretrained            # the shipped files (~12 min on 2 cores)
+    python scripts/pretrain_standin.py --out pretrained --num_threads 1 --overwrite   # the shipped files
     python scripts/pretrain_standin.py --out /tmp/s --views 32 --depth_steps 5 --sam_steps 5   # a smoke run
 """
 
@@ -33,16 +33,24 @@ def parse_args(argv=None):
 
     p = new_parser(__doc__)
     p.add_argument("--out", required=True, help="folder for the two .pth files and standin.json")
-    p.add_argument("--views", type=int, default=1536, help="source-domain training views")
+    p.add_argument("--views", type=int, default=1000, help="source-domain training views")
     p.add_argument("--val_views", type=int, default=96, help="held-out source views (the logged val loss)")
-    p.add_argument("--depth_steps", type=int, default=2000, help="steps of the Depth Anything stand-in")
-    p.add_argument("--sam_steps", type=int, default=1200, help="steps of the MedSAM stand-in")
+    p.add_argument("--depth_steps", type=int, default=900, help="steps of the Depth Anything stand-in")
+    p.add_argument("--sam_steps", type=int, default=500, help="steps of the MedSAM stand-in")
     p.add_argument("--batch_size", type=int, default=8)
     p.add_argument("--learning_rate", type=float, default=5e-4, help="Adam, 5%% warm-up then cosine decay")
     p.add_argument("--depth_encoder", default="standin", help="ViT preset of the Depth Anything stand-in")
     p.add_argument("--sam_encoder", default="standin", help="SAM encoder preset of the MedSAM stand-in")
     p.add_argument("--baseline_size", type=int, default=112,
                    help="Depth Anything preprocessing's shorter side (evaluate_depth.py --baseline_size)")
+    p.add_argument("--shift_free_weight", type=float, default=0.0,
+                   help="weight of the zero-point term (disparity proportional to 1/depth: 0 = infinitely far, as "
+                        "Depth Anything's sky makes it); 0 (the shipped files) = the affine-invariant loss alone (docs/standin.md)")
+    p.add_argument("--tilt_deg", type=float, nargs=2, default=[0.0, 40.0], metavar=("LOW", "HIGH"),
+                   help="source cameras' tilt range, degrees (image top farther)")
+    p.add_argument("--roll_deg", type=float, nargs=2, default=[0.0, 0.0], metavar=("LOW", "HIGH"),
+                   help="source cameras' roll about the optical axis, degrees (e.g. -180 180: the tilt runs any "
+                        "way in the image; the shipped files: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num_threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--overwrite", action="store_true", help="replace existing stand-in files in --out")
@@ -51,6 +59,7 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    from endoufm.datasets.source_domain import SourceDomain
     from endoufm.errors import EndoUFMError  # torch after parsing: --help stays fast
     from endoufm.training.standin import StandinSettings, pretrain_standins
 
@@ -60,13 +69,21 @@ def main(argv=None):
     for name, value in (("--views", args.views), ("--val_views", args.val_views), ("--batch_size", args.batch_size)):
         if value < 1:
             raise EndoUFMError(f"option {name}: expected a positive number, got {value}")
+    if args.shift_free_weight < 0:
+        raise EndoUFMError(f"option --shift_free_weight: expected a weight >= 0, got {args.shift_free_weight}")
+    for name, (low, high) in (("--tilt_deg", args.tilt_deg), ("--roll_deg", args.roll_deg)):
+        if low > high:
+            raise EndoUFMError(f"option {name}: expected LOW <= HIGH, got {low} {high}")
+    if not (0.0 <= args.tilt_deg[0] and args.tilt_deg[1] < 80.0):
+        raise EndoUFMError(f"option --tilt_deg: expected a range within [0, 80), got {args.tilt_deg}")
     if args.views < args.batch_size:
         raise EndoUFMError(f"option --views: {args.views} views are fewer than --batch_size {args.batch_size}")
     settings = StandinSettings(
         depth_encoder=args.depth_encoder, sam_encoder=args.sam_encoder, views=args.views, val_views=args.val_views,
         depth_steps=args.depth_steps, sam_steps=args.sam_steps, batch_size=args.batch_size,
-        learning_rate=args.learning_rate, baseline_size=args.baseline_size, seed=args.seed,
-        num_threads=args.num_threads)
+        learning_rate=args.learning_rate, baseline_size=args.baseline_size,
+        shift_free_weight=args.shift_free_weight, seed=args.seed, num_threads=args.num_threads,
+        domain=SourceDomain(tilt_deg=tuple(args.tilt_deg), roll_deg=tuple(args.roll_deg)))
     manifest = pretrain_standins(args.out, settings, STANDIN_FILES)
     for key, info in manifest["files"].items():
         print(f"{key}: {os.path.join(args.out, info['file'])} ({info['bytes'] / 1e6:.1f} MB, sha256 {info['sha256']})")

@@ -31,6 +31,9 @@ def test_every_row_parses_and_differs_from_the_reference_as_named():
         "full_finetuning": {"train_depth_encoder": True, "train_dpt": True, "depth_adapter": "none"},
     }
     assert set(rows) == set(expected) | {"endoufm"}
+    # DV-LoRA with EndoDAC's switch (the overlay alone never trains u, v: RVLoRA's network)
+    assert _opts(rows["dvlora"]).dvlora_train_vectors is True
+    assert _opts(ablations._overlay("dvlora")).dvlora_train_vectors is False
     for name, values in expected.items():
         opts = _opts(rows[name])
         for key, value in values.items():
@@ -43,3 +46,21 @@ def test_full_finetuning_trains_more_and_frozen_less_than_the_reference():
     counts = {name: _trainable(build_networks(_opts(rows[name]), ("depth",))["depth"])
               for name in ("endoufm", "frozen", "full_finetuning")}
     assert counts["frozen"] < counts["endoufm"] < counts["full_finetuning"]
+
+
+def test_markdown_table_means_over_seeds_and_ratio_to_endoufm():
+    def run(row, seed, last, selected, params, seconds):
+        return {"row": row, "seed": seed, "abs_rel_last": last, "abs_rel_selected": selected,
+                "trainable_parameters": params, "train_seconds": seconds}
+
+    results = {"zero_shot": {"median": 0.34, "lstsq": 0.075},
+               "runs": [run("endoufm", 1, 0.10, 0.11, 1000, 100), run("endoufm", 2, 0.08, 0.09, 1000, 120),
+                        run("lora", 1, 0.12, 0.10, 900, 90), run("lora", 2, 0.15, 0.14, 900, 110)]}
+    lines = ablations.markdown_table(results).splitlines()
+    assert lines[0].startswith("| row | last, seed 1 | last, seed 2 | last, mean | × EndoUFM |")
+    endoufm = [c.strip() for c in lines[2].strip("|").split("|")]
+    lora = [c.strip() for c in lines[3].strip("|").split("|")]
+    assert endoufm[1:] == ["0.100", "0.080", "0.090", "1.00", "0.100", "1,000", "110"]
+    # lora: mean last (0.12 + 0.15) / 2 = 0.135; / EndoUFM's 0.090 = 1.50; mean selected 0.12
+    assert lora[1:] == ["0.120", "0.150", "0.135", "1.50", "0.120", "900", "100"]
+    assert "0.340 (median)" in lines[-1] and "0.075 (lstsq)" in lines[-1]

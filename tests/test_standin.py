@@ -136,6 +136,71 @@ def test_affine_invariant_loss_is_zero_for_any_scale_and_shift_of_the_true_dispa
     assert float(affine_invariant_loss(noisy, depth)) == pytest.approx(float(np.mean(expected)), rel=2e-3)
 
 
+def test_shift_free_loss_is_zero_only_for_a_scale_of_the_true_disparity():
+    from endoufm.training.standin import shift_free_loss
+
+    rng = np.random.default_rng(1)
+    depth = torch.from_numpy(rng.uniform(20.0, 150.0, (2, 12, 16)).astype(np.float32))
+    depth[1, 3, :5] = float("nan")
+    assert float(shift_free_loss(torch.nan_to_num(2.5 / depth), depth)) < 1e-5
+    shifted = torch.nan_to_num(2.5 / depth + 0.05)  # a shift is no longer free
+    expected = []
+    for p, z in zip(shifted.numpy().astype(np.float64), depth.numpy().astype(np.float64)):
+        m = np.isfinite(z)
+        g = 1.0 / z[m]
+        g = g / np.mean(np.abs(g - np.median(g)))
+        x = p[m]
+        scale = np.sum(x * g) / np.sum(x * x)   # least squares, scale only
+        expected.append(np.mean(np.abs(scale * x - g)))
+    assert np.mean(expected) > 0.1
+    assert float(shift_free_loss(shifted, depth)) == pytest.approx(float(np.mean(expected)), rel=2e-3)
+
+
+def test_pretraining_schedule_is_linear_warmup_then_cosine_to_zero():
+    from endoufm.training.standin import _schedule
+
+    steps, base = 100, 5e-4
+    param = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.Adam([param], lr=base)
+    schedule = _schedule(optimizer, steps)
+    seen = []
+    for _ in range(steps):
+        seen.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        schedule.step()
+    warm = 5  # 5 % of the steps
+    expected = [base * (k + 1) / warm if k < warm else
+                base * 0.5 * (1 + np.cos(np.pi * (k - warm) / (steps - warm))) for k in range(steps)]
+    assert np.allclose(seen, expected, rtol=1e-6, atol=1e-12)
+
+
+def test_source_views_tilt_in_every_image_direction():
+    """``roll_deg`` draws the camera's roll about the optical axis: the direction in which depth grows is then not
+    always the image's top (the target scenes' tilt), as it is without roll."""
+    from endoufm.datasets.source_domain import SourceDomain, render_source_views
+
+    # strong tilts over nearly flat ground: the depth gradient is the tilt's
+    def spread(roll):
+        domain = SourceDomain(height=24, width=32, views_per_scene=4, tilt_deg=(45.0, 55.0), roll_deg=roll,
+                              octaves=((220.0, 0.02),))
+        return _gradient_direction_spread(render_source_views(domain, 16, seed=3).depth)
+
+    assert spread((-180.0, 180.0)) < 0.5
+    assert spread((0.0, 0.0)) > 0.95  # the shipped build: depth grows towards the image top
+
+
+def _gradient_direction_spread(depths) -> float:
+    """Mean resultant length of the directions of the depth maps' planar gradients (1: all one way)."""
+    angles = []
+    for z in depths:
+        v, u = np.mgrid[0:24, 0:32]
+        m = np.isfinite(z)
+        A = np.stack([u[m], v[m], np.ones(m.sum())], 1).astype(np.float64)
+        gx, gy, _ = np.linalg.lstsq(A, z[m].astype(np.float64), rcond=None)[0]
+        angles.append(np.arctan2(gy, gx))
+    return float(abs(np.mean(np.exp(1j * np.array(angles)))))
+
+
 def test_source_domain_is_deterministic_and_multiplicative():
     from endoufm.datasets.source_domain import SourceDomain, render_source_views
 
@@ -166,3 +231,48 @@ def test_pretraining_script_writes_files_the_loaders_accept(tmp_path):
     # a second run does not replace them unasked
     again = subprocess.run(cmd, cwd=str(tmp_path), capture_output=True, text=True)
     assert again.returncode != 0 and "--overwrite" in again.stderr and again.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("bad, expected", [
+    (["--tilt_deg", "50", "10"], "option --tilt_deg: expected LOW <= HIGH"),
+    (["--tilt_deg", "0", "85"], "option --tilt_deg: expected a range within [0, 80)"),
+    (["--shift_free_weight", "-1"], "option --shift_free_weight: expected a weight >= 0"),
+])
+def test_pretraining_script_refuses_bad_source_options_in_one_line(tmp_path, bad, expected):
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "pretrain_standin.py"),
+                          "--out", str(tmp_path / "s"), *bad], capture_output=True, text=True)
+    assert out.returncode != 0 and expected in out.stderr and out.stderr.count("\n") == 1, out.stderr
+    assert not (tmp_path / "s").exists()
+
+
+def test_pretraining_script_passes_the_source_ranges_to_the_manifest(tmp_path):
+    out = str(tmp_path / "standin")
+    subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "pretrain_standin.py"), "--out", out,
+                    "--views", "4", "--val_views", "2", "--depth_steps", "1", "--sam_steps", "1", "--batch_size", "2",
+                    "--depth_encoder", "tiny", "--sam_encoder", "tiny", "--num_threads", "1",
+                    "--roll_deg", "-180", "180", "--tilt_deg", "10", "50", "--shift_free_weight", "0.5"],
+                   check=True, capture_output=True, text=True)
+    with open(os.path.join(out, "standin.json")) as f:
+        settings = json.load(f)["settings"]
+    assert settings["domain"]["roll_deg"] == [-180.0, 180.0] and settings["domain"]["tilt_deg"] == [10.0, 50.0]
+    assert settings["shift_free_weight"] == 0.5
+
+
+def test_the_scripts_defaults_rebuild_the_shipped_settings():
+    """``python scripts/pretrain_standin.py --out pretrained --num_threads 1`` (docs/standin.md) is the shipped
+    build: every setting standin.json records is the script's default, and the settings added since are off."""
+    from endoufm.datasets.source_domain import SourceDomain
+    from scripts import pretrain_standin
+
+    with open(os.path.join(PRETRAINED, "standin.json")) as f:
+        shipped = json.load(f)["settings"]
+    args = vars(pretrain_standin.parse_args(["--out", "x", "--num_threads", "1"]))
+    domain = json.loads(json.dumps(SourceDomain().as_dict()))  # tuples as lists, as in the JSON
+    for key, value in shipped.items():
+        if key == "domain":
+            for k, v in value.items():
+                assert domain[k] == v, k
+        else:
+            assert args[key] == value, key
+    assert args["shift_free_weight"] == 0.0 and "shift_free_weight" not in shipped
+    assert domain["roll_deg"] == [0.0, 0.0] and "roll_deg" not in shipped["domain"]

@@ -18,7 +18,8 @@ textures           the tissue texture with its hue rotated      pink tissue, fat
 surfaces           smoother, broader hills (``SOURCE_OCTAVES``)  folds of 10–150 mm (``TISSUE_OCTAVES``)
 cameras            single views, fx 0.6–1.3·W, fy 0.7–1.4·H,    a gliding camera, SCARED's K (0.82, 1.02),
                    principal point ±0.05, 25–90 mm above the    ~45 mm above the surface, tilt ~40°
-                   surface, tilt 0–40°
+                   surface, tilt 0–40° (image top farther), no   (image top farther), slight roll
+                   roll (``roll_deg``: docs/standin.md)
 =================  ==========================================  =========================================
 
 Image formation is exactly multiplicative, so the decomposition targets are exact: with albedo ρ (linear),
@@ -55,6 +56,7 @@ class SourceDomain:
     principal_jitter: float = 0.05
     camera_height_mm: Tuple[float, float] = (25.0, 90.0)
     tilt_deg: Tuple[float, float] = (0.0, 40.0)
+    roll_deg: Tuple[float, float] = (0.0, 0.0)
     light_elevation_deg: Tuple[float, float] = (25.0, 70.0)
     ambient: Tuple[float, float] = (0.1, 0.3)
     hue_rotation_deg: Tuple[float, float] = (60.0, 300.0)
@@ -111,7 +113,10 @@ def _view(rng: np.random.Generator, scene: SurfaceScene, domain: SourceDomain
     xy = rng.uniform(0, HEIGHT_PERIOD_MM, 2)
     ground = float(periodic_lookup(scene.height, xy[:1].astype(np.float32), xy[1:].astype(np.float32),
                                    scene.height_texel_mm)[0])
-    R = rot_z(rng.uniform(0, 2 * np.pi)) @ LOOK_DOWN @ rot_x(np.deg2rad(rng.uniform(*domain.tilt_deg)))
+    # heading about the scene's vertical, then the camera's tilt (image top farther) and its roll about the
+    # optical axis (which way the tilt runs in the image; none in the shipped build, docs/standin.md)
+    R = (rot_z(rng.uniform(0, 2 * np.pi)) @ LOOK_DOWN @ rot_x(np.deg2rad(rng.uniform(*domain.tilt_deg)))
+         @ rot_z(np.deg2rad(rng.uniform(*domain.roll_deg))))
     origin = np.array([xy[0], xy[1], ground + rng.uniform(*domain.camera_height_mm)], np.float32)
     elevation, azimuth = np.deg2rad(rng.uniform(*domain.light_elevation_deg)), rng.uniform(0, 2 * np.pi)
     light = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])

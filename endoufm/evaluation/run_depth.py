@@ -44,7 +44,7 @@ from .depth import (
 from .figures import visualize_frame, write_visualization_summary
 from .stored_options import default_predictions_path, overlay_options
 
-__all__ = ["run_depth_evaluation"]
+__all__ = ["run_depth_evaluation", "constant_depth_abs_rel"]
 
 
 def _disparity_frames(path: str) -> NpyFrames:
@@ -323,3 +323,14 @@ def run_depth_evaluation(cli) -> Dict[str, Optional[float]]:
     print(format_depth_table(summary))
     _write_outputs(cli, evaluation, summary, montages, context)
     return summary
+
+
+def constant_depth_abs_rel(gt_file: str, dataset: str = "scared") -> float:
+    """Median-scaled AbsRel of a constant depth map on every frame of ``gt_file`` (key ``data``): the level of
+    a prediction with no relief at all, the floor every learning check is read against."""
+    evaluator = DepthEvaluator(eval_protocol(dataset), "median")
+    with NpzStreamReader(gt_file, key="data") as gt:
+        for i in range(len(gt)):
+            depth = np.asarray(gt[i], np.float32)
+            evaluator.add(np.ones_like(depth), depth, i)
+    return float(evaluator.finish().summary()["abs_rel"])

@@ -292,6 +292,7 @@ def render_experiments_doc() -> str:
         for exp in variants:
             out.extend(_experiment_section(exp, root))
     out.append(template("discussion.md"))
+    out.append(template("miniature.md"))
     out.append(template("not_reproducible.md"))
     return "\n".join(out).rstrip() + "\n"
 

@@ -20,7 +20,6 @@ SHA-256 sums, the settings, the source domain, the log and the time it took to `
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 import platform
 import time
@@ -38,7 +37,7 @@ from ..networks.decomposition import DecompositionNet
 from ..networks.depth_anything import DepthAnythingRelative, preprocess_for_depth_anything
 from ..networks.sam_encoder import SAMImageEncoder
 
-__all__ = ["StandinSettings", "affine_invariant_loss", "pretrain_depth_anything", "pretrain_medsam",
+__all__ = ["StandinSettings", "affine_invariant_loss", "shift_free_loss", "pretrain_depth_anything", "pretrain_medsam",
            "sam_checkpoint_state", "pretrain_standins", "sha256_of", "STANDIN_MANIFEST"]
 
 STANDIN_MANIFEST = "standin.json"
@@ -51,13 +50,14 @@ class StandinSettings:
 
     depth_encoder: str = "standin"
     sam_encoder: str = "standin"
-    views: int = 1536
+    views: int = 1000
     val_views: int = 96
-    depth_steps: int = 2000
-    sam_steps: int = 1200
+    depth_steps: int = 900
+    sam_steps: int = 500
     batch_size: int = 8
     learning_rate: float = 5e-4
     baseline_size: int = 112
+    shift_free_weight: float = 0.0
     seed: int = 0
     num_threads: int = 2
     domain: SourceDomain = field(default_factory=SourceDomain)
@@ -68,28 +68,57 @@ class StandinSettings:
         return d
 
 
-def affine_invariant_loss(pred: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-    """Scale-and-shift-invariant disparity loss (MiDaS, Depth Anything): per image, the GT disparity 1/depth
-    is normalised by its median and mean absolute deviation, the prediction's least-squares scale and shift
-    to it are solved in closed form, and the loss is the mean absolute residual over the valid pixels.
-
-    ``pred``: B×H×W relative disparity; ``depth``: B×H×W GT depth (NaN / ≤ 0 = invalid)."""
+def _per_image_disparity_loss(pred: torch.Tensor, depth: torch.Tensor,
+                              residual: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+                              ) -> torch.Tensor:
+    """Mean over the images (those with ≥ 16 valid pixels) of ``residual(x, g, mad)``: the prediction ``x`` and
+    the GT disparity ``g`` = 1/depth on the valid pixels, ``mad`` = the mean absolute deviation of ``g`` from
+    its median."""
     losses = []
     for p, z in zip(pred, depth):
         valid = torch.isfinite(z) & (z > 0)
         if valid.sum() < 16:
             continue
         g = 1.0 / z[valid]
-        g = (g - g.median()) / (g - g.median()).abs().mean().clamp_min(1e-8)
-        x = p[valid]
-        x_mean, g_mean = x.mean(), g.mean()
-        var = ((x - x_mean) ** 2).mean()
-        scale = ((x - x_mean) * (g - g_mean)).mean() / var.clamp_min(1e-8)
-        shift = g_mean - scale * x_mean
-        losses.append((scale * x + shift - g).abs().mean())
+        losses.append(residual(p[valid], g, (g - g.median()).abs().mean().clamp_min(1e-8)))
     if not losses:
         return pred.sum() * 0.0
     return torch.stack(losses).mean()
+
+
+def _affine_residual(x: torch.Tensor, g: torch.Tensor, mad: torch.Tensor) -> torch.Tensor:
+    g = (g - g.median()) / mad
+    x_mean, g_mean = x.mean(), g.mean()
+    var = ((x - x_mean) ** 2).mean()
+    scale = ((x - x_mean) * (g - g_mean)).mean() / var.clamp_min(1e-8)
+    shift = g_mean - scale * x_mean
+    return (scale * x + shift - g).abs().mean()
+
+
+def _scale_only_residual(x: torch.Tensor, g: torch.Tensor, mad: torch.Tensor) -> torch.Tensor:
+    g = g / mad
+    scale = (x * g).mean() / (x * x).mean().clamp_min(1e-8)
+    return (scale * x - g).abs().mean()
+
+
+def affine_invariant_loss(pred: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Scale-and-shift-invariant disparity loss (MiDaS, Depth Anything): per image, the GT disparity 1/depth
+    is normalised by its median and mean absolute deviation, the prediction's least-squares scale and shift
+    to it are solved in closed form, and the loss is the mean absolute residual over the valid pixels.
+
+    ``pred``: B×H×W relative disparity; ``depth``: B×H×W GT depth (NaN / ≤ 0 = invalid)."""
+    return _per_image_disparity_loss(pred, depth, _affine_residual)
+
+
+def shift_free_loss(pred: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """The stand-in's zero-point term (docs/standin.md): per image, the prediction's least-squares *scale alone*
+    to the GT disparity 1/depth divided by its mean absolute deviation from the median (the units of
+    :func:`affine_invariant_loss`), mean absolute residual over the valid pixels. Zero only when the prediction
+    is proportional to the disparity, so 0 means infinitely far — as Depth Anything's sky at disparity 0 makes
+    it; the source views have no sky.
+
+    ``pred``: B×H×W relative disparity; ``depth``: B×H×W GT depth (NaN / ≤ 0 = invalid)."""
+    return _per_image_disparity_loss(pred, depth, _scale_only_residual)
 
 
 def _batch(views: SourceViews, idx: np.ndarray, rng: np.random.Generator, augment: bool):
@@ -111,30 +140,36 @@ def _batch(views: SourceViews, idx: np.ndarray, rng: np.random.Generator, augmen
     return images, depth, refl, shade
 
 
-def _lr(step: int, steps: int, base: float) -> float:
-    """Linear warm-up over the first 5 % of the steps, then cosine decay to 0."""
+BATCH_STREAMS = {"depth_anything": 14, "medsam": 6}
+"""Which random stream (``default_rng([seed, 11, stream])``) draws each stand-in's batches and flips (the
+numbers the shipped files were drawn with)."""
+
+
+def _schedule(optimizer: torch.optim.Optimizer, steps: int) -> torch.optim.lr_scheduler.LRScheduler:
+    """Linear warm-up over the first 5 % of the steps (from base/warm-up steps to base), then cosine decay to 0."""
+    sched = torch.optim.lr_scheduler
     warm = max(1, steps // 20)
-    if step < warm:
-        return base * (step + 1) / warm
-    return base * 0.5 * (1.0 + math.cos(math.pi * (step - warm) / max(1, steps - warm)))
+    warmup = sched.LinearLR(optimizer, start_factor=1.0 / warm, end_factor=1.0, total_iters=max(1, warm - 1))
+    cosine = sched.CosineAnnealingLR(optimizer, T_max=max(1, steps - warm), eta_min=0.0)
+    return sched.SequentialLR(optimizer, [warmup, cosine], milestones=[warm])
 
 
 def _train(net: nn.Module, loss_fn: Callable, views: SourceViews, val: SourceViews, steps: int,
-           settings: StandinSettings, name: str, log: Callable[[Dict[str, Any]], None]) -> List[Dict[str, Any]]:
-    """Adam on every parameter of ``net`` for ``steps`` batches of ``views``; the val loss every 10 %."""
+           settings: StandinSettings, name: str, log: Callable[[Dict[str, Any]], None]) -> None:
+    """Adam on every parameter of ``net`` for ``steps`` batches of ``views`` (``_schedule``); logs the val loss
+    every 10 %."""
     net.requires_grad_(True).train()
     optimizer = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
-    rng = np.random.default_rng([settings.seed, 11, len(name)])
-    records: List[Dict[str, Any]] = []
+    schedule = _schedule(optimizer, steps)
+    rng = np.random.default_rng([settings.seed, 11, BATCH_STREAMS[name]])
     start = time.time()
     for step in range(steps):
-        for group in optimizer.param_groups:
-            group["lr"] = _lr(step, steps, settings.learning_rate)
         idx = rng.choice(len(views), settings.batch_size, replace=False)
         loss = loss_fn(net, _batch(views, idx, rng, augment=True))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        schedule.step()
         if (step + 1) % max(1, steps // 10) == 0 or step + 1 == steps:
             net.eval()
             with torch.no_grad():
@@ -142,19 +177,21 @@ def _train(net: nn.Module, loss_fn: Callable, views: SourceViews, val: SourceVie
                                                                      rng, augment=False)))
                                           for i in range(0, len(val), 16)]))
             net.train()
-            record = {"network": name, "step": step + 1, "train_loss": float(loss.detach()), "val_loss": val_loss,
-                      "seconds": round(time.time() - start, 1)}
-            records.append(record)
-            log(record)
-    return records
+            log({"network": name, "step": step + 1, "train_loss": float(loss.detach()), "val_loss": val_loss,
+                 "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.time() - start, 1)})
 
 
-def _depth_loss(size: int) -> Callable:
+def _depth_loss(size: int, shift_free_weight: float) -> Callable:
+    """:func:`affine_invariant_loss` + ``shift_free_weight`` × :func:`shift_free_loss` of the net's disparity
+    (its input preprocessed as Depth Anything's, shorter side ``size``)."""
     def loss(net: nn.Module, batch) -> torch.Tensor:
         images, depth = batch[0], batch[1]
         pred = net(preprocess_for_depth_anything(images, size))
         pred = F.interpolate(pred, size=depth.shape[-2:], mode="bilinear", align_corners=False)[:, 0]
-        return affine_invariant_loss(pred, depth)
+        total = affine_invariant_loss(pred, depth)
+        if shift_free_weight > 0:
+            total = total + shift_free_weight * shift_free_loss(pred, depth)
+        return total
     return loss
 
 
@@ -166,10 +203,11 @@ def _decomposition_loss(net: nn.Module, batch) -> torch.Tensor:
 
 def pretrain_depth_anything(views: SourceViews, val: SourceViews, settings: StandinSettings,
                             log: Callable[[Dict[str, Any]], None]) -> DepthAnythingRelative:
-    """The Depth-Anything-shaped stand-in, trained with :func:`affine_invariant_loss` (seeded)."""
+    """The Depth-Anything-shaped stand-in, trained with :func:`affine_invariant_loss` and the zero-point term
+    :func:`shift_free_loss` (seeded)."""
     torch.manual_seed(settings.seed)
     net = DepthAnythingRelative(settings.depth_encoder, "v1", attention_impl="fused")
-    _train(net, _depth_loss(settings.baseline_size), views, val, settings.depth_steps, settings, "depth_anything", log)
+    _train(net, _depth_loss(settings.baseline_size, settings.shift_free_weight), views, val, settings.depth_steps, settings, "depth_anything", log)
     return net.eval()
 
 
