@@ -134,7 +134,7 @@ def main(argv=None) -> dict:
     results = {}
     for name in evaluated:
         if name.startswith("zero_shot_"):
-            results[name] = evaluate_baseline(args, out, recipe["config"], data, name, threads)
+            results[name] = evaluate_baseline(out, recipe["config"], data, name, threads)
         else:
             results[name] = evaluate_depth(args, out, weights.get(name, os.path.join(run_dir, "models", name)),
                                            name, threads)
@@ -209,7 +209,7 @@ def zero_shot_argv(config: str, data: str, split: str, alignment: str, threads: 
             *(["--output_json", output_json] if output_json else []), *threads]
 
 
-def evaluate_baseline(args: argparse.Namespace, out: str, config: str, data: str, name: str, threads: list) -> dict:
+def evaluate_baseline(out: str, config: str, data: str, name: str, threads: list) -> dict:
     """Stage 4 for the zero-shot stand-in (``zero_shot_argv``), aligned as ``name`` says (zero_shot_median |
     zero_shot_lstsq); returns its summary JSON."""
     js = os.path.join(out, f"depth_{name}.json")

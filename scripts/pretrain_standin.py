@@ -45,7 +45,8 @@ def parse_args(argv=None):
                    help="Depth Anything preprocessing's shorter side (evaluate_depth.py --baseline_size)")
     p.add_argument("--shift_free_weight", type=float, default=0.0,
                    help="weight of the zero-point term (disparity proportional to 1/depth: 0 = infinitely far, as "
-                        "Depth Anything's sky makes it); 0 (the shipped files) = the affine-invariant loss alone (docs/standin.md)")
+                        "Depth Anything's sky makes it); 0 (the shipped files) = the affine-invariant loss alone "
+                        "(docs/standin.md)")
     p.add_argument("--tilt_deg", type=float, nargs=2, default=[0.0, 40.0], metavar=("LOW", "HIGH"),
                    help="source cameras' tilt range, degrees (image top farther)")
     p.add_argument("--roll_deg", type=float, nargs=2, default=[0.0, 0.0], metavar=("LOW", "HIGH"),

@@ -37,8 +37,8 @@ from ..networks.decomposition import DecompositionNet
 from ..networks.depth_anything import DepthAnythingRelative, preprocess_for_depth_anything
 from ..networks.sam_encoder import SAMImageEncoder
 
-__all__ = ["StandinSettings", "affine_invariant_loss", "shift_free_loss", "pretrain_depth_anything", "pretrain_medsam",
-           "sam_checkpoint_state", "pretrain_standins", "sha256_of", "STANDIN_MANIFEST"]
+__all__ = ["StandinSettings", "affine_invariant_loss", "shift_free_loss", "pretrain_depth_anything",
+           "pretrain_medsam", "sam_checkpoint_state", "pretrain_standins", "sha256_of", "STANDIN_MANIFEST"]
 
 STANDIN_MANIFEST = "standin.json"
 """The manifest beside the stand-in files: settings, source domain, log, time, SHA-256 of each file."""
@@ -69,25 +69,25 @@ class StandinSettings:
 
 
 def _per_image_disparity_loss(pred: torch.Tensor, depth: torch.Tensor,
-                              residual: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
-                              ) -> torch.Tensor:
-    """Mean over the images (those with ≥ 16 valid pixels) of ``residual(x, g, mad)``: the prediction ``x`` and
-    the GT disparity ``g`` = 1/depth on the valid pixels, ``mad`` = the mean absolute deviation of ``g`` from
-    its median."""
+                              residual: Callable[..., torch.Tensor]) -> torch.Tensor:
+    """Mean over the images (those with ≥ 16 valid pixels) of ``residual(x, g, median, mad)``: the prediction
+    ``x`` and the GT disparity ``g`` = 1/depth on the valid pixels, ``median`` = the median of ``g`` and ``mad``
+    = the mean absolute deviation of ``g`` from it."""
     losses = []
     for p, z in zip(pred, depth):
         valid = torch.isfinite(z) & (z > 0)
         if valid.sum() < 16:
             continue
         g = 1.0 / z[valid]
-        losses.append(residual(p[valid], g, (g - g.median()).abs().mean().clamp_min(1e-8)))
+        median = g.median()
+        losses.append(residual(p[valid], g, median, (g - median).abs().mean().clamp_min(1e-8)))
     if not losses:
         return pred.sum() * 0.0
     return torch.stack(losses).mean()
 
 
-def _affine_residual(x: torch.Tensor, g: torch.Tensor, mad: torch.Tensor) -> torch.Tensor:
-    g = (g - g.median()) / mad
+def _affine_residual(x: torch.Tensor, g: torch.Tensor, median: torch.Tensor, mad: torch.Tensor) -> torch.Tensor:
+    g = (g - median) / mad
     x_mean, g_mean = x.mean(), g.mean()
     var = ((x - x_mean) ** 2).mean()
     scale = ((x - x_mean) * (g - g_mean)).mean() / var.clamp_min(1e-8)
@@ -95,7 +95,8 @@ def _affine_residual(x: torch.Tensor, g: torch.Tensor, mad: torch.Tensor) -> tor
     return (scale * x + shift - g).abs().mean()
 
 
-def _scale_only_residual(x: torch.Tensor, g: torch.Tensor, mad: torch.Tensor) -> torch.Tensor:
+def _scale_only_residual(x: torch.Tensor, g: torch.Tensor, median: torch.Tensor, mad: torch.Tensor
+                         ) -> torch.Tensor:
     g = g / mad
     scale = (x * g).mean() / (x * x).mean().clamp_min(1e-8)
     return (scale * x - g).abs().mean()
@@ -207,7 +208,8 @@ def pretrain_depth_anything(views: SourceViews, val: SourceViews, settings: Stan
     :func:`shift_free_loss` (seeded)."""
     torch.manual_seed(settings.seed)
     net = DepthAnythingRelative(settings.depth_encoder, "v1", attention_impl="fused")
-    _train(net, _depth_loss(settings.baseline_size, settings.shift_free_weight), views, val, settings.depth_steps, settings, "depth_anything", log)
+    loss = _depth_loss(settings.baseline_size, settings.shift_free_weight)
+    _train(net, loss, views, val, settings.depth_steps, settings, "depth_anything", log)
     return net.eval()
 
 
