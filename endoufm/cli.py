@@ -24,6 +24,13 @@ def debug_enabled(argv: Optional[Sequence[str]] = None) -> bool:
     return "--debug" in argv or os.environ.get("ENDOUFM_DEBUG", "").strip().lower() in ("1", "true", "yes", "on")
 
 
+def _error_line(line: str) -> None:
+    """One line to stderr in one write: DDP ranks share the stream, and ``print`` writes text and newline
+    separately (two ranks' lines ran together without this)."""
+    sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
 def run_cli(main: Callable[..., Any], argv: Optional[Sequence[str]] = None) -> None:
     """Run ``main(argv)`` and exit: its return code (``None`` = 0), 1 after an expected error, 130 on Ctrl-C,
     ``Interrupted.exit_code`` after training stopped on a signal with its state saved."""
@@ -37,7 +44,7 @@ def run_cli(main: Callable[..., Any], argv: Optional[Sequence[str]] = None) -> N
     except Interrupted as exc:  # a stop on a signal, state saved: its one line, the signal's exit code
         if debug:
             raise
-        print(str(exc), file=sys.stderr)
+        _error_line(str(exc))
         sys.exit(exc.exit_code)
     except EndoUFMError as exc:
         if debug:
@@ -45,11 +52,11 @@ def run_cli(main: Callable[..., Any], argv: Optional[Sequence[str]] = None) -> N
         message = str(exc).strip() or type(exc).__name__
         if "Original Traceback" in message:  # re-raised from a DataLoader worker: keep the worker's message
             message = message.rsplit(f"{type(exc).__name__}: ", 1)[-1].strip()
-        print(f"error: {message}", file=sys.stderr)
+        _error_line(f"error: {message}")
         sys.exit(1)
     except KeyboardInterrupt:
         if debug:
             raise
-        print("error: interrupted", file=sys.stderr)
+        _error_line("error: interrupted")
         sys.exit(130)
     sys.exit(code if isinstance(code, int) else 0)

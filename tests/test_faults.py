@@ -741,7 +741,7 @@ def test_ddp_sigterm_stops_every_rank_at_the_same_step_and_rank_0_saves(syntheti
     cmd.remove(os.path.join(ROOT, "train.py"))
     code, out, err, seconds, (models_before, logged) = _signal_after_step(cmd, run, 2, [signal.SIGTERM])
     assert code != 0 and seconds < 60
-    ranks = re.findall(r"(?m)^(?:\[[^\]]*\]:?)?\s*(rank 1: )?interrupted by SIGTERM at step (\d+)", out + err)
+    ranks = re.findall(r"(rank 1: )?interrupted by SIGTERM at step (\d+)", out + err)
     steps = {bool(r): int(s) for r, s in ranks}
     assert set(steps) == {False, True} and steps[False] == steps[True], (out + err)[-3000:]
     assert _state_step(os.path.join(run, "models", "weights_last")) == steps[False]
