@@ -22,7 +22,9 @@ Criteria (all on the val samples, target + its neighbours, no augmentation):
   where the target's points land (scale-free: both depths and the translation share the network's scale);
 - ``photometric_consistency``: ``photometric + depth_consistency`` (the trainer's ``auto`` choice without GT).
 
-``relief`` (the predicted depth's std/mean, not a criterion) is reported beside them: near 0 is a flat map.
+``relief`` (the predicted depth's std/mean, not a criterion) is reported beside them: near 0 is a flat map;
+so is ``saturated``, the share of pixels whose sigmoid disparity is within 0.01 of 0 or 1 (a depth pinned at
+``--max_depth`` or ``--min_depth``, where the sigmoid passes almost no gradient: docs/training.md).
 
 It prints, per criterion, the epoch it picks and that epoch's AbsRel, and the Spearman rank correlation with
 AbsRel over the epochs ``>= --from_epoch`` (a criterion that tracks depth has a correlation near +1).
@@ -117,8 +119,13 @@ def wide_photometric(nets, opts, outputs, winputs, wide: int) -> Dict[str, float
     return values
 
 
+def saturated_share(disp, margin: float = 0.01) -> float:
+    """Share of the sigmoid disparities (any shape, values in [0, 1]) within ``margin`` of 0 or 1."""
+    return float(((disp <= margin) | (disp >= 1.0 - margin)).float().mean())
+
+
 def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dict[str, float]:
-    """Every criterion (and ``relief``) of one weights folder, averaged over the val lines."""
+    """Every criterion (and ``relief``, ``saturated``) of one weights folder, averaged over the val lines."""
     import torch  # kept out of --help
 
     from endoufm import geometry
@@ -136,7 +143,7 @@ def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dic
     opts.lambda_mes = 0.0 if not getattr(opts, "lambda_mes", 0) else opts.lambda_mes
     for net in nets.values():
         net.eval()
-    rec: Dict[str, List[float]] = {k: [] for k in CRITERIA + ("relief",)}
+    rec: Dict[str, List[float]] = {k: [] for k in CRITERIA + ("relief", "saturated")}
     wide = copy.copy(opts)
     wide.frame_ids = [0] + [f for k in range(1, wide_frames + 1) for f in (-k, k)]
     with torch.no_grad():
@@ -158,6 +165,7 @@ def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dic
                 rec[key].append(value)
             _, d = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
             rec["relief"].append(float(d.std() / d.mean()))
+            rec["saturated"].append(saturated_share(outputs[("disp", 0)]))
     rec.pop("photometric_consistency")
     row = {k: float(np.mean(v)) for k, v in rec.items()}
     row["photometric_consistency"] = row["photometric"] + row["depth_consistency"]  # as the trainer's

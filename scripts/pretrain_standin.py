@@ -52,6 +52,9 @@ def parse_args(argv=None):
     p.add_argument("--roll_deg", type=float, nargs=2, default=[0.0, 0.0], metavar=("LOW", "HIGH"),
                    help="source cameras' roll about the optical axis, degrees (e.g. -180 180: the tilt runs any "
                         "way in the image; the shipped files: none)")
+    p.add_argument("--point_light_fraction", type=float, default=0.0,
+                   help="share of source views lit by a lamp 5-30 mm beside the camera (inverse-square falloff, "
+                        "no highlights) instead of a distant light; the shipped files: 0 (docs/standin.md)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num_threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--overwrite", action="store_true", help="replace existing stand-in files in --out")
@@ -72,6 +75,8 @@ def main(argv=None):
             raise EndoUFMError(f"option {name}: expected a positive number, got {value}")
     if args.shift_free_weight < 0:
         raise EndoUFMError(f"option --shift_free_weight: expected a weight >= 0, got {args.shift_free_weight}")
+    if not 0.0 <= args.point_light_fraction <= 1.0:
+        raise EndoUFMError(f"option --point_light_fraction: expected a share in [0, 1], got {args.point_light_fraction}")
     for name, (low, high) in (("--tilt_deg", args.tilt_deg), ("--roll_deg", args.roll_deg)):
         if low > high:
             raise EndoUFMError(f"option {name}: expected LOW <= HIGH, got {low} {high}")
@@ -84,7 +89,8 @@ def main(argv=None):
         depth_steps=args.depth_steps, sam_steps=args.sam_steps, batch_size=args.batch_size,
         learning_rate=args.learning_rate, baseline_size=args.baseline_size,
         shift_free_weight=args.shift_free_weight, seed=args.seed, num_threads=args.num_threads,
-        domain=SourceDomain(tilt_deg=tuple(args.tilt_deg), roll_deg=tuple(args.roll_deg)))
+        domain=SourceDomain(tilt_deg=tuple(args.tilt_deg), roll_deg=tuple(args.roll_deg),
+                            point_light_fraction=args.point_light_fraction))
     manifest = pretrain_standins(args.out, settings, STANDIN_FILES)
     for key, info in manifest["files"].items():
         print(f"{key}: {os.path.join(args.out, info['file'])} ({info['bytes'] / 1e6:.1f} MB, sha256 {info['sha256']})")

@@ -48,6 +48,12 @@ def test_inconsistent_depth_scores_the_normalised_difference():
     assert abs(_case(5.0, 5.0, 1.0) - 1.0 / 9.0) < 1e-3
 
 
+def test_saturated_share_counts_disparities_pinned_at_either_end():
+    disp = torch.tensor([0.0, 0.005, 0.011, 0.5, 0.989, 0.995, 1.0, 0.3])
+    assert abs(sc.saturated_share(disp) - 4 / 8) < 1e-9  # 0, 0.005, 0.995, 1 (0.011 and 0.989 are not)
+    assert sc.saturated_share(torch.full((1, 1, 4, 5), 0.5)) == 0.0
+
+
 def test_spearman_matches_the_rank_formula():
     assert abs(sc._spearman([1, 2, 3, 4], [10, 20, 30, 40]) - 1.0) < 1e-12
     assert abs(sc._spearman([1, 2, 3, 4], [4, 3, 2, 1]) + 1.0) < 1e-12

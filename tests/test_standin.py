@@ -201,6 +201,29 @@ def _gradient_direction_spread(depths) -> float:
     return float(abs(np.mean(np.exp(1j * np.array(angles)))))
 
 
+def test_a_point_light_beside_the_camera_darkens_with_distance_and_a_distant_light_does_not():
+    """``point_light_fraction`` 1: every view lit by a lamp beside the camera with inverse-square falloff, so over
+    nearly flat ground the shading falls with depth; a distant light (0, the shipped build) shades flat ground
+    evenly whatever its depth."""
+    from endoufm.datasets.source_domain import SourceDomain, render_source_views
+
+    def views(fraction):
+        domain = SourceDomain(height=24, width=32, views_per_scene=4, tilt_deg=(30.0, 50.0), roll_deg=(-180, 180),
+                              octaves=((220.0, 0.01),), point_light_fraction=fraction)
+        return render_source_views(domain, 8, seed=4)
+
+    lamp, sun = views(1.0), views(0.0)
+    for z, s in zip(lamp.depth, lamp.shading.astype(np.float64)):
+        m = np.isfinite(z)
+        assert np.corrcoef(z[m], s[m])[0, 1] < -0.6  # farther is darker
+        assert (s[m] < 255).mean() > 0.9  # the falloff's reference distance keeps most pixels unclipped
+    for z, s in zip(sun.depth, sun.shading.astype(np.float64)):
+        assert s[np.isfinite(z)].std() < 3.0  # one shading level where a ray hit (±the 8-bit encoding)
+    # image = reflectance × shading holds for the lamp's views too (the decomposition targets stay exact)
+    product = lamp.reflectance / 255.0 * (lamp.shading[..., None] / 255.0)
+    assert np.abs(product - lamp.images / 255.0).mean() < 0.01
+
+
 def test_source_domain_is_deterministic_and_multiplicative():
     from endoufm.datasets.source_domain import SourceDomain, render_source_views
 
@@ -237,6 +260,7 @@ def test_pretraining_script_writes_files_the_loaders_accept(tmp_path):
     (["--tilt_deg", "50", "10"], "option --tilt_deg: expected LOW <= HIGH"),
     (["--tilt_deg", "0", "85"], "option --tilt_deg: expected a range within [0, 80)"),
     (["--shift_free_weight", "-1"], "option --shift_free_weight: expected a weight >= 0"),
+    (["--point_light_fraction", "1.5"], "option --point_light_fraction: expected a share in [0, 1]"),
 ])
 def test_pretraining_script_refuses_bad_source_options_in_one_line(tmp_path, bad, expected):
     out = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "pretrain_standin.py"),
@@ -250,12 +274,13 @@ def test_pretraining_script_passes_the_source_ranges_to_the_manifest(tmp_path):
     subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "pretrain_standin.py"), "--out", out,
                     "--views", "4", "--val_views", "2", "--depth_steps", "1", "--sam_steps", "1", "--batch_size", "2",
                     "--depth_encoder", "tiny", "--sam_encoder", "tiny", "--num_threads", "1",
-                    "--roll_deg", "-180", "180", "--tilt_deg", "10", "50", "--shift_free_weight", "0.5"],
+                    "--roll_deg", "-180", "180", "--tilt_deg", "10", "50", "--shift_free_weight", "0.5",
+                    "--point_light_fraction", "0.25"],
                    check=True, capture_output=True, text=True)
     with open(os.path.join(out, "standin.json")) as f:
         settings = json.load(f)["settings"]
     assert settings["domain"]["roll_deg"] == [-180.0, 180.0] and settings["domain"]["tilt_deg"] == [10.0, 50.0]
-    assert settings["shift_free_weight"] == 0.5
+    assert settings["shift_free_weight"] == 0.5 and settings["domain"]["point_light_fraction"] == 0.25
 
 
 def test_the_scripts_defaults_rebuild_the_shipped_settings():
@@ -276,3 +301,4 @@ def test_the_scripts_defaults_rebuild_the_shipped_settings():
             assert args[key] == value, key
     assert args["shift_free_weight"] == 0.0 and "shift_free_weight" not in shipped
     assert domain["roll_deg"] == [0.0, 0.0] and "roll_deg" not in shipped["domain"]
+    assert domain["point_light_fraction"] == 0.0 and "point_light_fraction" not in shipped["domain"]

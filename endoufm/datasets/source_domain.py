@@ -11,7 +11,9 @@ lit scenes):
 =================  ==========================================  =========================================
 light              a distant light from a random direction      a point light at the camera: inverse-square
                    (elevation 25–70°) plus ambient 0.1–0.3;    falloff, wet specular highlights
-                   no falloff, no highlights
+                   no falloff, no highlights; optionally
+                   (``point_light_fraction``) a lamp 5–30 mm
+                   beside the camera, falloff, no highlights
 textures           the tissue texture with its hue rotated      pink tissue, fat, dark-red vessels
                    60–300° and saturation scaled 0.3–1.0
                    (greens, blues, greys)
@@ -23,7 +25,8 @@ cameras            single views, fx 0.6–1.3·W, fy 0.7–1.4·H,    a gliding 
 =================  ==========================================  =========================================
 
 Image formation is exactly multiplicative, so the decomposition targets are exact: with albedo ρ (linear),
-shading ``s = ambient + (1 − ambient)·max(0, n·l)``, gamma 1/2.2 and slight sensor noise,
+shading ``s = ambient + (1 − ambient)·max(0, n·l)`` (a lamp at distance r: ``min(1, ambient + (1 − ambient)·
+max(0, n·l)·(r₀/r)²)``, r₀ 0.4–0.8× the camera's height), gamma 1/2.2 and slight sensor noise,
 ``image = ρ^(1/2.2) · s^(1/2.2)`` = reflectance · shading (both returned, gamma-encoded).
 """
 
@@ -58,6 +61,9 @@ class SourceDomain:
     tilt_deg: Tuple[float, float] = (0.0, 40.0)
     roll_deg: Tuple[float, float] = (0.0, 0.0)
     light_elevation_deg: Tuple[float, float] = (25.0, 70.0)
+    point_light_fraction: float = 0.0
+    point_light_offset_mm: Tuple[float, float] = (5.0, 30.0)
+    point_light_reach: Tuple[float, float] = (0.4, 0.8)  # r₀ of the falloff, × the camera's height
     ambient: Tuple[float, float] = (0.1, 0.3)
     hue_rotation_deg: Tuple[float, float] = (60.0, 300.0)
     saturation: Tuple[float, float] = (0.3, 1.0)
@@ -102,8 +108,8 @@ def _source_scene(rng: np.random.Generator, domain: SourceDomain) -> SurfaceScen
 
 def _view(rng: np.random.Generator, scene: SurfaceScene, domain: SourceDomain
           ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(camera origin in the scene, scene-frame ray directions n×3 with camera-depth parameter, light
-    direction) of one random view."""
+    """(camera origin in the scene, scene-frame ray directions n×3 with camera-depth parameter, light: a unit
+    direction (distant light) or a 4-vector (point light position, reference distance mm)) of one random view."""
     h, w = domain.height, domain.width
     K = np.array([[rng.uniform(*domain.fx) * w, 0, (0.5 + rng.uniform(-1, 1) * domain.principal_jitter) * w],
                   [0, rng.uniform(*domain.fy) * h, (0.5 + rng.uniform(-1, 1) * domain.principal_jitter) * h],
@@ -120,6 +126,10 @@ def _view(rng: np.random.Generator, scene: SurfaceScene, domain: SourceDomain
     origin = np.array([xy[0], xy[1], ground + rng.uniform(*domain.camera_height_mm)], np.float32)
     elevation, azimuth = np.deg2rad(rng.uniform(*domain.light_elevation_deg)), rng.uniform(0, 2 * np.pi)
     light = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    if domain.point_light_fraction > 0 and rng.uniform() < domain.point_light_fraction:  # a lamp beside the camera
+        angle = rng.uniform(0, 2 * np.pi)
+        offset = R @ np.array([np.cos(angle), np.sin(angle), 0.0]) * rng.uniform(*domain.point_light_offset_mm)
+        light = np.append(origin + offset, (origin[2] - ground) * rng.uniform(*domain.point_light_reach))
     return origin, (rays @ R.T).astype(np.float32), light.astype(np.float32)
 
 
@@ -133,7 +143,13 @@ def _render(scene: SurfaceScene, origin: np.ndarray, d: np.ndarray, light: np.nd
     gy = periodic_lookup(scene.grad_y, px, py, scene.height_texel_mm)
     normal = np.stack([-gx, -gy, np.ones_like(gx)], 1)
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-    shading = ambient + (1.0 - ambient) * np.clip(normal @ light, 0.0, 1.0)
+    if light.shape[0] == 4:  # a point light: Lambertian with inverse-square falloff from its reference distance
+        to_light = light[None, :3] - p
+        dist = np.maximum(np.linalg.norm(to_light, axis=1), 1.0)
+        cos = np.clip(np.sum(normal * to_light, 1) / dist, 0.0, 1.0)
+        shading = np.clip(ambient + (1.0 - ambient) * cos * (light[3] / dist) ** 2, 0.0, 1.0)
+    else:
+        shading = ambient + (1.0 - ambient) * np.clip(normal @ light, 0.0, 1.0)
     albedo = periodic_lookup(scene.albedo, px, py, scene.texel_mm) * periodic_lookup(scene.coarse, px, py, 2.0)
     albedo = np.clip(albedo, 0.0, 1.0)
     shading[~found] = 0.0
