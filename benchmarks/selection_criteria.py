@@ -24,7 +24,9 @@ Criteria (all on the val samples, target + its neighbours, no augmentation):
 
 ``relief`` (the predicted depth's std/mean, not a criterion) is reported beside them: near 0 is a flat map;
 so is ``saturated``, the share of pixels whose sigmoid disparity is within 0.01 of 0 or 1 (a depth pinned at
-``--max_depth`` or ``--min_depth``, where the sigmoid passes almost no gradient: docs/training.md).
+``--max_depth`` or ``--min_depth``, where the sigmoid passes almost no gradient: docs/training.md), with
+``disp_mean`` (the sigmoid's mean) and ``translation_over_depth`` (``|t_{0→1}|`` / the mean predicted depth: the
+per-frame motion the network explains the video with, to hold against the camera's, e.g. 0.056 on the lit scene).
 
 It prints, per criterion, the epoch it picks and that epoch's AbsRel, and the Spearman rank correlation with
 AbsRel over the epochs ``>= --from_epoch`` (a criterion that tracks depth has a correlation near +1).
@@ -51,6 +53,7 @@ from endoufm.training.run_folder import RunFolder, epoch_folders  # noqa: E402
 
 CRITERIA = ("val_loss", "photometric", "photometric_wide", "photometric_composed", "depth_consistency",
             "photometric_consistency")
+DIAGNOSTICS = ("relief", "saturated", "disp_mean", "translation_over_depth")  # reported, not criteria
 
 
 def _spearman(a, b) -> float:
@@ -124,6 +127,13 @@ def saturated_share(disp, margin: float = 0.01) -> float:
     return float(((disp <= margin) | (disp >= 1.0 - margin)).float().mean())
 
 
+def translation_over_depth(T, depth) -> float:
+    """``|t|`` of the pose ``T`` (``B×4×4``, target → source camera) over the mean predicted depth ``B×1×H×W``,
+    averaged over the batch: the scale-free motion per frame the network explains the video with."""
+    t = T[:, :3, 3].norm(dim=1)
+    return float((t / depth.flatten(1).mean(1)).mean())
+
+
 def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dict[str, float]:
     """Every criterion (and ``relief``, ``saturated``) of one weights folder, averaged over the val lines."""
     import torch  # kept out of --help
@@ -143,7 +153,7 @@ def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dic
     opts.lambda_mes = 0.0 if not getattr(opts, "lambda_mes", 0) else opts.lambda_mes
     for net in nets.values():
         net.eval()
-    rec: Dict[str, List[float]] = {k: [] for k in CRITERIA + ("relief", "saturated")}
+    rec: Dict[str, List[float]] = {k: [] for k in CRITERIA + DIAGNOSTICS}
     wide = copy.copy(opts)
     wide.frame_ids = [0] + [f for k in range(1, wide_frames + 1) for f in (-k, k)]
     with torch.no_grad():
@@ -166,6 +176,8 @@ def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dic
             _, d = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
             rec["relief"].append(float(d.std() / d.mean()))
             rec["saturated"].append(saturated_share(outputs[("disp", 0)]))
+            rec["disp_mean"].append(float(outputs[("disp", 0)].mean()))
+            rec["translation_over_depth"].append(translation_over_depth(outputs["poses"][1], d))
     rec.pop("photometric_consistency")
     row = {k: float(np.mean(v)) for k, v in rec.items()}
     row["photometric_consistency"] = row["photometric"] + row["depth_consistency"]  # as the trainer's

@@ -48,6 +48,9 @@ def build_parser():
     p.add_argument("--input_norm", default=None, choices=["none", "monodepth2"],
                    help="input normalisation of the ResNet encoders (default: monodepth2 for --from monodepth2, "
                         "as monodepth2's ResnetEncoder; none for the authors' pose net, IID-SfMLearner's)")
+    p.add_argument("--pose_output_scale", type=float, default=0.001,
+                   help="the pose decoder's output factor the files were trained with: 0.001 (IID-/AF-SfMLearner, "
+                        "the authors) or 0.01 (monodepth2's own pose files)")
     p.add_argument("--compare_encoder", default=None,
                    help="official Depth Anything .pth: report how far the authors' ViT / DPT are from it")
     p.add_argument("--compare_json", default=None, help="write the --compare_encoder report to this JSON file")
@@ -85,7 +88,7 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
         result["comparison"] = report
     if args.out:
         record = convert_folder(args.source, args.input, args.out, args.height, args.width,
-                                args.vector_adapter, args.input_norm)
+                                args.vector_adapter, args.input_norm, args.pose_output_scale)
         print(f"wrote {args.out}: {', '.join(record['networks'])} ({record['from']}, {record['height']}x"
               f"{record['width']})")
         for line in record["usable_for"]:

@@ -17,6 +17,7 @@ import torch
 from endoufm.checkpoints import layouts
 from endoufm.checkpoints.convert import authors_decomposition_options, authors_depth_options, convert_folder
 from endoufm.networks.pretrained.common import CheckpointKeyError
+from endoufm.options import OptionsError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KEY_DIRS = [os.path.join(ROOT, "tests", "data", "checkpoint_keys"),
@@ -195,12 +196,33 @@ def test_monodepth2_round_trip_gives_identical_outputs(tmp_path):
     record = convert_folder("monodepth2", str(folder), str(tmp_path / "ours"))
     assert (record["height"], record["width"], record["networks"]) == (64, 96, ["depth"])
     assert record["architecture"]["resnet_input_norm"] == "monodepth2"
+    assert record["architecture"]["pose_output_scale"] == 0.001  # IID-/AF-SfMLearner's factor by default
     assert any("evaluate_pose.py" in u for u in record["not_usable_for"])
     opts, loaded = load_networks(str(tmp_path / "ours"), ("depth",))
     assert opts.depth_net == "resnet18" and (opts.height, opts.width) == (64, 96)
     x = torch.rand(1, 3, 64, 96)
     with torch.no_grad():
         assert all(torch.equal(loaded["depth"](x)[k], v) for k, v in net(x).items())
+
+
+def test_pose_output_scale_of_the_conversion_scales_the_loaded_pose(tmp_path):
+    # monodepth2's own pose files were trained with ×0.01: --pose_output_scale 0.01 keeps their translations
+    from endoufm.checkpoints import load_networks
+
+    nets, _ = _tiny_authors_folder(str(tmp_path / "authors"))
+    record = convert_folder("endoufm_authors", str(tmp_path / "authors"), str(tmp_path / "ours"), 64, 96,
+                            pose_output_scale=0.01)
+    assert record["architecture"]["pose_output_scale"] == 0.01
+    opts, loaded = load_networks(str(tmp_path / "ours"), ("pose",))
+    assert opts.pose_output_scale == 0.01
+    x, y = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        ours, theirs = loaded["pose"](x, y), nets["pose"](x, y)  # nets: built with the default ×0.001
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, 10 * b)
+    with pytest.raises(OptionsError, match="--pose_output_scale"):
+        convert_folder("endoufm_authors", str(tmp_path / "authors"), str(tmp_path / "bad"), 64, 96,
+                       pose_output_scale=0)
 
 
 def test_a_missing_or_extra_key_is_refused_naming_it(tmp_path):

@@ -91,6 +91,17 @@ def test_stored_options_with_the_retired_scheduler_step_size_still_load(tmp_path
     assert back.lr_milestones == [10] and not hasattr(back, "scheduler_step_size")
 
 
+def test_pose_output_scale_defaults_to_the_authors_and_is_checked(tmp_path):
+    assert parse_options([]).pose_output_scale == 0.001  # IID-/AF-SfMLearner's ×0.001
+    assert parse_options(["--pose_output_scale", "0.01"]).pose_output_scale == 0.01
+    with pytest.raises(OptionsError, match="--pose_output_scale"):
+        parse_options(["--pose_output_scale", "0"])
+    # a run stored before the option existed was built with ×0.001
+    data = {k: v for k, v in vars(options_from_dict({})).items() if k != "pose_output_scale"}
+    (tmp_path / "opts.json").write_text(json.dumps(data))
+    assert load_options(str(tmp_path)).pose_output_scale == 0.001
+
+
 def test_paper_configs_decay_the_learning_rate_once_after_epoch_10():
     for name in ("endoufm_scared.yaml", "endoufm_hamlyn.yaml"):
         opts = parse_options(["--config", os.path.join(ROOT, "configs", name)])

@@ -116,6 +116,21 @@ def test_pose_outputs_shapes_scale_and_frame_zero(tiny_opts):
         pose(a, b[:, :, :64])
 
 
+def test_pose_output_scale_multiplies_both_outputs(tiny_opts):
+    # --pose_output_scale: the decoder's factor (0.001 IID-/AF-SfMLearner, monodepth2 0.01); same weights
+    torch.manual_seed(0)
+    a, b = torch.rand(2, 3, 128, 160), torch.rand(2, 3, 128, 160)
+    base = build_pose_net(tiny_opts).eval()
+    tiny_opts.pose_output_scale = 0.01
+    scaled = build_pose_net(tiny_opts).eval()
+    scaled.load_state_dict(base.state_dict())
+    with torch.no_grad():
+        (r0, t0), (r1, t1) = base(a, b), scaled(a, b)
+    torch.testing.assert_close(r1, 10 * r0)
+    torch.testing.assert_close(t1, 10 * t0)
+    assert t0.abs().max() > 0
+
+
 def test_resnet18_parameter_count():
     pose = PoseNet("resnet18")
     # torchvision trunk 11,176,512 + 3×64×7×7 extra conv1 inputs + decoder 1,314,572 (ref also keeps fc: +513,000)

@@ -54,6 +54,14 @@ def test_saturated_share_counts_disparities_pinned_at_either_end():
     assert sc.saturated_share(torch.full((1, 1, 4, 5), 0.5)) == 0.0
 
 
+def test_translation_over_depth_is_the_motion_per_frame_over_the_mean_depth():
+    T = torch.eye(4).repeat(2, 1, 1)
+    T[0, :3, 3] = torch.tensor([3.0, 0.0, 4.0])  # |t| = 5 over a mean depth of 50: 0.1
+    T[1, :3, 3] = torch.tensor([0.0, 1.0, 0.0])  # |t| = 1 over a mean depth of (10 + 30) / 2 = 20: 0.05
+    depth = torch.stack([torch.full((1, 2, 2), 50.0), torch.tensor([[[10.0, 30.0], [10.0, 30.0]]])])
+    assert abs(sc.translation_over_depth(T, depth) - 0.075) < 1e-6
+
+
 def test_spearman_matches_the_rank_formula():
     assert abs(sc._spearman([1, 2, 3, 4], [10, 20, 30, 40]) - 1.0) < 1e-12
     assert abs(sc._spearman([1, 2, 3, 4], [4, 3, 2, 1]) + 1.0) < 1e-12

@@ -214,9 +214,12 @@ def _usage(names: List[str]) -> Dict[str, List[str]]:
 
 
 def convert_folder(source: str, folder: str, out: str, height: Optional[int] = None, width: Optional[int] = None,
-                   vector_adapter: str = "rvlora", input_norm: Optional[str] = None) -> Dict[str, Any]:
+                   vector_adapter: str = "rvlora", input_norm: Optional[str] = None,
+                   pose_output_scale: float = 0.001) -> Dict[str, Any]:
     """Convert ``folder`` (``source`` ∈ SOURCES) into the project folder ``out`` (written atomically); returns
-    the ``conversion.json`` record. Every failure is one-line ``CheckpointError`` / ``OptionsError``."""
+    the ``conversion.json`` record. ``pose_output_scale``: the pose decoder's factor the files were trained with
+    (0.001 IID-/AF-SfMLearner and the authors; 0.01 monodepth2's own). Every failure is one-line
+    ``CheckpointError`` / ``OptionsError``."""
     if source not in SOURCES:
         raise OptionsError(f"--from: expected one of {list(SOURCES)}, got {source!r}")
     if not os.path.isdir(folder):
@@ -237,6 +240,9 @@ def convert_folder(source: str, folder: str, out: str, height: Optional[int] = N
         if meta.get("use_stereo"):
             notes.append("encoder.pth says use_stereo: trained with a stereo pair (metric scale); evaluation "
                          "median-scales all the same")
+    if not pose_output_scale > 0:
+        raise OptionsError(f"--pose_output_scale: expected a value > 0, got {pose_output_scale}")
+    values["pose_output_scale"] = pose_output_scale
     multiple = 32 if source == "monodepth2" else 16  # ResNet-18 depth net: 5 stride-2 stages; ViT: 16-px tokens
     if height % multiple or width % multiple:
         raise OptionsError(f"--height/--width {height}x{width}: the converted networks need multiples of {multiple}")

@@ -184,7 +184,7 @@ def build_pose_net(opts: argparse.Namespace) -> nn.Module:
     norm = getattr(opts, "pose_input_norm", "none")
     if norm not in INPUT_NORMS:
         raise ValueError(f"option pose_input_norm: {norm!r} is not one of {list(INPUT_NORMS)}")
-    net = PoseNet(opts.pose_encoder, input_norm=norm)
+    net = PoseNet(opts.pose_encoder, input_norm=norm, output_scale=getattr(opts, "pose_output_scale", 0.001))
     if opts.pose_ckpt:
         load_resnet_pose_encoder(net, opts.pose_ckpt)
     return freeze_for_training(net)

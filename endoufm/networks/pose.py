@@ -125,9 +125,11 @@ class PoseNet(nn.Module):
     The caller orders the pair (monodepth2: ``[I_f, I_0]`` for f < 0, then invert; ``[I_0, I_f]`` for f > 0).
     Every parameter trains. ``input_norm``: "none" ([0, 1] frames, IID-SfMLearner / EndoUFM) or "monodepth2"
     (``(x − 0.45) / 0.225``, monodepth2's ResnetEncoder, for pose files of repositories that keep it).
+    ``output_scale``: the decoder's output factor (0.001 IID-/AF-SfMLearner; monodepth2 0.01).
     """
 
-    def __init__(self, config: "PoseEncoderConfig | str" = "resnet18", input_norm: str = "none") -> None:
+    def __init__(self, config: "PoseEncoderConfig | str" = "resnet18", input_norm: str = "none",
+                 output_scale: float = 0.001) -> None:
         super().__init__()
         normalise_input(torch.zeros(1), input_norm)  # checks the value
         self.input_norm = input_norm
@@ -137,7 +139,7 @@ class PoseNet(nn.Module):
             config = POSE_PRESETS[config]
         self.config = config
         self.encoder = ResNetPairEncoder(config)
-        self.decoder = PoseDecoder(self.encoder.num_ch_enc[-1], config.decoder_width)
+        self.decoder = PoseDecoder(self.encoder.num_ch_enc[-1], config.decoder_width, output_scale)
 
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         if a.shape != b.shape or a.dim() != 4 or a.shape[1] != 3:

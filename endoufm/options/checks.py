@@ -25,7 +25,7 @@ _LOWER_BOUNDS: Dict[str, Any] = {
     "batch_size": (1, True), "num_epochs": (1, True), "learning_rate": (0, False), "max_steps": (0, True),
     "log_frequency": (1, True), "save_frequency": (1, True), "save_every_steps": (0, True), "keep_last_n": (0, True),
     "scheduler_gamma": (0, False), "num_workers": (0, True), "num_threads": (0, True),
-    "min_depth": (0, False), "adapter_rank": (1, True), "decomp_adapter_rank": (1, True),
+    "min_depth": (0, False), "pose_output_scale": (0, False), "adapter_rank": (1, True), "decomp_adapter_rank": (1, True),
     "decomp_adapter_blocks": (0, True), "dvlora_warmup_steps": (0, True), "mes_min_pixels": (0, True),
     "lambda_ms": (0, True), "lambda_a": (0, True), "lambda_ds": (0, True), "lambda_mes": (0, True),
     "lambda_gc": (0, True), "gc_start_epoch": (0, True),

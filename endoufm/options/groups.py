@@ -186,6 +186,10 @@ def add_pose_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--pose_input_norm", type=str, default="none", choices=["none", "monodepth2"],
                    help="input normalisation of the pose encoder: none ([0, 1], IID-SfMLearner / EndoUFM) or "
                         "monodepth2 ((x - 0.45) / 0.225, monodepth2's ResnetEncoder)")
+    g.add_argument("--pose_output_scale", type=float, default=0.001,
+                   help="factor on the pose decoder's outputs: 0.001 (IID-/AF-SfMLearner, EndoUFM's code: SCARED's "
+                        "slow camera) or 0.01 (monodepth2); it sets the initial translation per frame against the "
+                        "depth range, docs/training.md 'the disparity sigmoid saturates'")
 
 
 def add_loss_options(p: argparse.ArgumentParser) -> None:
