@@ -135,7 +135,8 @@ def translation_over_depth(T, depth) -> float:
 
 
 def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dict[str, float]:
-    """Every criterion (and ``relief``, ``saturated``) of one weights folder, averaged over the val lines."""
+    """Every criterion and diagnostic (``CRITERIA``, ``DIAGNOSTICS``) of one weights folder, averaged over the val
+    lines."""
     import torch  # kept out of --help
 
     from endoufm import geometry

@@ -23,7 +23,7 @@ from ..networks.pose import POSE_PRESETS
 from ..networks.pretrained.common import CheckpointKeyError
 from ..networks.sam_encoder import SAM_PRESETS
 from ..networks.vit import VIT_PRESETS
-from ..options import OptionsError, options_from_dict
+from ..options import OptionsError, check_values, options_from_dict
 from . import layouts
 from .folders import CONVERSION_RECORD, NETWORK_NAMES, build_seeded, load_torch_file, save_networks
 
@@ -240,13 +240,12 @@ def convert_folder(source: str, folder: str, out: str, height: Optional[int] = N
         if meta.get("use_stereo"):
             notes.append("encoder.pth says use_stereo: trained with a stereo pair (metric scale); evaluation "
                          "median-scales all the same")
-    if not pose_output_scale > 0:
-        raise OptionsError(f"--pose_output_scale: expected a value > 0, got {pose_output_scale}")
     values["pose_output_scale"] = pose_output_scale
     multiple = 32 if source == "monodepth2" else 16  # ResNet-18 depth net: 5 stride-2 stages; ViT: 16-px tokens
     if height % multiple or width % multiple:
         raise OptionsError(f"--height/--width {height}x{width}: the converted networks need multiples of {multiple}")
     opts = options_from_dict({**values, "height": height, "width": width})
+    check_values(opts, ("pose_output_scale",))  # before anything is built or written
     names = [n for n in NETWORK_NAMES if n in plan]
     nets = build_seeded(opts, names)
     dropped: Dict[str, Dict[str, int]] = {}
