@@ -1,8 +1,9 @@
 #!/usr/bin/env python
 """Why does depth degrade while the loss falls? Loss and gradient diagnostics of a run's saved epochs.
 
-For each ``weights_N`` of a run folder (``--epochs`` picks some), on the test split of a dataset whose test frames
-have depth GT (``gt_depths.npz``) and camera poses (SCARED ``frame_data`` JSON), e.g.
+For each weights folder of a run (``weights_init``, ``weights_N``, ``weights_last``; ``--epochs`` picks some
+``weights_N``), on the test split of a dataset whose test frames have depth GT (``gt_depths.npz``) and camera
+poses (SCARED ``frame_data`` JSON), e.g.
 ``../shared/data/scenes/lit_seed11``::
 
     python benchmarks/loss_diagnostics.py --run runs/NAME --data ../shared/data/scenes/lit_seed11 --output_json d.json
@@ -12,9 +13,16 @@ it reports, averaged over the test samples (target + its two neighbours, no augm
 - ``pred/*`` and ``gt/*``: the EndoUFM loss terms (``L_ms``, ``L_a``, ``total``) with the network's depth and
   poses, and with the true depth and poses plugged in (same decomposition and Φ_L): if the true geometry does
   not score lower, the synthesis can explain the warp error away;
+- ``static/*``: the same terms with the network's depth and no camera motion (identity poses): a network
+  whose ``pred/raw_warp`` is no lower than ``static/raw_warp`` registers none of the frames' motion;
 - ``*/raw_warp``: the raw frames' warp error pe(I_0, warp(I_f)) (masked mean over sources, no decomposition);
   ``*/decomp_warp``: pe(I_0, warp(R_f)·warp(S_f)) (the decomposition without Φ_L); ``*/ms_no_phi``: L_ms with
   ΔS = 0; ``*/phi_abs``: mean |ΔS|; ``*/min_reproj``: the ``photometric`` selection criterion;
+- ``pose/*`` against ``gt_pose/*``: the network's rotation per source frame (``rot_deg``, degrees) and
+  translation over the mean depth (``t_over_d``), and the cosine between its translation and the true one
+  (``pose/t_cos``). A lateral translation explained as a rotation, with the depth pushed to ``--max_depth``,
+  shows as a ``pose/rot_deg`` above the true one by up to the translation's angle (``gt_pose/t_over_d``
+  radians) with a ``pose/t_over_d`` near 0 (docs/training.md, "The rotation–translation ambiguity");
 - ``grad/*``: the norm of the gradient reaching the disparity maps (all scales) from each weighted term —
   ``L_ms``, ``L_a`` and, for comparison, the monodepth2 reprojection loss on the raw frames — on a fixed set of
   training batches; ``grad/ms_through_phi``: the part of the L_ms gradient that flows through Φ_L's input;
@@ -38,7 +46,7 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from endoufm.io.atomic import write_json  # noqa: E402
-from endoufm.training.run_folder import RunFolder, epoch_folders, epoch_name  # noqa: E402
+from endoufm.training.run_folder import RunFolder, epoch_name, weights_folders  # noqa: E402
 
 
 def _import_heavy_modules() -> None:
@@ -46,7 +54,7 @@ def _import_heavy_modules() -> None:
     functions below use them as module globals."""
     global np, torch, geometry, losses, NETWORK_NAMES, load_networks, compute_losses, forward_networks
     global validation_photometric_error, monodepth2_losses, build_dataset, read_frame_pose, DepthEvaluator
-    global eval_protocol
+    global eval_protocol, rotation_angle
     import numpy as np
     import torch
 
@@ -55,6 +63,7 @@ def _import_heavy_modules() -> None:
     from endoufm.datasets import build_dataset
     from endoufm.datasets.scared import read_frame_pose
     from endoufm.evaluation.depth import DepthEvaluator, eval_protocol
+    from endoufm.evaluation.pose import rotation_angle
     from endoufm.training.step import (
         compute_losses,
         forward_networks,
@@ -92,6 +101,23 @@ def gt_geometry(sample: Dict, gt_depth: np.ndarray, data_path: str, opts, height
         T[:3, 3] *= scale
         poses[f] = torch.from_numpy(T).float()[None]
     return disp, poses
+
+
+def pose_statistics(pred_poses: Dict, gt_poses: Dict, pred_depth: np.ndarray, gt_depth: np.ndarray):
+    """The network's motion against the true one, per source frame averaged: rotation angle (degrees),
+    |t| / mean depth (each in its own units) and the cosine between the translation directions."""
+    out: Dict[str, List[float]] = {k: [] for k in ("pose/rot_deg", "gt_pose/rot_deg", "pose/t_over_d",
+                                                   "gt_pose/t_over_d", "pose/t_cos")}
+    gt_mean = float(gt_depth[gt_depth > 0].mean())
+    for f, T in pred_poses.items():
+        P, G = T[0].double().numpy(), gt_poses[f][0].double().numpy()
+        out["pose/rot_deg"].append(np.degrees(rotation_angle(P[:3, :3])))
+        out["gt_pose/rot_deg"].append(np.degrees(rotation_angle(G[:3, :3])))
+        tp, tg = P[:3, 3], G[:3, 3]
+        out["pose/t_over_d"].append(np.linalg.norm(tp) / float(pred_depth.mean()))
+        out["gt_pose/t_over_d"].append(np.linalg.norm(tg) / gt_mean)
+        out["pose/t_cos"].append(float(tp @ tg / max(np.linalg.norm(tp) * np.linalg.norm(tg), 1e-12)))
+    return {k: float(np.mean(v)) for k, v in out.items()}
 
 
 def warp_diagnostics(inputs: Dict, outputs: Dict, nets, opts) -> Dict[str, float]:
@@ -202,6 +228,11 @@ def records_on_test_split(rec: Dict[str, List[float]], nets, opts, gt, data: str
             plugged[("disp", s)] = disp_gt
         plugged["poses"] = poses_gt
         _add_terms(rec, "gt", nets, inputs, plugged, opts)
+        for k, v in pose_statistics(outputs["poses"], poses_gt, d, gt[i]).items():
+            rec.setdefault(k, []).append(v)
+        static = dict(outputs)  # the network's depth, no camera motion: the level a geometry must beat
+        static["poses"] = {f: torch.eye(4)[None] for f in opts.frame_ids[1:]}
+        _add_terms(rec, "static", nets, inputs, static, opts)
     return evaluator
 
 
@@ -237,15 +268,20 @@ def epoch_diagnostics(folder: str, data: str, splits: str, gt, args) -> Dict[str
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    _import_heavy_modules()
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
     data = os.path.abspath(args.data)
     splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
     models = RunFolder(args.run).models_dir
-    names = epoch_folders(models)
+    names = weights_folders(models)
     if args.epochs:
         names = [epoch_name(e) for e in args.epochs if epoch_name(e) in names]
+    if not names:
+        wanted = f" for --epochs {' '.join(map(str, args.epochs))}" if args.epochs else ""
+        print(f"error: {models}: no weights folders{wanted} (expected weights_N, weights_init or weights_last)",
+              file=sys.stderr)
+        return 2
+    _import_heavy_modules()
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
     gt = np.load(os.path.join(splits, "gt_depths.npz"))["data"]
     results = {}
     for name in names:

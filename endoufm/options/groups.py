@@ -189,7 +189,7 @@ def add_pose_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--pose_output_scale", type=float, default=0.001,
                    help="factor on the pose decoder's outputs: 0.001 (IID-/AF-SfMLearner, EndoUFM's code: SCARED's "
                         "slow camera) or 0.01 (monodepth2); it sets the initial translation per frame against the "
-                        "depth range, docs/training.md 'What drives the saturation'")
+                        "depth range, docs/training.md 'The translation the pose net starts with'")
 
 
 def add_loss_options(p: argparse.ArgumentParser) -> None:
