@@ -45,6 +45,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+from benchmarks.common.motion import translation_over_depth  # noqa: E402
 from endoufm.io.atomic import write_json  # noqa: E402
 from endoufm.training.run_folder import RunFolder, epoch_name, weights_folders  # noqa: E402
 
@@ -103,9 +104,10 @@ def gt_geometry(sample: Dict, gt_depth: np.ndarray, data_path: str, opts, height
     return disp, poses
 
 
-def pose_statistics(pred_poses: Dict, gt_poses: Dict, pred_depth: np.ndarray, gt_depth: np.ndarray):
+def pose_statistics(pred_poses: Dict, gt_poses: Dict, pred_depth, gt_depth: np.ndarray):
     """The network's motion against the true one, per source frame averaged: rotation angle (degrees),
-    |t| / mean depth (each in its own units) and the cosine between the translation directions."""
+    |t| / mean depth (each in its own units; ``pred_depth`` a 1×1×H×W tensor) and the cosine between the
+    translation directions."""
     out: Dict[str, List[float]] = {k: [] for k in ("pose/rot_deg", "gt_pose/rot_deg", "pose/t_over_d",
                                                    "gt_pose/t_over_d", "pose/t_cos")}
     gt_mean = float(gt_depth[gt_depth > 0].mean())
@@ -114,7 +116,7 @@ def pose_statistics(pred_poses: Dict, gt_poses: Dict, pred_depth: np.ndarray, gt
         out["pose/rot_deg"].append(np.degrees(rotation_angle(P[:3, :3])))
         out["gt_pose/rot_deg"].append(np.degrees(rotation_angle(G[:3, :3])))
         tp, tg = P[:3, 3], G[:3, 3]
-        out["pose/t_over_d"].append(np.linalg.norm(tp) / float(pred_depth.mean()))
+        out["pose/t_over_d"].append(translation_over_depth(T, pred_depth))
         out["gt_pose/t_over_d"].append(np.linalg.norm(tg) / gt_mean)
         out["pose/t_cos"].append(float(tp @ tg / max(np.linalg.norm(tp) * np.linalg.norm(tg), 1e-12)))
     return {k: float(np.mean(v)) for k, v in out.items()}
@@ -228,7 +230,7 @@ def records_on_test_split(rec: Dict[str, List[float]], nets, opts, gt, data: str
             plugged[("disp", s)] = disp_gt
         plugged["poses"] = poses_gt
         _add_terms(rec, "gt", nets, inputs, plugged, opts)
-        for k, v in pose_statistics(outputs["poses"], poses_gt, d, gt[i]).items():
+        for k, v in pose_statistics(outputs["poses"], poses_gt, depth, gt[i]).items():
             rec.setdefault(k, []).append(v)
         static = dict(outputs)  # the network's depth, no camera motion: the level a geometry must beat
         static["poses"] = {f: torch.eye(4)[None] for f in opts.frame_ids[1:]}

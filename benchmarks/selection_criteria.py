@@ -48,6 +48,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+from benchmarks.common.motion import translation_over_depth  # noqa: E402
 from endoufm.io.atomic import write_json  # noqa: E402
 from endoufm.training.run_folder import RunFolder, epoch_folders  # noqa: E402
 
@@ -125,13 +126,6 @@ def wide_photometric(nets, opts, outputs, winputs, wide: int) -> Dict[str, float
 def saturated_share(disp, margin: float = 0.01) -> float:
     """Share of the sigmoid disparities (any shape, values in [0, 1]) within ``margin`` of 0 or 1."""
     return float(((disp <= margin) | (disp >= 1.0 - margin)).float().mean())
-
-
-def translation_over_depth(T, depth) -> float:
-    """``|t|`` of the pose ``T`` (``B×4×4``, target → source camera) over the mean predicted depth ``B×1×H×W``,
-    averaged over the batch: the scale-free motion per frame the network explains the video with."""
-    t = T[:, :3, 3].norm(dim=1)
-    return float((t / depth.flatten(1).mean(1)).mean())
 
 
 def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dict[str, float]:

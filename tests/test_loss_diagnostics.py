@@ -1,5 +1,6 @@
 """benchmarks/loss_diagnostics.py: a run folder without any weights folder is one clear error line, not an empty
-report (it used to print nothing and exit 0 on a run that kept only ``weights_last``)."""
+report (it used to print nothing and exit 0 on a run that kept only ``weights_last``); the network's motion
+against the true one on hand-made poses."""
 
 import importlib.util
 import os
@@ -45,11 +46,12 @@ def _pose(axis, degrees, t):
 
 def test_pose_statistics_compare_the_network_motion_with_the_true_one():
     import numpy as np
+    import torch
 
     ld._import_heavy_modules()
     pred = {-1: _pose([0, 1, 0], 2.0, [0.0, 0.0, 0.001]), 1: _pose([0, 1, 0], 3.0, [0.0, 0.0, -0.002])}
     true = {-1: _pose([1, 0, 0], 0.5, [3.0, 0.0, 4.0]), 1: _pose([1, 0, 0], 1.5, [-3.0, 0.0, -4.0])}
-    pred_depth = np.full((4, 5), 0.5)
+    pred_depth = torch.full((1, 1, 4, 5), 0.5)
     gt_depth = np.array([[0.0, 40.0], [60.0, 50.0]])  # 0 = no GT: the mean of the valid pixels is 50
     stats = ld.pose_statistics(pred, true, pred_depth, gt_depth)
     assert abs(stats["pose/rot_deg"] - 2.5) < 1e-4 and abs(stats["gt_pose/rot_deg"] - 1.0) < 1e-4
