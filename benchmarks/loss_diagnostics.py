@@ -15,6 +15,11 @@ it reports, averaged over the test samples (target + its two neighbours, no augm
   not score lower, the synthesis can explain the warp error away;
 - ``static/*``: the same terms with the network's depth and no camera motion (identity poses): a network
   whose ``pred/raw_warp`` is no lower than ``static/raw_warp`` registers none of the frames' motion;
+- with ``--true_motion_rows``, ``true_motion/*``: the network's depth under the true poses, and
+  ``flat_true_motion/*``: a constant depth at the true mean under the true poses (both ×``--gt_scale``): how much
+  the loss rewards the depth's relief once the motion is right (a run of ``train_with_true_poses.py``, whose
+  pose net is untrained, reads its ``pred/*`` from that pose net; docs/training.md, "The depth under the true
+  motion");
 - ``*/raw_warp``: the raw frames' warp error pe(I_0, warp(I_f)) (masked mean over sources, no decomposition);
   ``*/decomp_warp``: pe(I_0, warp(R_f)·warp(S_f)) (the decomposition without Φ_L); ``*/ms_no_phi``: L_ms with
   ΔS = 0; ``*/phi_abs``: mean |ΔS|; ``*/min_reproj``: the ``photometric`` selection criterion;
@@ -45,16 +50,16 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from benchmarks.common.motion import translation_over_depth  # noqa: E402
+from benchmarks.common.motion import translation_over_depth, true_motion  # noqa: E402
+from benchmarks.common.weights import selected_weights  # noqa: E402
 from endoufm.io.atomic import write_json  # noqa: E402
-from endoufm.training.run_folder import RunFolder, epoch_name, weights_folders  # noqa: E402
 
 
 def _import_heavy_modules() -> None:
     """numpy, torch and endoufm, imported after the options are parsed (so ``--help`` loads no torch); the
     functions below use them as module globals."""
     global np, torch, geometry, losses, NETWORK_NAMES, load_networks, compute_losses, forward_networks
-    global validation_photometric_error, monodepth2_losses, build_dataset, read_frame_pose, DepthEvaluator
+    global validation_photometric_error, monodepth2_losses, build_dataset, DepthEvaluator
     global eval_protocol, rotation_angle
     import numpy as np
     import torch
@@ -62,7 +67,6 @@ def _import_heavy_modules() -> None:
     from endoufm import geometry, losses
     from endoufm.checkpoints import NETWORK_NAMES, load_networks
     from endoufm.datasets import build_dataset
-    from endoufm.datasets.scared import read_frame_pose
     from endoufm.evaluation.depth import DepthEvaluator, eval_protocol
     from endoufm.evaluation.pose import rotation_angle
     from endoufm.training.step import (
@@ -71,16 +75,6 @@ def _import_heavy_modules() -> None:
         monodepth2_losses,
         validation_photometric_error,
     )
-
-
-def frame_pose(data_path: str, folder: str, frame: int) -> np.ndarray:
-    """World-to-camera 4×4 (mm) of split frame ``frame`` (file index frame − 1), AF layout or release layout."""
-    for template in ("{folder}/image_02/data/frame_data/frame_data{k:06d}.json",
-                     "{folder}/data/frame_data/frame_data{k:06d}.json"):
-        path = os.path.join(data_path, template.format(folder=folder, k=frame - 1))
-        if os.path.isfile(path):
-            return read_frame_pose(path)
-    raise FileNotFoundError(f"no frame_data JSON for {folder} frame {frame} under {data_path}")
 
 
 def depth_to_disp(depth: torch.Tensor, min_depth: float, max_depth: float) -> torch.Tensor:
@@ -94,14 +88,8 @@ def gt_geometry(sample: Dict, gt_depth: np.ndarray, data_path: str, opts, height
     d = torch.nn.functional.interpolate(d, (height, width), mode="nearest")
     d = torch.where(d > 0, d, d[d > 0].median()) * scale
     disp = depth_to_disp(d, opts.min_depth, opts.max_depth)
-    folder, frame = sample["folder"], int(sample["frame_index"])
-    P0 = frame_pose(data_path, folder, frame)
-    poses = {}
-    for f in opts.frame_ids[1:]:
-        T = frame_pose(data_path, folder, frame + f) @ np.linalg.inv(P0)  # frame-0 camera → frame-f camera
-        T[:3, 3] *= scale
-        poses[f] = torch.from_numpy(T).float()[None]
-    return disp, poses
+    motion = true_motion(data_path, sample["folder"], int(sample["frame_index"]), opts.frame_ids[1:], scale)
+    return disp, {f: torch.from_numpy(T).float()[None] for f, T in motion.items()}
 
 
 def pose_statistics(pred_poses: Dict, gt_poses: Dict, pred_depth, gt_depth: np.ndarray):
@@ -194,6 +182,9 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--gt_scale", type=float, default=1.0,
                    help="scale applied to the true depth and translations (any scale is the same geometry; it "
                         "keeps the depth inside the disparity range)")
+    p.add_argument("--true_motion_rows", action="store_true",
+                   help="also the true_motion/* (network depth, true poses) and flat_true_motion/* (constant depth "
+                        "at the true mean, true poses) rows: about twice the time")
     p.add_argument("--output_json", default=None)
     return p.parse_args(argv)
 
@@ -207,7 +198,8 @@ def _add_terms(rec: Dict[str, List[float]], prefix: str, nets, inputs, outputs, 
         rec.setdefault(f"{prefix}/{k}", []).append(v)
 
 
-def records_on_test_split(rec: Dict[str, List[float]], nets, opts, gt, data: str, gt_scale: float):
+def records_on_test_split(rec: Dict[str, List[float]], nets, opts, gt, data: str, gt_scale: float,
+                          true_motion_rows: bool = False):
     """The test split: predicted vs true geometry's terms, depth relief; returns the depth evaluator."""
     test = build_dataset(opts, "test", is_train=False, check_depth=False)  # GT: gt_depths.npz
     evaluator = DepthEvaluator(eval_protocol("scared"), "median")
@@ -235,6 +227,16 @@ def records_on_test_split(rec: Dict[str, List[float]], nets, opts, gt, data: str
         static = dict(outputs)  # the network's depth, no camera motion: the level a geometry must beat
         static["poses"] = {f: torch.eye(4)[None] for f in opts.frame_ids[1:]}
         _add_terms(rec, "static", nets, inputs, static, opts)
+        if true_motion_rows:
+            moved = dict(outputs)
+            moved["poses"] = poses_gt
+            _add_terms(rec, "true_motion", nets, inputs, moved, opts)
+            flat = dict(plugged)
+            g_mean = float(gt[i][gt[i] > 0].mean()) * gt_scale
+            flat_disp = depth_to_disp(torch.full_like(disp_gt, g_mean), opts.min_depth, opts.max_depth)
+            for s in opts.scales:
+                flat[("disp", s)] = flat_disp
+            _add_terms(rec, "flat_true_motion", nets, inputs, flat, opts)
     return evaluator
 
 
@@ -248,7 +250,7 @@ def epoch_diagnostics(folder: str, data: str, splits: str, gt, args) -> Dict[str
         net.eval()
     rec: Dict[str, List[float]] = {}
     with torch.no_grad():
-        evaluator = records_on_test_split(rec, nets, opts, gt, data, args.gt_scale)
+        evaluator = records_on_test_split(rec, nets, opts, gt, data, args.gt_scale, args.true_motion_rows)
         val = build_dataset(opts, "val", is_train=False)
         for i in range(len(val)):
             inputs = torch.utils.data.default_collate([val[i]])
@@ -272,14 +274,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     data = os.path.abspath(args.data)
     splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
-    models = RunFolder(args.run).models_dir
-    names = weights_folders(models)
-    if args.epochs:
-        names = [epoch_name(e) for e in args.epochs if epoch_name(e) in names]
-    if not names:
-        wanted = f" for --epochs {' '.join(map(str, args.epochs))}" if args.epochs else ""
-        print(f"error: {models}: no weights folders{wanted} (expected weights_N, weights_init or weights_last)",
-              file=sys.stderr)
+    models, names, error = selected_weights(args.run, args.epochs)
+    if error:
+        print(error, file=sys.stderr)
         return 2
     _import_heavy_modules()
     torch.set_num_threads(1)

@@ -42,6 +42,8 @@ EXPECTED_GROUPS = {
     "benchmarks/learning_check.py": [],
     "benchmarks/loss_diagnostics.py": [],
     "benchmarks/selection_criteria.py": [],
+    "benchmarks/position_prior.py": [],
+    "benchmarks/train_with_true_poses.py": TRAINING,
 }
 
 # runs the script's __main__ with --help, then reports whether torch got imported

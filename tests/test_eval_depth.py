@@ -182,6 +182,25 @@ def test_lstsq_alignment_recovers_affine_inverse_depth():
                             D.eval_protocol("scared"), "median").metrics.abs_rel > 0.05
 
 
+def test_lstsq_counts_the_frames_it_fits_with_an_inverted_relief():
+    """A negative scale fits near where the scene is far and can still score well: the summary counts such
+    frames and the printed table names them (median scaling has no sign to flip: 0)."""
+    gt = np.tile(np.linspace(40.0, 60.0, 20), (16, 1))
+    inverted = -(1.0 / gt) + 0.1                  # a relief running the wrong way, affine in inverse depth
+    right = 1.0 / gt
+    for alignment, expected in (("lstsq", 1), ("median", 0)):
+        ev = D.DepthEvaluator(D.eval_protocol("scared"), alignment)
+        ev.add(inverted.astype(np.float32), gt.astype(np.float32), 0)
+        ev.add(right.astype(np.float32), gt.astype(np.float32), 1)
+        summary = ev.finish().summary()
+        assert summary["negative_scale_frames"] == expected
+        assert ("negative scale" in D.format_depth_table(summary)) == bool(expected)
+    assert summary["abs_rel"] > 0.05  # median scaling does not hide the inversion
+    lstsq = D.DepthEvaluator(D.eval_protocol("scared"), "lstsq")
+    lstsq.add(inverted.astype(np.float32), gt.astype(np.float32), 0)
+    assert lstsq.finish().summary()["abs_rel"] < 1e-4  # the scale-and-shift fit does: hence the count
+
+
 def test_endonerf_gt_rescaled_per_frame():
     gt = np.array([[0.0, 1.0], [2.0, 4.0]], np.float32)        # unknown stereo scale, max 4 -> 150
     fr = D.evaluate_frame(np.full((2, 2), 1.0, np.float32), gt, D.eval_protocol("endonerf"), "median",

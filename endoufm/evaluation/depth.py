@@ -61,8 +61,10 @@ __all__ = [
 
 METRIC_NAMES: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "abs_diff")
 SUMMARY_KEYS: Tuple[str, ...] = METRIC_NAMES + ("num_images", "ratio_median", "ratio_std", "zero_disp_frames",
-                                                 "zero_disp_pixels", "zero_disp_valid_pixels", "ci95", "bootstrap")
-COUNT_KEYS: Tuple[str, ...] = ("num_images", "zero_disp_frames", "zero_disp_pixels", "zero_disp_valid_pixels")
+                                                 "zero_disp_pixels", "zero_disp_valid_pixels", "negative_scale_frames",
+                                                 "ci95", "bootstrap")
+COUNT_KEYS: Tuple[str, ...] = ("num_images", "zero_disp_frames", "zero_disp_pixels", "zero_disp_valid_pixels",
+                               "negative_scale_frames")
 CI_LEVEL = 0.95
 
 
@@ -391,6 +393,8 @@ class DepthEvaluation:
         out["zero_disp_frames"] = sum(1 for f in self.evaluated if f.num_zero_disp)
         out["zero_disp_pixels"] = sum(f.num_zero_disp for f in self.evaluated)
         out["zero_disp_valid_pixels"] = sum(f.num_zero_valid for f in self.evaluated)
+        # lstsq: a negative scale fits an inverted relief (near where the scene is far), docs/evaluation.md
+        out["negative_scale_frames"] = sum(1 for f in self.evaluated if f.scale < 0)
         out["ci95"], out["bootstrap"] = None, None
         if self.bootstrap_samples > 0:
             table = np.array([[f.metrics.as_dict()[n] for n in METRIC_NAMES] for f in self.evaluated])
@@ -478,6 +482,9 @@ def format_depth_table(summary: Dict[str, Optional[float]]) -> str:
     if summary.get("zero_disp_pixels"):
         lines.append(f"zero disparities (depth max_depth after the clamp): {summary['zero_disp_pixels']} pixels in "
                      f"{summary['zero_disp_frames']} images, {summary['zero_disp_valid_pixels']} of them at valid GT")
+    if summary.get("negative_scale_frames"):
+        lines.append(f"negative scale (an inverted relief, fitted by the scale-and-shift alignment): "
+                     f"{summary['negative_scale_frames']} of the {summary['num_images']} images")
     if summary.get("ratio_median") is not None:
         lines.append(f"scaling ratios | median: {summary['ratio_median']:.3f} | std (relative): "
                      f"{summary['ratio_std']:.3f}")
