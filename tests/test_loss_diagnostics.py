@@ -58,3 +58,53 @@ def test_pose_statistics_compare_the_network_motion_with_the_true_one():
     assert abs(stats["pose/t_over_d"] - (0.001 + 0.002) / 2 / 0.5) < 1e-6
     assert abs(stats["gt_pose/t_over_d"] - 5.0 / 50.0) < 1e-6
     assert abs(stats["pose/t_cos"] - 0.8) < 1e-5  # (0, 0, ±1) against (±3, 0, ±4) / 5: both frames 0.8
+
+
+def test_true_motion_rows_put_the_network_depth_and_a_flat_map_under_the_true_poses(monkeypatch):
+    """``--true_motion_rows``: ``true_motion`` = the network's disparity with the true poses, ``flat_true_motion``
+    = the disparity of a constant depth (the valid GT's mean × scale) with the true poses; off: neither row."""
+    import argparse
+    from types import SimpleNamespace
+
+    import numpy as np
+    import torch
+
+    ld._import_heavy_modules()
+    opts = argparse.Namespace(min_depth=0.1, max_depth=100.0, scales=[0, 1], frame_ids=[0, -1, 1], height=4, width=5)
+    net_disp = torch.full((1, 1, 4, 5), 0.3)
+    net_poses = {f: torch.eye(4)[None] for f in (-1, 1)}
+    true_poses = {f: _pose([0, 1, 0], 1.0 * f, [2.0 * f, 0.0, 0.0]) for f in (-1, 1)}
+    gt = np.array([[[0.0] + [50.0] * 4] + [[40.0, 60.0, 50.0, 50.0, 50.0]] * 3])  # valid mean 50
+    lines = [SimpleNamespace(folder="dataset1/keyframe1", frame=2)]
+    monkeypatch.setattr(ld, "build_dataset", lambda *a, **k: _OneSample(lines))
+    monkeypatch.setattr(ld, "forward_networks", lambda nets, inputs, o: {("disp", 0): net_disp, ("disp", 1): net_disp,
+                                                                          "poses": dict(net_poses)})
+    monkeypatch.setattr(ld, "gt_geometry", lambda *a: (torch.full((1, 1, 4, 5), 0.7), true_poses))
+    seen = {}
+    monkeypatch.setattr(ld, "_add_terms", lambda rec, prefix, nets, inputs, outputs, o: seen.setdefault(prefix, outputs))
+    for rows in (False, True):
+        seen.clear()
+        ld.records_on_test_split({}, {}, opts, gt, "data", gt_scale=0.5, true_motion_rows=rows)
+        assert ("true_motion" in seen) == rows and ("flat_true_motion" in seen) == rows
+    moved, flat = seen["true_motion"], seen["flat_true_motion"]
+    assert moved["poses"] is true_poses and torch.equal(moved[("disp", 0)], net_disp)
+    flat_depth = 50.0 * 0.5
+    expected = (1 / flat_depth - 1 / 100.0) / (1 / 0.1 - 1 / 100.0)
+    assert flat["poses"] is true_poses
+    for s in (0, 1):
+        torch.testing.assert_close(flat[("disp", s)], torch.full((1, 1, 4, 5), expected))
+
+
+class _OneSample:
+    """One test sample (its image only: the networks are replaced)."""
+
+    def __init__(self, lines):
+        self.lines = lines
+
+    def __len__(self):
+        return 1
+
+    def __getitem__(self, i):
+        import torch
+
+        return {("color", 0, 0): torch.zeros(3, 4, 5)}
