@@ -50,11 +50,9 @@ class WithTrueMotion:
 
         sample = self.dataset[index]
         line = self.dataset.lines[index]
-        unflipped = torch.from_numpy(np.ascontiguousarray(self.dataset._load_frame(line, 0).transpose(2, 0, 1)))
-        flipped = not torch.equal(unflipped, sample[("color", 0, 0)])
         F = np.diag(MIRROR)
         for f, T in true_motion(self.data_path, line.folder, line.frame, self.offsets, self.scale).items():
-            sample[("true_pose", f)] = torch.from_numpy(F @ T @ F if flipped else T).float()
+            sample[("true_pose", f)] = torch.from_numpy(F @ T @ F if sample["do_flip"] else T).float()
         return sample
 
 

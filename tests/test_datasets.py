@@ -136,6 +136,7 @@ def test_flip_applies_to_frames_masks_and_principal_point(tmp_path, monkeypatch)
     plain = ds[0]
     monkeypatch.setattr(base_mod, "FLIP_PROB", 1.1)
     flipped = ds[0]
+    assert plain["do_flip"] is False and flipped["do_flip"] is True
     for f in (0, -1, 1):
         assert plain[("mask", f)].dtype == torch.int64 and tuple(plain[("mask", f)].shape) == (64, 96)
         assert int(plain[("mask", f)][0, 0]) == 302 + f  # nearest resize keeps labels exactly

@@ -34,7 +34,7 @@ def _dataset(tmp_path, monkeypatch, flip: bool):
     paths = make_scared(data, "af", (FOLDER,), range(1, 5))
     poses = {}
     for frame, path in sorted((f, p) for (_, f), p in paths.items()):
-        cv2.imwrite(path, rng.integers(0, 255, size=(64, 80, 3), dtype=np.uint8))  # not mirror-symmetric
+        cv2.imwrite(path, rng.integers(0, 255, size=(64, 80, 3), dtype=np.uint8))  # textured frames
         poses[frame] = _world_to_camera(rng)
         write_frame_data(os.path.join(data, FOLDER, "image_02", "data", "frame_data",
                                       f"frame_data{frame - 1:06d}.json"), poses[frame])

@@ -6,7 +6,8 @@ a frame looks like (``image_size_problem``); everything else lives here.
 
 Sample keys (``docs/architecture.md``): ``("color", f, s)`` and ``("color_aug", f, s)`` float32 ``3×H/2^s×W/2^s``
 in [0, 1] for f in ``frame_ids`` and s = 0..3; ``("K", s)``, ``("inv_K", s)`` float32 4×4 (pixels of scale s);
-``("mask", f)`` int64 ``H×W`` label maps (only with masks); ``"index"``.
+``("mask", f)`` int64 ``H×W`` label maps (only with masks); ``"index"``; ``"do_flip"`` (bool: the sample was
+mirrored left–right, its frames, masks and principal point alike).
 """
 
 from __future__ import annotations
@@ -250,7 +251,7 @@ class MonoDataset(Dataset):
         do_jitter = self.is_train and torch.rand(()).item() < JITTER_PROB
         do_flip = self.is_train and torch.rand(()).item() < FLIP_PROB
         jitter = self._jitter_fn() if do_jitter else None
-        sample: Dict[Any, Any] = {"index": int(index)}
+        sample: Dict[Any, Any] = {"index": int(index), "do_flip": bool(do_flip)}
         for f in self.frame_ids:
             image = self._load_frame(line, f)
             if do_flip:
