@@ -51,7 +51,7 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from benchmarks.common.motion import translation_over_depth, true_motion  # noqa: E402
-from benchmarks.common.weights import selected_weights  # noqa: E402
+from benchmarks.common.weights import add_run_arguments, data_and_splits, selected_weights  # noqa: E402
 from endoufm.io.atomic import write_json  # noqa: E402
 
 
@@ -174,10 +174,8 @@ def gradient_norms(nets, batch: Dict, opts) -> Dict[str, float]:
 
 def parse_args(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", required=True, help="run folder (holds models/weights_N)")
-    p.add_argument("--data", required=True, help="dataset root with splits/ (test GT depth, frame_data poses)")
-    p.add_argument("--splits", default=None, help="split folder (default DATA/splits)")
-    p.add_argument("--epochs", type=int, nargs="*", default=None, help="epochs to analyse (default: all)")
+    add_run_arguments(p, "dataset root with splits/ (test GT depth, frame_data poses)",
+                      "split folder (default DATA/splits)")
     p.add_argument("--grad_batches", type=int, default=2, help="training batches (of 4) for the gradient norms")
     p.add_argument("--gt_scale", type=float, default=1.0,
                    help="scale applied to the true depth and translations (any scale is the same geometry; it "
@@ -272,8 +270,7 @@ def epoch_diagnostics(folder: str, data: str, splits: str, gt, args) -> Dict[str
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    data = os.path.abspath(args.data)
-    splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
+    data, splits = data_and_splits(args)
     models, names, error = selected_weights(args.run, args.epochs)
     if error:
         print(error, file=sys.stderr)

@@ -33,7 +33,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from benchmarks.common.weights import selected_weights  # noqa: E402
+from benchmarks.common.weights import add_run_arguments, data_and_splits, selected_weights  # noqa: E402
 from endoufm.io.atomic import write_json  # noqa: E402
 
 VIEWS = {"as_is": (), "mirrored": (-1,), "upside_down": (-2,)}
@@ -42,10 +42,8 @@ VIEWS = {"as_is": (), "mirrored": (-1,), "upside_down": (-2,)}
 
 def parse_args(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", required=True, help="run folder (holds models/weights_N)")
-    p.add_argument("--data", required=True, help="dataset root (the test frames)")
-    p.add_argument("--splits", default=None, help="split folder with test_files.txt, gt_depths.npz (default DATA/splits)")
-    p.add_argument("--epochs", type=int, nargs="*", default=None, help="epochs to analyse (default: all)")
+    add_run_arguments(p, "dataset root (the test frames)",
+                      "split folder with test_files.txt, gt_depths.npz (default DATA/splits)")
     p.add_argument("--num_threads", type=int, default=2)
     p.add_argument("--output_json", default=None)
     return p.parse_args(argv)
@@ -103,8 +101,7 @@ def folder_statistics(folder: str, data: str, splits: str, gt, num_threads: int)
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    data = os.path.abspath(args.data)
-    splits = os.path.abspath(args.splits or os.path.join(data, "splits"))
+    data, splits = data_and_splits(args)
     gt_file = os.path.join(splits, "gt_depths.npz")
     models, names, error = selected_weights(args.run, args.epochs)
     if error:

@@ -1,10 +1,28 @@
-"""The weights folders of a run a diagnostic reads (``loss_diagnostics.py``, ``position_prior.py``)."""
+"""The run a diagnostic reads (``loss_diagnostics.py``, ``position_prior.py``): its options, its weights folders,
+the dataset and split folder it is evaluated on."""
 
 from __future__ import annotations
 
+import argparse
+import os
 from typing import List, Optional, Sequence, Tuple
 
 from endoufm.training.run_folder import RunFolder, epoch_name, weights_folders
+
+
+def add_run_arguments(p: argparse.ArgumentParser, data_help: str, splits_help: str) -> None:
+    """``--run``, ``--data``, ``--splits``, ``--epochs``: what :func:`selected_weights` and :func:`data_and_splits`
+    read."""
+    p.add_argument("--run", required=True, help="run folder (holds models/weights_N)")
+    p.add_argument("--data", required=True, help=data_help)
+    p.add_argument("--splits", default=None, help=splits_help)
+    p.add_argument("--epochs", type=int, nargs="*", default=None, help="epochs to analyse (default: all)")
+
+
+def data_and_splits(args: argparse.Namespace) -> Tuple[str, str]:
+    """Absolute ``(--data, --splits)``; ``--splits`` defaults to ``DATA/splits``."""
+    data = os.path.abspath(args.data)
+    return data, os.path.abspath(args.splits or os.path.join(data, "splits"))
 
 
 def selected_weights(run: str, epochs: Optional[Sequence[int]]) -> Tuple[str, List[str], Optional[str]]:
