@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from ddp_launch import free_port, port_taken, torchrun_prefix
 from test_trainer import small_opts
 
 from endoufm.checkpoints import NETWORK_NAMES, build_seeded, load_networks, load_torch_file, save_networks
@@ -694,15 +695,9 @@ run_cli(train.main)
 
 def _torchrun(tmp_path, poison=False):
     """torchrun with 2 CPU processes of train.py's main; ``poison``: a NaN in step 2 on rank 1 only."""
-    import socket
-
     child = tmp_path / "ddp_child.py"
     child.write_text(f"POISON = {poison}\n" + DDP_CHILD)
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = str(sock.getsockname()[1])
-    return [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-            "--master_port", port, str(child), ROOT]
+    return [*torchrun_prefix(2, free_port()), str(child), ROOT]
 
 
 @pytest.mark.slow
@@ -711,9 +706,13 @@ def test_ddp_a_nan_on_one_rank_is_known_to_all_they_skip_or_stop_together(synthe
     common = ["--batch_size", "2", "--max_steps", "3"]
 
     def run(name, *extra):
-        cmd = _train_cmd(synthetic_small, log_dir, name, *common, *extra, launcher=_torchrun(tmp_path, True))
-        cmd.remove(os.path.join(ROOT, "train.py"))  # the child script runs train.py's main
-        return subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=400)  # no hang
+        for _ in range(3):  # another port only when torchrun's was taken
+            cmd = _train_cmd(synthetic_small, log_dir, name, *common, *extra, launcher=_torchrun(tmp_path, True))
+            cmd.remove(os.path.join(ROOT, "train.py"))  # the child script runs train.py's main
+            result = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=400)  # no hang
+            if not port_taken(result.stderr):
+                return result
+        return result
 
     skip = run("skip", "--skip_nonfinite")
     assert skip.returncode == 0, skip.stderr[-3000:]

@@ -2,13 +2,13 @@
 
 import json
 import os
-import socket
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
+from ddp_launch import run_torchrun
 
 from endoufm.checkpoints import build_seeded, load_networks
 from endoufm.training.sampling import GlobalBatchSampler
@@ -162,14 +162,11 @@ def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
             "--log_dir", opts.log_dir, "--num_threads", "1", "--num_workers", "0", "--device", "cpu"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     train = os.path.join(ROOT, "train.py")
-    subprocess.run([sys.executable, train, *args, "--model_name", "one"], check=True, env=env, cwd=ROOT,
-                   capture_output=True)
-    with socket.socket() as sock:  # a free port: a fixed one collides with another run of this test
-        sock.bind(("127.0.0.1", 0))
-        port = str(sock.getsockname()[1])
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr",
-                    "127.0.0.1", "--master_port", port, train, *args, "--model_name", "two"], check=True, env=env, cwd=ROOT,
-                   capture_output=True)
+    one = subprocess.run([sys.executable, train, *args, "--model_name", "one"], env=env, cwd=ROOT,
+                         capture_output=True, text=True)
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = run_torchrun(2, [train, *args, "--model_name", "two"], env=env, cwd=ROOT)
+    assert two.returncode == 0, two.stderr[-3000:]
     def losses(name):
         with open(os.path.join(opts.log_dir, name, "losses.jsonl")) as f:
             return [json.loads(line)["total"] for line in f]
