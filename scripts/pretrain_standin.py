@@ -47,6 +47,11 @@ def parse_args(argv=None):
                    help="weight of the zero-point term (disparity proportional to 1/depth: 0 = infinitely far, as "
                         "Depth Anything's sky makes it); 0 (the shipped files) = the affine-invariant loss alone "
                         "(docs/standin.md)")
+    p.add_argument("--depth_loss", default="least_squares", choices=["least_squares", "median_mad"],
+                   help="the Depth Anything stand-in's disparity loss: least_squares (the shipped files: the "
+                        "prediction's least-squares scale and shift, whose sign is free) or median_mad (Depth "
+                        "Anything's eq. 1: prediction and GT each normalised by median and mean absolute "
+                        "deviation; docs/standin.md)")
     p.add_argument("--tilt_deg", type=float, nargs=2, default=[0.0, 40.0], metavar=("LOW", "HIGH"),
                    help="source cameras' tilt range, degrees (image top farther)")
     p.add_argument("--roll_deg", type=float, nargs=2, default=[0.0, 0.0], metavar=("LOW", "HIGH"),
@@ -88,7 +93,8 @@ def main(argv=None):
         depth_encoder=args.depth_encoder, sam_encoder=args.sam_encoder, views=args.views, val_views=args.val_views,
         depth_steps=args.depth_steps, sam_steps=args.sam_steps, batch_size=args.batch_size,
         learning_rate=args.learning_rate, baseline_size=args.baseline_size,
-        shift_free_weight=args.shift_free_weight, seed=args.seed, num_threads=args.num_threads,
+        shift_free_weight=args.shift_free_weight, depth_loss=args.depth_loss, seed=args.seed,
+        num_threads=args.num_threads,
         domain=SourceDomain(tilt_deg=tuple(args.tilt_deg), roll_deg=tuple(args.roll_deg),
                             point_light_fraction=args.point_light_fraction))
     manifest = pretrain_standins(args.out, settings, STANDIN_FILES)

@@ -136,6 +136,50 @@ def test_affine_invariant_loss_is_zero_for_any_scale_and_shift_of_the_true_dispa
     assert float(affine_invariant_loss(noisy, depth)) == pytest.approx(float(np.mean(expected)), rel=2e-3)
 
 
+def test_median_mad_loss_is_depth_anythings_normalised_difference_and_keeps_the_sign():
+    from endoufm.training.standin import median_mad_loss
+
+    rng = np.random.default_rng(2)
+    depth = torch.from_numpy(rng.uniform(20.0, 150.0, (2, 12, 16)).astype(np.float32))
+    depth[1, 2, :6] = float("nan")
+    pred = torch.nan_to_num(3.7 / depth + 0.05)
+    assert float(median_mad_loss(pred, depth)) < 1e-5  # any positive scale and shift of the disparity
+    noisy = pred + torch.from_numpy(rng.normal(0, 0.01, (2, 12, 16)).astype(np.float32))
+    expected = []
+    for p, z in zip(noisy.numpy().astype(np.float64), depth.numpy().astype(np.float64)):
+        m = np.isfinite(z)
+
+        def normalised(d):  # Depth Anything (Yang et al. 2024) eq. 1: (d - median) / mean |d - median|
+            # torch's median of an even count is the lower of the two middle values, numpy's their mean
+            t = np.sort(d)[(d.size - 1) // 2]
+            return (d - t) / np.mean(np.abs(d - t))
+
+        expected.append(np.mean(np.abs(normalised(p[m]) - normalised(1.0 / z[m]))))
+    assert float(median_mad_loss(noisy, depth)) == pytest.approx(float(np.mean(expected)), rel=2e-3)
+
+
+def test_a_fixed_plane_fits_views_of_opposite_tilt_under_least_squares_but_not_under_median_mad():
+    """The least-squares fit's scale may be negative, so one fixed plane fits a view tilted one way and the view
+    tilted the other way alike (the stand-ins' degenerate solution, docs/standin.md); median/MAD keeps the sign."""
+    from endoufm.training.standin import affine_invariant_loss, median_mad_loss
+
+    x = torch.linspace(-1.0, 1.0, 16).expand(12, 16)
+    views = torch.stack([50.0 / (1.0 + 0.3 * x), 50.0 / (1.0 - 0.3 * x)])  # disparity rising right / left
+    plane = (2.0 + x).expand(2, 12, 16)  # the same map for both
+    assert float(affine_invariant_loss(plane, views)) < 1e-4
+    assert float(median_mad_loss(plane, views)) > 0.9  # one view fitted, the other at twice its mean deviation
+    # --depth_loss picks which of the two the pretraining minimises
+    from endoufm.training.standin import _depth_loss
+
+    class FixedPlane(torch.nn.Module):
+        def forward(self, images):
+            return (2.0 + torch.linspace(-1.0, 1.0, images.shape[-1])).expand(len(images), 1, *images.shape[-2:])
+
+    batch = (torch.rand(2, 3, 12, 16), views)
+    assert float(_depth_loss(16, 0.0, "least_squares")(FixedPlane(), batch)) < 1e-3
+    assert float(_depth_loss(16, 0.0, "median_mad")(FixedPlane(), batch)) > 0.9
+
+
 def test_shift_free_loss_is_zero_only_for_a_scale_of_the_true_disparity():
     from endoufm.training.standin import shift_free_loss
 
@@ -275,12 +319,13 @@ def test_pretraining_script_passes_the_source_ranges_to_the_manifest(tmp_path):
                     "--views", "4", "--val_views", "2", "--depth_steps", "1", "--sam_steps", "1", "--batch_size", "2",
                     "--depth_encoder", "tiny", "--sam_encoder", "tiny", "--num_threads", "1",
                     "--roll_deg", "-180", "180", "--tilt_deg", "10", "50", "--shift_free_weight", "0.5",
-                    "--point_light_fraction", "0.25"],
+                    "--point_light_fraction", "0.25", "--depth_loss", "median_mad"],
                    check=True, capture_output=True, text=True)
     with open(os.path.join(out, "standin.json")) as f:
         settings = json.load(f)["settings"]
     assert settings["domain"]["roll_deg"] == [-180.0, 180.0] and settings["domain"]["tilt_deg"] == [10.0, 50.0]
     assert settings["shift_free_weight"] == 0.5 and settings["domain"]["point_light_fraction"] == 0.25
+    assert settings["depth_loss"] == "median_mad"
 
 
 def test_the_scripts_defaults_rebuild_the_shipped_settings():
@@ -300,5 +345,41 @@ def test_the_scripts_defaults_rebuild_the_shipped_settings():
         else:
             assert args[key] == value, key
     assert args["shift_free_weight"] == 0.0 and "shift_free_weight" not in shipped
+    assert args["depth_loss"] == "least_squares" and "depth_loss" not in shipped
     assert domain["roll_deg"] == [0.0, 0.0] and "roll_deg" not in shipped["domain"]
     assert domain["point_light_fraction"] == 0.0 and "point_light_fraction" not in shipped["domain"]
+
+
+def test_a_depth_stand_in_whose_output_is_constant_is_refused():
+    """A dead final ReLU (disparity 0 everywhere) is refused before any file is written; a map that varies passes."""
+    from endoufm.datasets.source_domain import SourceDomain, render_source_views
+    from endoufm.errors import EndoUFMError
+    from endoufm.training.standin import check_depth_output_varies
+
+    val = render_source_views(SourceDomain(height=24, width=32, views_per_scene=4), 4, seed=5)
+
+    class Constant(torch.nn.Module):
+        def forward(self, x):
+            return torch.zeros(len(x), 1, *x.shape[-2:])
+
+    class Varying(torch.nn.Module):
+        def forward(self, x):
+            return torch.relu(x[:, :1]) + 0.1
+
+    with pytest.raises(EndoUFMError, match="disparity is constant .* on every held-out view"):
+        check_depth_output_varies(Constant(), val, 24)
+    check_depth_output_varies(Varying(), val, 24)
+
+
+def test_the_same_stand_in_tensors_give_the_same_file_bytes(tmp_path):
+    """The SHA-256 standin.json records can be reproduced: the archive inside the file does not carry the
+    temporary file's name (which differs with the file name and the process)."""
+    from endoufm.training.standin import _save
+
+    state = {"a": torch.arange(6.0).reshape(2, 3), "b": torch.ones(4)}
+    (tmp_path / "two").mkdir()
+    _save(state, str(tmp_path / "one.pth"))
+    _save(state, str(tmp_path / "two" / "other.pth"))
+    assert _sha256(str(tmp_path / "one.pth")) == _sha256(str(tmp_path / "two" / "other.pth"))
+    loaded = torch.load(str(tmp_path / "one.pth"), map_location="cpu", weights_only=True)
+    assert set(loaded) == {"a", "b"} and torch.equal(loaded["a"], state["a"])

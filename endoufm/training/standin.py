@@ -32,13 +32,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..datasets.source_domain import SourceDomain, SourceViews, render_source_views
+from ..errors import EndoUFMError
 from ..io.atomic import atomic_write, write_json
 from ..networks.decomposition import DecompositionNet
 from ..networks.depth_anything import DepthAnythingRelative, preprocess_for_depth_anything
 from ..networks.sam_encoder import SAMImageEncoder
 
-__all__ = ["StandinSettings", "affine_invariant_loss", "shift_free_loss", "pretrain_depth_anything",
-           "pretrain_medsam", "sam_checkpoint_state", "pretrain_standins", "sha256_of", "STANDIN_MANIFEST"]
+__all__ = ["StandinSettings", "DEPTH_LOSSES", "affine_invariant_loss", "median_mad_loss", "shift_free_loss",
+           "pretrain_depth_anything", "pretrain_medsam", "sam_checkpoint_state", "pretrain_standins", "sha256_of",
+           "STANDIN_MANIFEST"]
 
 STANDIN_MANIFEST = "standin.json"
 """The manifest beside the stand-in files: settings, source domain, log, time, SHA-256 of each file."""
@@ -58,6 +60,7 @@ class StandinSettings:
     learning_rate: float = 5e-4
     baseline_size: int = 112
     shift_free_weight: float = 0.0
+    depth_loss: str = "least_squares"
     seed: int = 0
     num_threads: int = 2
     domain: SourceDomain = field(default_factory=SourceDomain)
@@ -95,6 +98,13 @@ def _affine_residual(x: torch.Tensor, g: torch.Tensor, median: torch.Tensor, mad
     return (scale * x + shift - g).abs().mean()
 
 
+def _median_mad_residual(x: torch.Tensor, g: torch.Tensor, median: torch.Tensor, mad: torch.Tensor
+                         ) -> torch.Tensor:
+    x_median = x.median()
+    x = (x - x_median) / (x - x_median).abs().mean().clamp_min(1e-8)
+    return (x - (g - median) / mad).abs().mean()
+
+
 def _scale_only_residual(x: torch.Tensor, g: torch.Tensor, median: torch.Tensor, mad: torch.Tensor
                          ) -> torch.Tensor:
     g = g / mad
@@ -109,6 +119,21 @@ def affine_invariant_loss(pred: torch.Tensor, depth: torch.Tensor) -> torch.Tens
 
     ``pred``: B×H×W relative disparity; ``depth``: B×H×W GT depth (NaN / ≤ 0 = invalid)."""
     return _per_image_disparity_loss(pred, depth, _affine_residual)
+
+
+def median_mad_loss(pred: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Depth Anything's affine-invariant disparity loss (Yang et al. 2024, eq. 1; MiDaS's normalisation without
+    its trimming): per image, the prediction and the GT disparity 1/depth are each shifted by their own median
+    and divided by their own mean absolute deviation from it, and the loss is the mean absolute difference over
+    the valid pixels. Unlike :func:`affine_invariant_loss`'s least-squares fit, the prediction's scale stays
+    positive: a map that is right up to a sign flip is not free (docs/standin.md, "What the stand-ins output").
+
+    ``pred``: B×H×W relative disparity; ``depth``: B×H×W GT depth (NaN / ≤ 0 = invalid)."""
+    return _per_image_disparity_loss(pred, depth, _median_mad_residual)
+
+
+DEPTH_LOSSES = {"least_squares": affine_invariant_loss, "median_mad": median_mad_loss}
+"""``--depth_loss`` of scripts/pretrain_standin.py → the stand-in's disparity loss."""
 
 
 def shift_free_loss(pred: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -182,14 +207,16 @@ def _train(net: nn.Module, loss_fn: Callable, views: SourceViews, val: SourceVie
                  "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.time() - start, 1)})
 
 
-def _depth_loss(size: int, shift_free_weight: float) -> Callable:
-    """:func:`affine_invariant_loss` + ``shift_free_weight`` × :func:`shift_free_loss` of the net's disparity
+def _depth_loss(size: int, shift_free_weight: float, depth_loss: str = "least_squares") -> Callable:
+    """``DEPTH_LOSSES[depth_loss]`` + ``shift_free_weight`` × :func:`shift_free_loss` of the net's disparity
     (its input preprocessed as Depth Anything's, shorter side ``size``)."""
+    affine = DEPTH_LOSSES[depth_loss]
+
     def loss(net: nn.Module, batch) -> torch.Tensor:
         images, depth = batch[0], batch[1]
         pred = net(preprocess_for_depth_anything(images, size))
         pred = F.interpolate(pred, size=depth.shape[-2:], mode="bilinear", align_corners=False)[:, 0]
-        total = affine_invariant_loss(pred, depth)
+        total = affine(pred, depth)
         if shift_free_weight > 0:
             total = total + shift_free_weight * shift_free_loss(pred, depth)
         return total
@@ -204,13 +231,29 @@ def _decomposition_loss(net: nn.Module, batch) -> torch.Tensor:
 
 def pretrain_depth_anything(views: SourceViews, val: SourceViews, settings: StandinSettings,
                             log: Callable[[Dict[str, Any]], None]) -> DepthAnythingRelative:
-    """The Depth-Anything-shaped stand-in, trained with :func:`affine_invariant_loss` and the zero-point term
-    :func:`shift_free_loss` (seeded)."""
+    """The Depth-Anything-shaped stand-in, trained with ``settings.depth_loss`` (:func:`affine_invariant_loss`
+    or :func:`median_mad_loss`) and the zero-point term :func:`shift_free_loss` (seeded)."""
     torch.manual_seed(settings.seed)
     net = DepthAnythingRelative(settings.depth_encoder, "v1", attention_impl="fused")
-    loss = _depth_loss(settings.baseline_size, settings.shift_free_weight)
+    loss = _depth_loss(settings.baseline_size, settings.shift_free_weight, settings.depth_loss)
     _train(net, loss, views, val, settings.depth_steps, settings, "depth_anything", log)
     return net.eval()
+
+
+def check_depth_output_varies(net: nn.Module, val: SourceViews, size: int) -> None:
+    """Raise ``EndoUFMError`` if the depth stand-in's disparity is constant on every held-out view.
+
+    Depth Anything's head ends in a ReLU; a run whose pre-activation goes negative everywhere outputs 0 on every
+    pixel and gets no gradient again (measured: ``--depth_loss median_mad`` with a lamp in every view, seed 0;
+    docs/standin.md). Such a file holds no relief, so it is refused before anything is written."""
+    with torch.no_grad():
+        images = _batch(val, np.arange(min(16, len(val))), np.random.default_rng(0), augment=False)[0]
+        pred = net.eval()(preprocess_for_depth_anything(images, size)).flatten(1).double()
+    spread = pred.std(dim=1) / pred.mean(dim=1).abs().clamp_min(1e-12)
+    if bool((spread <= 1e-5).all()):
+        raise EndoUFMError(f"the Depth Anything stand-in's disparity is constant ({float(pred.mean()):.3g}) on "
+                           f"every held-out view (its final ReLU died in training): nothing is written; try "
+                           f"another --seed or a lower --learning_rate")
 
 
 def pretrain_medsam(views: SourceViews, val: SourceViews, settings: StandinSettings,
@@ -239,8 +282,10 @@ def sha256_of(path: str) -> str:
 
 
 def _save(state: Dict[str, torch.Tensor], path: str) -> None:
-    with atomic_write(path) as tmp:
-        torch.save({k: v.detach().contiguous() for k, v in state.items()}, tmp)
+    """Write ``state`` atomically. Through a file object, so the zip archive's folder is torch's fixed
+    ``archive/`` and not the temporary file's name: the same tensors give the same bytes and SHA-256."""
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
+        torch.save({k: v.detach().contiguous() for k, v in state.items()}, f)
 
 
 def _print(line: str) -> None:
@@ -266,6 +311,7 @@ def pretrain_standins(out_dir: str, settings: StandinSettings, names: Dict[str, 
     val = render_source_views(domain, settings.val_views, settings.seed + 1000)
     render_seconds = time.time() - start
     depth_net = pretrain_depth_anything(views, val, settings, log)
+    check_depth_output_varies(depth_net, val, settings.baseline_size)
     encoder = pretrain_medsam(views, val, settings, log)
     os.makedirs(out_dir, exist_ok=True)
     files = {}
