@@ -41,6 +41,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+from benchmarks.common.weights import data_and_splits  # noqa: E402
 from endoufm.io.atomic import write_json  # noqa: E402
 
 BLOCK = 8
@@ -118,8 +119,8 @@ def correlation(a, b, valid=None) -> float:
     return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
 
 
-def probe(args, gt) -> Dict[str, Dict[str, float]]:
-    """Mean statistics per input variant (see the module docstring)."""
+def probe(args, data: str, splits: str, gt) -> Dict[str, Dict[str, float]]:
+    """Mean statistics per input variant (see the module docstring) on the test frames of ``data``."""
     import cv2
     import numpy as np
     import torch
@@ -129,8 +130,7 @@ def probe(args, gt) -> Dict[str, Dict[str, float]]:
     from endoufm.options import parse_options
 
     torch.set_num_threads(args.num_threads)
-    splits = args.splits or os.path.join(args.data, "splits")
-    opts = parse_options(["--config", args.config, "--data_path", args.data, "--split", splits,
+    opts = parse_options(["--config", args.config, "--data_path", data, "--split", splits,
                           "--eval_split", splits, "--lambda_mes", "0", "--num_workers", "0"])
     test = build_dataset(opts, "test", is_train=False, frame_ids=[0], check_depth=False)
     if len(test) != len(gt):
@@ -164,7 +164,7 @@ def probe(args, gt) -> Dict[str, Dict[str, float]]:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    splits = args.splits or os.path.join(args.data, "splits")
+    data, splits = data_and_splits(args)
     gt_file = os.path.join(splits, "gt_depths.npz")
     for path, what in ((args.depth_anything_ckpt, "the checkpoint"), (gt_file, "the test split's depth GT")):
         if not os.path.isfile(path):
@@ -172,7 +172,7 @@ def main(argv=None) -> int:
             return 2
     import numpy as np
 
-    results = probe(args, np.load(gt_file)["data"])
+    results = probe(args, data, splits, np.load(gt_file)["data"])
     for name, row in results.items():
         print(f"{name:16s} " + ", ".join(f"{k} {v:+.3f}" for k, v in row.items()), flush=True)
     if args.output_json:

@@ -85,7 +85,7 @@ def test_a_fixed_plane_ignores_the_content_and_a_reader_follows_it(monkeypatch, 
     monkeypatch.setattr(endoufm.datasets, "build_dataset", lambda *a, **k: _Frames())
     monkeypatch.setattr(endoufm.networks.depth_anything, "load_depth_anything_relative", lambda *a: net)
     args = cp.parse_args(["--depth_anything_ckpt", "x", "--data", "d", "--baseline_size", str(H), "--num_threads", "1"])
-    rows = cp.probe(args, np.stack([GT] * 3))
+    rows = cp.probe(args, "d", "d/splits", np.stack([GT] * 3))
     assert rows["frames"]["corr_gt"] > 0.9 and rows["frames"]["corr_frames"] == pytest.approx(1.0)
     if reads:
         for view in ("mirrored", "upside_down"):
