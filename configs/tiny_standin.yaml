@@ -22,6 +22,9 @@ res_dsc_blocks: [2, 5]
 train_dpt: false
 train_depth_encoder: false
 disp_head_padding: reflect
+# the input the stand-ins were pretrained on (Depth Anything's ImageNet mean/std); the authors' code feeds [0, 1]
+# (docs/paper_vs_code.md; with [0, 1] the lit scene's fine-tune stays flat: docs/standin.md)
+depth_imagenet_normalize: true
 # decomposition: the MedSAM stand-in, frozen; RVLoRA on the last 2 of its 6 blocks (the paper: 3 of 12), the
 # authors' decoder (reassemble/fusion random and frozen, the two heads train)
 decomp_encoder: standin
@@ -33,8 +36,11 @@ decomp_adapter_blocks: 2
 decomp_res_dsc_blocks: []
 decomp_decoder_train: heads
 sam_input_size: [128, 160]
-# pose: the test-size ResNet, trained from scratch (no stand-in for ImageNet's ResNet-18)
+# pose: the test-size ResNet, trained from scratch (no stand-in for ImageNet's ResNet-18); its output factor
+# monodepth2's 0.01, not the authors' 0.001 (matched to SCARED's slow camera): the rendered cameras move ~10x
+# farther per frame (docs/paper_vs_code.md, docs/training.md)
 pose_encoder: tiny
+pose_output_scale: 0.01
 # the paper's loss weights, L_mes on (SLIC label maps stand in for SAM's automatic masks in the demo)
 lambda_ms: 1.0
 lambda_a: 0.2

@@ -1,17 +1,19 @@
 #!/usr/bin/env python
 """Pretrain the stand-in foundation models shipped in ``pretrained/`` (docs/standin.md).
 
-Renders source-domain views (``endoufm.datasets.source_domain``: a distant light, hue-rotated textures, broad
-hills, other focal lengths — unlike the target scenes) and pretrains, seeded:
+Renders source-domain views (``endoufm.datasets.source_domain``: a distant light or, in half the views, a lamp
+beside the camera, hue-rotated textures, broad hills, cameras rolled any way, other focal lengths — unlike the
+target scenes) and pretrains, seeded:
 
 - ``standin_depth_anything_vit_standin.pth``: a Depth-Anything-shaped net (DINOv2 ViT + DPT + relative head)
-  on GT disparity with the affine-invariant loss, in the official Depth Anything layout;
+  on GT disparity with Depth Anything's scale-and-shift-invariant loss (median / mean absolute deviation), in
+  the official Depth Anything layout;
 - ``standin_medsam_vit_standin.pth``: a MedSAM-shaped SAM ViT encoder (official SAM key names), pretrained
   under a decomposition decoder on the views' reflectance and shading;
 
 and writes ``standin.json`` beside them (settings, source domain, log, seconds, SHA-256 of each file).
 
-    python scripts/pretrain_standin.py --out pretrained --num_threads 1 --overwrite   # the shipped files
+    python scripts/pretrain_standin.py --out pretrained --overwrite   # the shipped files (the defaults, 2 threads)
     python scripts/pretrain_standin.py --out /tmp/s --views 32 --depth_steps 5 --sam_steps 5   # a smoke run
 """
 
@@ -35,7 +37,7 @@ def parse_args(argv=None):
     p.add_argument("--out", required=True, help="folder for the two .pth files and standin.json")
     p.add_argument("--views", type=int, default=1000, help="source-domain training views")
     p.add_argument("--val_views", type=int, default=96, help="held-out source views (the logged val loss)")
-    p.add_argument("--depth_steps", type=int, default=900, help="steps of the Depth Anything stand-in")
+    p.add_argument("--depth_steps", type=int, default=2700, help="steps of the Depth Anything stand-in")
     p.add_argument("--sam_steps", type=int, default=500, help="steps of the MedSAM stand-in")
     p.add_argument("--batch_size", type=int, default=8)
     p.add_argument("--learning_rate", type=float, default=5e-4, help="Adam, 5%% warm-up then cosine decay")
@@ -45,21 +47,21 @@ def parse_args(argv=None):
                    help="Depth Anything preprocessing's shorter side (evaluate_depth.py --baseline_size)")
     p.add_argument("--shift_free_weight", type=float, default=0.0,
                    help="weight of the zero-point term (disparity proportional to 1/depth: 0 = infinitely far, as "
-                        "Depth Anything's sky makes it); 0 (the shipped files) = the affine-invariant loss alone "
+                        "Depth Anything's sky makes it); 0 (the shipped files) = the depth loss alone "
                         "(docs/standin.md)")
-    p.add_argument("--depth_loss", default="least_squares", choices=["least_squares", "median_mad"],
-                   help="the Depth Anything stand-in's disparity loss: least_squares (the shipped files: the "
-                        "prediction's least-squares scale and shift, whose sign is free) or median_mad (Depth "
+    p.add_argument("--depth_loss", default="median_mad", choices=["least_squares", "median_mad"],
+                   help="the Depth Anything stand-in's disparity loss: median_mad (the shipped files; Depth "
                         "Anything's eq. 1: prediction and GT each normalised by median and mean absolute "
-                        "deviation; docs/standin.md)")
-    p.add_argument("--tilt_deg", type=float, nargs=2, default=[0.0, 40.0], metavar=("LOW", "HIGH"),
+                        "deviation) or least_squares (the previous release's: the prediction's least-squares "
+                        "scale and shift, whose sign is free; docs/standin.md)")
+    p.add_argument("--tilt_deg", type=float, nargs=2, default=[0.0, 55.0], metavar=("LOW", "HIGH"),
                    help="source cameras' tilt range, degrees (image top farther)")
-    p.add_argument("--roll_deg", type=float, nargs=2, default=[0.0, 0.0], metavar=("LOW", "HIGH"),
-                   help="source cameras' roll about the optical axis, degrees (e.g. -180 180: the tilt runs any "
-                        "way in the image; the shipped files: none)")
-    p.add_argument("--point_light_fraction", type=float, default=0.0,
+    p.add_argument("--roll_deg", type=float, nargs=2, default=[-180.0, 180.0], metavar=("LOW", "HIGH"),
+                   help="source cameras' roll about the optical axis, degrees (-180 180, the shipped files: the "
+                        "tilt runs any way in the image; 0 0: image top always farther)")
+    p.add_argument("--point_light_fraction", type=float, default=0.5,
                    help="share of source views lit by a lamp 5-30 mm beside the camera (inverse-square falloff, "
-                        "no highlights) instead of a distant light; the shipped files: 0 (docs/standin.md)")
+                        "no highlights) instead of a distant light; the shipped files: 0.5 (docs/standin.md)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num_threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--overwrite", action="store_true", help="replace existing stand-in files in --out")

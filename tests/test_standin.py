@@ -318,36 +318,38 @@ def test_pretraining_script_passes_the_source_ranges_to_the_manifest(tmp_path):
     subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "pretrain_standin.py"), "--out", out,
                     "--views", "4", "--val_views", "2", "--depth_steps", "1", "--sam_steps", "1", "--batch_size", "2",
                     "--depth_encoder", "tiny", "--sam_encoder", "tiny", "--num_threads", "1",
-                    "--roll_deg", "-180", "180", "--tilt_deg", "10", "50", "--shift_free_weight", "0.5",
-                    "--point_light_fraction", "0.25", "--depth_loss", "median_mad"],
+                    "--roll_deg", "-90", "90", "--tilt_deg", "10", "50", "--shift_free_weight", "0.5",
+                    "--point_light_fraction", "0.25", "--depth_loss", "least_squares"],
                    check=True, capture_output=True, text=True)
     with open(os.path.join(out, "standin.json")) as f:
         settings = json.load(f)["settings"]
-    assert settings["domain"]["roll_deg"] == [-180.0, 180.0] and settings["domain"]["tilt_deg"] == [10.0, 50.0]
+    assert settings["domain"]["roll_deg"] == [-90.0, 90.0] and settings["domain"]["tilt_deg"] == [10.0, 50.0]
     assert settings["shift_free_weight"] == 0.5 and settings["domain"]["point_light_fraction"] == 0.25
-    assert settings["depth_loss"] == "median_mad"
+    assert settings["depth_loss"] == "least_squares"  # not the default (median_mad)
 
 
 def test_the_scripts_defaults_rebuild_the_shipped_settings():
-    """``python scripts/pretrain_standin.py --out pretrained --num_threads 1`` (docs/standin.md) is the shipped
-    build: every setting standin.json records is the script's default, and the settings added since are off."""
+    """``python scripts/pretrain_standin.py --out pretrained --overwrite`` (docs/standin.md) is the shipped build:
+    every setting standin.json records is the script's default, the source domain as the script builds it."""
     from endoufm.datasets.source_domain import SourceDomain
     from scripts import pretrain_standin
 
     with open(os.path.join(PRETRAINED, "standin.json")) as f:
         shipped = json.load(f)["settings"]
-    args = vars(pretrain_standin.parse_args(["--out", "x", "--num_threads", "1"]))
-    domain = json.loads(json.dumps(SourceDomain().as_dict()))  # tuples as lists, as in the JSON
+    args = vars(pretrain_standin.parse_args(["--out", "x"]))
+    domain = SourceDomain(tilt_deg=tuple(args["tilt_deg"]), roll_deg=tuple(args["roll_deg"]),
+                          point_light_fraction=args["point_light_fraction"])
+    domain = json.loads(json.dumps(domain.as_dict()))  # tuples as lists, as in the JSON
+    assert set(domain) == set(shipped["domain"])
     for key, value in shipped.items():
         if key == "domain":
             for k, v in value.items():
                 assert domain[k] == v, k
         else:
             assert args[key] == value, key
-    assert args["shift_free_weight"] == 0.0 and "shift_free_weight" not in shipped
-    assert args["depth_loss"] == "least_squares" and "depth_loss" not in shipped
-    assert domain["roll_deg"] == [0.0, 0.0] and "roll_deg" not in shipped["domain"]
-    assert domain["point_light_fraction"] == 0.0 and "point_light_fraction" not in shipped["domain"]
+    # the shipped recipe (docs/standin.md): Depth Anything's loss, cameras rolled any way, a lamp in half the views
+    assert shipped["depth_loss"] == "median_mad" and shipped["depth_steps"] == 2700
+    assert shipped["domain"]["roll_deg"] == [-180.0, 180.0] and shipped["domain"]["point_light_fraction"] == 0.5
 
 
 def test_a_depth_stand_in_whose_output_is_constant_is_refused():

@@ -4,8 +4,9 @@ Two networks of the real models' architecture families, trained the way the real
 ``datasets.source_domain`` views (a domain unlike the target scenes):
 
 - a **Depth-Anything-shaped** net (``DepthAnythingRelative``: DINOv2 ViT + DPT + Depth Anything's relative head)
-  trained on GT disparity with the affine-invariant loss of MiDaS / Depth Anything
-  (:func:`affine_invariant_loss`), with Depth Anything's own preprocessing (``preprocess_for_depth_anything``)
+  trained on GT disparity with Depth Anything's scale-and-shift-invariant loss (:func:`median_mad_loss`, the
+  shipped files; :func:`affine_invariant_loss`, the least-squares form, was the previous release's), with Depth
+  Anything's own preprocessing (``preprocess_for_depth_anything``)
   and written in the **official Depth Anything layout** (``pretrained.*``, ``depth_head.*``);
 - a **MedSAM-shaped** image encoder (``SAMImageEncoder``) trained under a decomposition decoder (the
   ``DecompositionNet`` of the paper, every part trained) to predict the views' reflectance and shading (L1), of
@@ -54,13 +55,13 @@ class StandinSettings:
     sam_encoder: str = "standin"
     views: int = 1000
     val_views: int = 96
-    depth_steps: int = 900
+    depth_steps: int = 2700
     sam_steps: int = 500
     batch_size: int = 8
     learning_rate: float = 5e-4
     baseline_size: int = 112
     shift_free_weight: float = 0.0
-    depth_loss: str = "least_squares"
+    depth_loss: str = "median_mad"
     seed: int = 0
     num_threads: int = 2
     domain: SourceDomain = field(default_factory=SourceDomain)
