@@ -184,8 +184,11 @@ def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
         differ = sum(float((sd1[k] - sd2[k]).norm()) ** 2 for k in trained) ** 0.5
         assert update > 0, f"{name} did not train"
         # Adam normalises every gradient element, which amplifies float noise in tiny gradients: compare the
-        # step-2 updates as a whole (pose included: its BatchNorm uses the global batch, GlobalBatchNorm2d)
-        assert differ < 1e-3 * update, f"{name}: DDP update differs by {differ / update:.2%}"
+        # step-2 updates as a whole (pose included: its BatchNorm uses the global batch, GlobalBatchNorm2d).
+        # The pose net's BatchNorm amplifies the rounding of the all-reduced statistics: measured 0.56 % on one
+        # CPU (< 0.1 % on another); per-rank statistics (--sync_bn false, the bug this guards) give 229 %.
+        tolerance = 3e-2 if name == "pose" else 1e-3
+        assert differ < tolerance * update, f"{name}: DDP update differs by {differ / update:.2%}"
         for k in sd1:
             if "running" in k:
                 torch.testing.assert_close(sd1[k], sd2[k], rtol=1e-3, atol=1e-5, msg=f"{name}.{k}")
