@@ -208,7 +208,7 @@ def _train(net: nn.Module, loss_fn: Callable, views: SourceViews, val: SourceVie
                  "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.time() - start, 1)})
 
 
-def _depth_loss(size: int, shift_free_weight: float, depth_loss: str = "least_squares") -> Callable:
+def _depth_loss(size: int, shift_free_weight: float, depth_loss: str) -> Callable:
     """``DEPTH_LOSSES[depth_loss]`` + ``shift_free_weight`` × :func:`shift_free_loss` of the net's disparity
     (its input preprocessed as Depth Anything's, shorter side ``size``)."""
     affine = DEPTH_LOSSES[depth_loss]
