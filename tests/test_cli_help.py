@@ -43,6 +43,7 @@ EXPECTED_GROUPS = {
     "benchmarks/loss_diagnostics.py": [],
     "benchmarks/selection_criteria.py": [],
     "benchmarks/position_prior.py": [],
+    "benchmarks/step_trajectory.py": [],
     "benchmarks/content_probe.py": [],
     "benchmarks/train_with_true_poses.py": TRAINING,
 }

@@ -491,6 +491,7 @@ BAD_OPTIONS = [
     (["--batch_size", "0"], r"^--batch_size: expected a value >= 1, got 0$"),
     (["--batch_size", "-2"], r"^--batch_size: expected a value >= 1, got -2$"),
     (["--save_every_steps", "-1"], r"^--save_every_steps: expected a value >= 0, got -1$"),
+    (["--snapshot_every_steps", "-2"], r"^--snapshot_every_steps: expected a value >= 0, got -2$"),
     (["--keep_last_n", "-3"], r"^--keep_last_n: expected a value >= 0, got -3$"),
     (["--frame_ids", "0"], r"^--frame_ids: training needs at least one source frame"),
     (["--frame_ids", "-1", "0"], r"^--frame_ids: expected the target frame 0 first"),

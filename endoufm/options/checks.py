@@ -23,7 +23,7 @@ at those 4 scales (``datasets.base``), and ``--scales`` picks among them: the on
 # option -> (smallest allowed value, whether the bound itself is allowed); checked when the option exists
 _LOWER_BOUNDS: Dict[str, Any] = {
     "batch_size": (1, True), "num_epochs": (1, True), "learning_rate": (0, False), "max_steps": (0, True),
-    "log_frequency": (1, True), "save_frequency": (1, True), "save_every_steps": (0, True), "keep_last_n": (0, True),
+    "log_frequency": (1, True), "save_frequency": (1, True), "save_every_steps": (0, True), "snapshot_every_steps": (0, True), "keep_last_n": (0, True),
     "scheduler_gamma": (0, False), "num_workers": (0, True), "num_threads": (0, True),
     "min_depth": (0, False), "pose_output_scale": (0, False), "adapter_rank": (1, True), "decomp_adapter_rank": (1, True),
     "decomp_adapter_blocks": (0, True), "dvlora_warmup_steps": (0, True), "mes_min_pixels": (0, True),

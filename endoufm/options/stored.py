@@ -60,7 +60,7 @@ def load_options(folder_or_file: str, groups: Iterable[str] = GROUPS.keys()) -> 
 BOOKKEEPING_OPTIONS = frozenset({
     "resume", "overwrite", "debug", "config", "log_frequency", "save_frequency", "num_workers", "num_threads",
     "device", "data_path", "log_dir", "model_name", "load_weights_folder", "skip_nonfinite",
-    "save_every_steps", "keep_last_n", "save_trainable_only",
+    "save_every_steps", "snapshot_every_steps", "keep_last_n", "save_trainable_only",
     "require_pretrained", "random_init",
 })
 """Options that say where a run's data and outputs are and how it is run and logged, never what it computes."""

@@ -9,6 +9,7 @@
         models/
             weights_N/                 the checkpoint after epoch N (checkpoints.save_networks' format)
             weights_last/              the latest state, with training_state.pth (what --resume continues)
+            step_S/                    the checkpoint after optimiser step S (--snapshot_every_steps)
             weights_last.old/          only after a save killed between its two renames (io.atomic_folder)
             best.json                  the epoch selected on the val split ({"epoch", "weights", "criterion",
                                        "value"}), written after the checkpoint it names
@@ -25,12 +26,12 @@ import os
 import re
 import shutil
 import sys
-from typing import Any, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 from ..errors import EndoUFMError, disk_error
 from ..io.atomic import complete_folder, write_json, write_text
 
-__all__ = ["RunFolderError", "RunFolder", "epoch_folders", "weights_folders", "best_weights_folder",
+__all__ = ["RunFolderError", "RunFolder", "epoch_folders", "step_folders", "weights_folders", "best_weights_folder",
            "WEIGHTS_LAST", "TRAINING_STATE"]
 
 MODELS = "models"
@@ -41,6 +42,7 @@ WEIGHTS_LAST = "weights_last"
 WEIGHTS_INIT = "weights_init"
 TRAINING_STATE = "training_state.pth"
 _EPOCH_FOLDER = re.compile(r"weights_(\d+)")
+_STEP_FOLDER = re.compile(r"step_(\d+)")
 
 
 class RunFolderError(EndoUFMError):
@@ -55,9 +57,24 @@ def epoch_name(epoch: int) -> str:
 
 def epoch_folders(models_dir: str) -> List[str]:
     """``weights_0``, ``weights_1``, … of ``models_dir`` in epoch order (the per-epoch folders only)."""
+    return _numbered_folders(models_dir, _EPOCH_FOLDER, epoch_name)
+
+
+def step_name(step: int) -> str:
+    """``step_<step>``: the folder name of the ``--snapshot_every_steps`` checkpoint after optimiser step ``step``."""
+    return f"step_{step}"
+
+
+def step_folders(models_dir: str) -> List[str]:
+    """``step_5``, ``step_10``, … of ``models_dir`` in step order (the ``--snapshot_every_steps`` folders)."""
+    return _numbered_folders(models_dir, _STEP_FOLDER, step_name)
+
+
+def _numbered_folders(models_dir: str, pattern: "re.Pattern[str]", name: Callable[[int], str]) -> List[str]:
+    """The names in ``models_dir`` that ``pattern`` matches whole, in the order of their number."""
     names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
-    epochs = sorted(int(m.group(1)) for m in (_EPOCH_FOLDER.fullmatch(n) for n in names) if m)
-    return [epoch_name(e) for e in epochs]
+    numbers = sorted(int(m.group(1)) for m in (pattern.fullmatch(n) for n in names) if m)
+    return [name(k) for k in numbers]
 
 
 def weights_folders(models_dir: str) -> List[str]:
@@ -81,6 +98,10 @@ class RunFolder:
     @classmethod
     def of(cls, log_dir: str, model_name: str) -> "RunFolder":
         return cls(os.path.join(log_dir, model_name))
+
+    def step(self, step: int) -> str:
+        """``models/step_<step>``."""
+        return os.path.join(self.models_dir, step_name(step))
 
     def epoch(self, epoch: int) -> str:
         """``models/weights_<epoch>``."""

@@ -238,6 +238,8 @@ class Trainer:
                     self.log("train", record, inputs, outputs)
             if self._stop_agreed:  # every process saw the same flag in this step's all-reduce
                 raise _Stop()
+            if opts.snapshot_every_steps and self.step % opts.snapshot_every_steps == 0 and self.is_main:
+                self.save_checkpoint(self.folder.step(self.step))
             if opts.save_every_steps and self.step % opts.save_every_steps == 0 and self.is_main:
                 self.save_checkpoint(self.folder.last)  # a SIGKILL loses at most --save_every_steps steps
         return False
