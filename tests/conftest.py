@@ -20,9 +20,6 @@ def _seed():
 @pytest.fixture
 def tiny_opts():
     """Options of configs/tiny.yaml (the test-size models of the paper's code paths)."""
-    from endoufm.options import GROUPS, build_parser, load_config_file, options_from_dict
+    from data_fixtures import tiny_options
 
-    parser = build_parser(GROUPS.keys())
-    values = load_config_file(os.path.join(ROOT, "configs", "tiny.yaml"), parser)
-    values.pop("__other__")
-    return options_from_dict(values)
+    return tiny_options()

@@ -1,4 +1,4 @@
-"""Tiny dataset folders for the data tests (written into tmp_path)."""
+"""Tiny dataset folders for the data tests (written into tmp_path), and the tiny config's options."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ import numpy as np
 
 from endoufm.datasets.scared import LAYOUT_PRESETS, template_fields
 from endoufm.datasets.splits import SplitLine
-from endoufm.options import options_from_dict
+from endoufm.options import GROUPS, build_parser, load_config_file, options_from_dict
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def frame_colour(frame: int) -> Tuple[int, int, int]:
@@ -92,3 +94,11 @@ def opts_for(**values):
     base = dict(height=64, width=96, lambda_mes=0.0, num_workers=0)
     base.update(values)
     return options_from_dict(base)
+
+
+def tiny_options():
+    """The options of configs/tiny.yaml (the test-size models of the paper's code paths), every other option at
+    its default; a fresh namespace each call."""
+    values = load_config_file(os.path.join(ROOT, "configs", "tiny.yaml"), build_parser(GROUPS.keys()))
+    values.pop("__other__")
+    return options_from_dict(values)

@@ -17,12 +17,11 @@ _spec.loader.exec_module(predict_script)
 
 @pytest.fixture(scope="module")
 def tiny_weights(tmp_path_factory):
-    from endoufm.checkpoints import build_seeded, save_networks
-    from endoufm.options import GROUPS, build_parser, load_config_file, options_from_dict
+    from data_fixtures import tiny_options
 
-    values = load_config_file(os.path.join(ROOT, "configs", "tiny.yaml"), build_parser(GROUPS.keys()))
-    values.pop("__other__")
-    opts = options_from_dict(values)
+    from endoufm.checkpoints import build_seeded, save_networks
+
+    opts = tiny_options()
     torch.manual_seed(0)
     nets = build_seeded(opts, ("depth", "decomposition"))
     return save_networks(str(tmp_path_factory.mktemp("w") / "weights_0"), nets, opts)

@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from data_fixtures import tiny_options
 from test_trainer import small_opts
 
 from benchmarks import step_trajectory as st
@@ -38,12 +39,7 @@ def _same(a, b) -> bool:
 
 @pytest.fixture(scope="module")
 def run(synthetic, tmp_path_factory):
-    from endoufm.options import GROUPS, build_parser, load_config_file, options_from_dict
-
-    parser = build_parser(GROUPS.keys())
-    values = load_config_file(os.path.join(ROOT, "configs", "tiny.yaml"), parser)
-    values.pop("__other__")
-    opts = small_opts(options_from_dict(values), synthetic, tmp_path_factory.mktemp("trajectory_run"),
+    opts = small_opts(tiny_options(), synthetic, tmp_path_factory.mktemp("trajectory_run"),
                       lambda_mes=0.0, num_epochs=1, batch_size=1, max_steps=4, snapshot_every_steps=2)
     Trainer(opts).train()
     return os.path.join(opts.log_dir, opts.model_name)
