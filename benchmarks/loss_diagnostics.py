@@ -20,6 +20,10 @@ it reports, averaged over the test samples (target + its two neighbours, no augm
   the loss rewards the depth's relief once the motion is right (a run of ``train_with_true_poses.py``, whose
   pose net is untrained, reads its ``pred/*`` from that pose net; docs/training.md, "The depth under the true
   motion");
+- ``pose_signal`` (with ``--true_motion_rows``): ``static/total`` − ``true_motion/total``, how much lower the
+  training loss is under the true motion than under none, with the network's depth, decomposition and Φ_L; about
+  0 means no gradient tells the pose net (or, through the warp, the depth) what the motion is (``--snapshots``
+  reads it from step 0 on: docs/training.md, "No pose signal at the start");
 - ``*/raw_warp``: the raw frames' warp error pe(I_0, warp(I_f)) (masked mean over sources, no decomposition);
   ``*/decomp_warp``: pe(I_0, warp(R_f)·warp(S_f)) (the decomposition without Φ_L); ``*/ms_no_phi``: L_ms with
   ΔS = 0; ``*/phi_abs``: mean |ΔS|; ``*/min_reproj``: the ``photometric`` selection criterion;
@@ -265,13 +269,15 @@ def epoch_diagnostics(folder: str, data: str, splits: str, gt, args) -> Dict[str
             rec.setdefault(k, []).append(v)
     row = {k: float(np.mean(v)) for k, v in rec.items()}
     row["abs_rel"] = float(evaluator.finish().summary()["abs_rel"])
+    if "true_motion/total" in row:  # > 0: the loss prefers the true motion to none, under the network's depth
+        row["pose_signal"] = row["static/total"] - row["true_motion/total"]
     return row
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     data, splits = data_and_splits(args)
-    models, names, error = selected_weights(args.run, args.epochs)
+    models, names, error = selected_weights(args.run, args.epochs, args.snapshots)
     if error:
         print(error, file=sys.stderr)
         return 2

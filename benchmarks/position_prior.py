@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     data, splits = data_and_splits(args)
     gt_file = os.path.join(splits, "gt_depths.npz")
-    models, names, error = selected_weights(args.run, args.epochs)
+    models, names, error = selected_weights(args.run, args.epochs, args.snapshots)
     if error:
         print(error, file=sys.stderr)
         return 2

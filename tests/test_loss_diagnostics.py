@@ -108,3 +108,39 @@ class _OneSample:
         import torch
 
         return {("color", 0, 0): torch.zeros(3, 4, 5)}
+
+
+def test_snapshots_need_step_folders_and_exclude_epochs(tmp_path, capsys):
+    run = tmp_path / "run"
+    (run / "models" / "weights_0").mkdir(parents=True)
+    assert ld.main(["--run", str(run), "--data", str(tmp_path), "--snapshots"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no step_S folders" in err[0] and "--snapshot_every_steps" in err[0]
+    (run / "models" / "step_0").mkdir()
+    assert ld.main(["--run", str(run), "--data", str(tmp_path), "--snapshots", "--epochs", "0"]) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+def test_snapshots_report_the_pose_signal_from_the_initialisation(tmp_path):
+    import json
+
+    from data_fixtures import tiny_options
+    from test_trainer import small_opts
+
+    from endoufm.datasets.synthetic import make_synthetic_dataset
+    from endoufm.training.trainer import Trainer
+
+    synthetic = make_synthetic_dataset(str(tmp_path / "data"), num_sequences=1, frames_per_sequence=8, height=64,
+                                       width=80, seed=5)
+    opts = small_opts(tiny_options(), synthetic, tmp_path, lambda_mes=0.0, num_epochs=1, batch_size=1,
+                      max_steps=2, snapshot_every_steps=1)
+    Trainer(opts).train()
+    out = tmp_path / "diag.json"
+    assert ld.main(["--run", os.path.join(opts.log_dir, opts.model_name), "--data", synthetic["data_path"], "--splits",
+                    synthetic["split_dir"], "--snapshots",
+                    "--true_motion_rows", "--grad_batches", "1", "--output_json", str(out)]) == 0
+    rows = json.load(open(out))
+    assert list(rows) == ["step_0", "step_1", "step_2"]
+    for row in rows.values():
+        assert abs(row["pose_signal"] - (row["static/total"] - row["true_motion/total"])) < 1e-12
+    assert rows["step_0"]["pred/total"] != rows["step_2"]["pred/total"]  # the steps changed the networks

@@ -37,20 +37,31 @@ def _same(a, b) -> bool:
     return all(torch.equal(a[n][k], b[n][k]) for n in a for k in a[n])
 
 
+def _run_opts(synthetic, folder):
+    return small_opts(tiny_options(), synthetic, folder, lambda_mes=0.0, num_epochs=1, batch_size=1, max_steps=4,
+                      snapshot_every_steps=2)
+
+
 @pytest.fixture(scope="module")
 def run(synthetic, tmp_path_factory):
-    opts = small_opts(tiny_options(), synthetic, tmp_path_factory.mktemp("trajectory_run"),
-                      lambda_mes=0.0, num_epochs=1, batch_size=1, max_steps=4, snapshot_every_steps=2)
+    opts = _run_opts(synthetic, tmp_path_factory.mktemp("trajectory_run"))
     Trainer(opts).train()
     return os.path.join(opts.log_dir, opts.model_name)
 
 
-def test_snapshots_are_the_state_after_their_step(run):
+def test_snapshots_are_the_state_after_their_step(run, synthetic, tmp_path):
     models = os.path.join(run, "models")
-    assert step_folders(models) == ["step_2", "step_4"]
-    last, four, two = (_tensors(os.path.join(models, n)) for n in ("weights_last", "step_4", "step_2"))
+    assert step_folders(models) == ["step_0", "step_2", "step_4"]
+    last, four, two, zero = (_tensors(os.path.join(models, n)) for n in ("weights_last", "step_4", "step_2",
+                                                                           "step_0"))
     assert _same(four, last)  # the run stopped after step 4: weights_last is that state
     assert not _same(two, four)  # two more steps changed it
+    assert not _same(zero, two)
+    # step_0 is the state before any step: that of a trainer built with the same options, not trained
+    fresh = Trainer(_run_opts(synthetic, tmp_path))
+    for name in NETWORK_NAMES:
+        state = fresh.nets[name].state_dict()
+        assert all(torch.equal(zero[name][k], state[k].cpu()) for k in zero[name])
 
 
 def _cli(script, *args):
@@ -66,7 +77,7 @@ def test_the_trajectory_reports_what_the_evaluation_scripts_report(run, syntheti
     summary = str(tmp_path / "trajectory.json")
     assert st.main(["--run", run, "--pose_split", pose_split, "--output_json", summary]) == 0
     rows = json.load(open(summary))["steps"]
-    assert list(rows) == ["step_2", "step_4"]
+    assert list(rows) == ["step_0", "step_2", "step_4"]
     for name in rows:
         folder = os.path.join(run, "models", name)
         depth_json, pose_json, pred = (str(tmp_path / f"{name}_{k}") for k in ("depth.json", "pose.json", "pred.npz"))

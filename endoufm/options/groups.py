@@ -259,8 +259,9 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                         "SIGINT always save at the step they arrive)")
     g.add_argument("--snapshot_every_steps", type=int, default=0,
                    help="also keep models/step_<N> (a complete weights folder, as weights_N) every N optimiser "
-                        "steps, never pruned: the learning curve inside an epoch, e.g. of a run shorter than one "
-                        "(benchmarks/step_trajectory.py evaluates them; 0: none)")
+                        "steps, and models/step_0 (the initialisation) at the start of a run, never pruned: the learning "
+                        "curve inside an epoch, e.g. of a run shorter than one (benchmarks/step_trajectory.py "
+                        "evaluates them; 0: none)")
     g.add_argument("--keep_last_n", type=int, default=0,
                    help="keep only the newest N weights_N folders (0: all); the one models/best.json names is "
                         "never deleted, nor weights_last")

@@ -9,7 +9,8 @@
         models/
             weights_N/                 the checkpoint after epoch N (checkpoints.save_networks' format)
             weights_last/              the latest state, with training_state.pth (what --resume continues)
-            step_S/                    the checkpoint after optimiser step S (--snapshot_every_steps)
+            step_S/                    the checkpoint after optimiser step S (--snapshot_every_steps;
+                                       step_0: the initialisation, before the first step)
             weights_last.old/          only after a save killed between its two renames (io.atomic_folder)
             best.json                  the epoch selected on the val split ({"epoch", "weights", "criterion",
                                        "value"}), written after the checkpoint it names

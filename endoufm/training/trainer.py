@@ -183,6 +183,8 @@ class Trainer:
         opts = self.opts
         start = time.time()
         done = False
+        if opts.snapshot_every_steps and self.step == 0 and self.is_main:
+            self.save_checkpoint(self.folder.step(0))  # the initialisation: the learning curve's first point
         for epoch in range(self.epoch, opts.num_epochs):
             self.epoch = epoch
             self.model.opts = options_for_epoch(opts, epoch)  # the step's (and this epoch's val) options
