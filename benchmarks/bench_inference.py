@@ -1,6 +1,6 @@
 """Depth-network inference latency/throughput (plain Depth Anything vs EndoUFM unmerged vs merged) and FLOPs.
 
-    python benchmarks/bench_inference.py --config configs/endoufm_scared.yaml --device cpu --batch_size 1 \
+    python benchmarks/bench_inference.py --config configs/endoufm_scared.yaml --device cpu --batch_size 1 \\
         --iters 40 --output_json bench_inference_cpu.json
 
 Variants, all at the config's resolution (``--height``/``--width``, e.g. 256×320 → a 16×20 token grid),

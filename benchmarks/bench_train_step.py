@@ -1,6 +1,6 @@
 """Time and peak memory of full EndoUFM training steps, this project's optimisations off vs on.
 
-    python benchmarks/bench_train_step.py --config configs/endoufm_scared.yaml --batch_size 1 --steps 2 \
+    python benchmarks/bench_train_step.py --config configs/endoufm_scared.yaml --batch_size 1 --steps 2 \\
         --warmup 1 --device cpu --output_json bench_train_cpu.json
 
 Both paths run in one invocation, each in its own freshly spawned process (clean peak memory), on the same

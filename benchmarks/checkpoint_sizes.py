@@ -1,6 +1,6 @@
 """Disk use and save time of the run's checkpoint folders at a config (docs/training.md, "Checkpoints and disk use").
 
-    python benchmarks/checkpoint_sizes.py --config configs/endoufm_scared.yaml --out_dir /tmp/sizes \
+    python benchmarks/checkpoint_sizes.py --config configs/endoufm_scared.yaml --out_dir /tmp/sizes \\
         --output_json checkpoint_sizes.json
 
 Builds the config's four networks (random weights: sizes do not depend on the values), names the three

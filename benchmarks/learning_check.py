@@ -18,7 +18,7 @@ split), so a run that learns and then degrades shows it. Options after ``--`` go
     python benchmarks/learning_check.py [--steps 450] [--max_ratio 0.8] [--output_json FILE]
     python benchmarks/learning_check.py --data ../shared/data/scenes/lit_seed11 --steps 500 -- --lambda_mes 0
     # the recipe that keeps its depth there (docs/training.md, "Learning that lasts"):
-    python benchmarks/learning_check.py --data ../shared/data/scenes/lit_seed11 --steps 800 -- --lambda_mes 0 \
+    python benchmarks/learning_check.py --data ../shared/data/scenes/lit_seed11 --steps 800 -- --lambda_mes 0 \\
         --lr_milestones 20 --lambda_gc 0.1 --gc_start_epoch 20
     python benchmarks/learning_check.py --eval_run runs/NAME --data ../shared/data/scenes/lit_seed11  # no training
 

@@ -6,7 +6,7 @@
 The demo trains 40 steps, inside its first epoch, so ``benchmarks/learning_check.py`` (one row per epoch) sees one
 point; this sees one per snapshot::
 
-    python train.py --config configs/tiny_standin.yaml --data_path D --split D/splits --eval_split D/splits \
+    python train.py --config configs/tiny_standin.yaml --data_path D --split D/splits --eval_split D/splits \\
         --max_steps 80 --num_epochs 1000 --snapshot_every_steps 10 --log_dir runs --model_name curve
     python benchmarks/step_trajectory.py --run runs/curve --pose_split D/splits/test_files_sequence1.txt
 

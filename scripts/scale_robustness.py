@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Encoder-feature drift of depth checkpoints under interpolation resizing and centre cropping.
 
-    python scripts/scale_robustness.py --weights runs/lora_seed314/models/weights_23 \
-        runs/endoufm_scared_seed314/models/weights_25 --labels LoRA RVLoRA \
+    python scripts/scale_robustness.py --weights runs/lora_seed314/models/weights_23 \\
+        runs/endoufm_scared_seed314/models/weights_25 --labels LoRA RVLoRA \\
         --frames FRAMES_DIR --output_json drift.json --plot drift.png
 
 For every frame and scale s, the mean-pooled tapped ViT features of the frame and of its variants

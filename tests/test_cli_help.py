@@ -44,6 +44,7 @@ EXPECTED_GROUPS = {
     "benchmarks/selection_criteria.py": [],
     "benchmarks/position_prior.py": [],
     "benchmarks/step_trajectory.py": [],
+    "benchmarks/pose_supervised.py": [],
     "benchmarks/content_probe.py": [],
     "benchmarks/train_with_true_poses.py": TRAINING,
 }
@@ -93,6 +94,10 @@ def test_help_is_fast_lists_its_own_groups_and_formats_defaults_once(script):
     assert "(default: None)" not in flat
     assert not re.search(r"\(default: [^()]*\) \(default:", flat), "a default is stated twice"
     assert "--help" in text and "usage:" in text
+    # a command of the docstring continued with a backslash keeps it: "\\" in the source, as a lone backslash
+    # before the line break would join the two lines
+    description = text[:text.index("\noptions:\n")]
+    assert not re.search(r"\S {4,}--\w", description), f"{script}: a command line of its docstring lost its '\\'"
 
 
 def test_evaluation_help_shows_no_training_options():

@@ -40,7 +40,8 @@ import numpy as np
 
 from .synthetic import HEIGHT_PERIOD_MM, LOOK_DOWN, SurfaceScene, first_hit, periodic_lookup, rot_x, rot_z
 
-__all__ = ["SOURCE_OCTAVES", "SourceDomain", "SourceViews", "render_source_views"]
+__all__ = ["SOURCE_OCTAVES", "SourceDomain", "SourceViews", "render_source_views", "source_scene", "view_camera",
+           "scene_rays", "render_rays"]
 
 SOURCE_OCTAVES = ((220.0, 0.35), (90.0, 0.28), (35.0, 0.12))
 """(wavelength mm, RMS slope) of the source surfaces' heightfield: broad hills, no fine folds."""
@@ -98,7 +99,7 @@ def _hue_rotation(angle: float, saturation: float) -> np.ndarray:
     return (grey + saturation * (np.eye(3) - grey)) @ rotation
 
 
-def _source_scene(rng: np.random.Generator, domain: SourceDomain) -> SurfaceScene:
+def source_scene(rng: np.random.Generator, domain: SourceDomain) -> SurfaceScene:
     """A scene with the source surfaces and the hue-rotated, desaturated texture."""
     scene = SurfaceScene.random(rng, texel_mm=0.25 * 320.0 / domain.width, octaves=domain.octaves)
     colour = _hue_rotation(np.deg2rad(rng.uniform(*domain.hue_rotation_deg)), rng.uniform(*domain.saturation))
@@ -106,16 +107,15 @@ def _source_scene(rng: np.random.Generator, domain: SourceDomain) -> SurfaceScen
     return scene
 
 
-def _view(rng: np.random.Generator, scene: SurfaceScene, domain: SourceDomain
-          ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(camera origin in the scene, scene-frame ray directions n×3 with camera-depth parameter, light: a unit
-    direction (distant light) or a 4-vector (point light position, reference distance mm)) of one random view."""
+def view_camera(rng: np.random.Generator, scene: SurfaceScene, domain: SourceDomain
+                ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(camera origin in the scene (mm), camera-to-scene rotation R 3×3, intrinsics K 3×3 (pixels), light: a unit
+    direction (distant light) or a 4-vector (point light position, reference distance mm)) of one random view.
+    A scene point is ``origin + z · R · K⁻¹[u, v, 1]`` at camera depth z."""
     h, w = domain.height, domain.width
     K = np.array([[rng.uniform(*domain.fx) * w, 0, (0.5 + rng.uniform(-1, 1) * domain.principal_jitter) * w],
                   [0, rng.uniform(*domain.fy) * h, (0.5 + rng.uniform(-1, 1) * domain.principal_jitter) * h],
                   [0, 0, 1]])
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T
     xy = rng.uniform(0, HEIGHT_PERIOD_MM, 2)
     ground = float(periodic_lookup(scene.height, xy[:1].astype(np.float32), xy[1:].astype(np.float32),
                                    scene.height_texel_mm)[0])
@@ -130,10 +130,24 @@ def _view(rng: np.random.Generator, scene: SurfaceScene, domain: SourceDomain
         angle = rng.uniform(0, 2 * np.pi)
         offset = R @ np.array([np.cos(angle), np.sin(angle), 0.0]) * rng.uniform(*domain.point_light_offset_mm)
         light = np.append(origin + offset, (origin[2] - ground) * rng.uniform(*domain.point_light_reach))
-    return origin, (rays @ R.T).astype(np.float32), light.astype(np.float32)
+    return origin, R, K, light.astype(np.float32)
 
 
-def _render(scene: SurfaceScene, origin: np.ndarray, d: np.ndarray, light: np.ndarray, ambient: float,
+def scene_rays(K: np.ndarray, R: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Scene-frame ray directions ``(H·W)×3`` float32 of a camera (``R · K⁻¹[u, v, 1]``: camera-depth parameter)."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T
+    return (rays @ R.T).astype(np.float32)
+
+
+def _view(rng: np.random.Generator, scene: SurfaceScene, domain: SourceDomain
+          ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(camera origin, scene-frame rays n×3, light) of one random view (:func:`view_camera`)."""
+    origin, R, K, light = view_camera(rng, scene, domain)
+    return origin, scene_rays(K, R, domain.height, domain.width), light
+
+
+def render_rays(scene: SurfaceScene, origin: np.ndarray, d: np.ndarray, light: np.ndarray, ambient: float,
             rng: np.random.Generator, noise_std: float) -> Tuple[np.ndarray, ...]:
     """(image n×3, depth n, reflectance n×3, shading n) in [0, 1] / mm for one view's rays."""
     depth, found = first_hit(scene, origin, d)
@@ -178,9 +192,10 @@ def render_source_views(domain: SourceDomain, num_views: int, seed: int,
     for i in range(num_views):
         if i % domain.views_per_scene == 0:
             rng = np.random.default_rng([int(seed), 7, i // domain.views_per_scene])
-            scene = _source_scene(rng, domain)
+            scene = source_scene(rng, domain)
         origin, d, light = _view(rng, scene, domain)
-        image, z, refl, shade = _render(scene, origin, d, light, rng.uniform(*domain.ambient), rng, domain.noise_std)
+        ambient = rng.uniform(*domain.ambient)
+        image, z, refl, shade = render_rays(scene, origin, d, light, ambient, rng, domain.noise_std)
         images[i], reflectance[i] = u8(image).reshape(h, w, 3), u8(refl).reshape(h, w, 3)
         shading[i], depth[i] = u8(shade).reshape(h, w), z.reshape(h, w)
         if progress and (i + 1) % 200 == 0:

@@ -455,8 +455,6 @@ class Trainer:
         if self.is_main:
             print(f"resumed from {folder}: epoch {self.epoch}, step {self.step}")
 
-    # --------------------------------------------------------------------------------------- reliability
-
     def _prepare_run_folder(self) -> None:
         """A new run (no ``--resume``) refuses a run folder that holds a run, unless ``--overwrite``, which
         deletes that folder first (only if it looks like a run folder: it has ``opts.json``)."""
