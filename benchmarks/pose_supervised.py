@@ -119,17 +119,21 @@ def pose_loss(rot_pred, trans_pred, rot, trans, rotation_weight: float):
     return ((1 - cos) + 0.3 * length + rotation_weight * rotation).mean()
 
 
+def moved_points(points, rot, trans):
+    """``points`` (B×M×3) under the motion ``(rot, trans)`` (axis-angle, translation B×3): ``R·X + t``."""
+    from endoufm import geometry
+
+    T = geometry.transformation_from_parameters(rot[:, None], trans[:, None])
+    return points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+
+
 def augment_points(points, K, rot, trans, flip, swap, width: int):
     """The first view's points (B×M×3, its camera) and K (B×3×3) for the augmented pair of :func:`augment`
     (``rot``, ``trans``: the motion before augmentation): a swap starts from the second camera (``T·X``), a flip
     mirrors x and the principal point (``cx → W − 1 − cx``)."""
     import torch
 
-    from endoufm import geometry
-
-    T = geometry.transformation_from_parameters(rot[:, None], trans[:, None])
-    moved = points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-    points = torch.where(swap[:, None, None], moved, points)
+    points = torch.where(swap[:, None, None], moved_points(points, rot, trans), points)
     points = torch.where(flip[:, None, None], points * torch.tensor(MIRROR), points)
     K_flip = K.clone()
     K_flip[:, 0, 2] = width - 1 - K[:, 0, 2]
@@ -139,11 +143,7 @@ def augment_points(points, K, rot, trans, flip, swap, width: int):
 def pixel_motion(points, K, rot, trans):
     """Pixel positions (B×M×2) of ``points`` (B×M×3, the input-first camera) in the other camera under the
     motion ``(rot, trans)`` (the pose net's ``T_{0→1}``)."""
-    from endoufm import geometry
-
-    T = geometry.transformation_from_parameters(rot[:, None], trans[:, None])
-    X = points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-    p = X @ K.transpose(1, 2)
+    p = moved_points(points, rot, trans) @ K.transpose(1, 2)
     return p[..., :2] / p[..., 2:].clamp(min=1e-6)
 
 

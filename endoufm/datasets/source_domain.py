@@ -41,7 +41,7 @@ import numpy as np
 from .synthetic import HEIGHT_PERIOD_MM, LOOK_DOWN, SurfaceScene, first_hit, periodic_lookup, rot_x, rot_z
 
 __all__ = ["SOURCE_OCTAVES", "SourceDomain", "SourceViews", "render_source_views", "source_scene", "view_camera",
-           "scene_rays", "render_rays"]
+           "scene_rays", "render_rays", "rotation_about", "to_uint8"]
 
 SOURCE_OCTAVES = ((220.0, 0.35), (90.0, 0.28), (35.0, 0.12))
 """(wavelength mm, RMS slope) of the source surfaces' heightfield: broad hills, no fine folds."""
@@ -90,11 +90,20 @@ class SourceViews:
         return int(self.images.shape[0])
 
 
+def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues: the 3×3 rotation by ``angle`` (rad) about the unit ``axis``."""
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def to_uint8(x: np.ndarray) -> np.ndarray:
+    """[0, 1] values → uint8 (clipped, rounded)."""
+    return np.round(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
 def _hue_rotation(angle: float, saturation: float) -> np.ndarray:
     """3×3 colour matrix: rotation by ``angle`` (rad) about the grey axis, then saturation scaled."""
-    axis = np.ones(3) / np.sqrt(3.0)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+    rotation = rotation_about(np.ones(3) / np.sqrt(3.0), angle)
     grey = np.full((3, 3), 1.0 / 3.0)
     return (grey + saturation * (np.eye(3) - grey)) @ rotation
 
@@ -185,9 +194,6 @@ def render_source_views(domain: SourceDomain, num_views: int, seed: int,
     shading = np.zeros((num_views, h, w), np.uint8)
     depth = np.zeros((num_views, h, w), np.float32)
 
-    def u8(x: np.ndarray) -> np.ndarray:
-        return np.round(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
-
     rng, scene = None, None
     for i in range(num_views):
         if i % domain.views_per_scene == 0:
@@ -196,8 +202,8 @@ def render_source_views(domain: SourceDomain, num_views: int, seed: int,
         origin, d, light = _view(rng, scene, domain)
         ambient = rng.uniform(*domain.ambient)
         image, z, refl, shade = render_rays(scene, origin, d, light, ambient, rng, domain.noise_std)
-        images[i], reflectance[i] = u8(image).reshape(h, w, 3), u8(refl).reshape(h, w, 3)
-        shading[i], depth[i] = u8(shade).reshape(h, w), z.reshape(h, w)
+        images[i], reflectance[i] = to_uint8(image).reshape(h, w, 3), to_uint8(refl).reshape(h, w, 3)
+        shading[i], depth[i] = to_uint8(shade).reshape(h, w), z.reshape(h, w)
         if progress and (i + 1) % 200 == 0:
             progress(f"rendered {i + 1}/{num_views} source views ({time.time() - start:.0f} s)")
     return SourceViews(images, depth, reflectance, shading, seconds=time.time() - start)

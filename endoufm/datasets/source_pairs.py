@@ -15,7 +15,15 @@ from typing import Any, Dict, Tuple
 
 import numpy as np
 
-from .source_domain import SourceDomain, render_rays, scene_rays, source_scene, view_camera
+from .source_domain import (
+    SourceDomain,
+    render_rays,
+    rotation_about,
+    scene_rays,
+    source_scene,
+    to_uint8,
+    view_camera,
+)
 
 __all__ = ["SourceMotion", "SourcePairs", "render_source_pairs"]
 
@@ -53,12 +61,6 @@ class SourcePairs:
         return int(self.first.shape[0])
 
 
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues: rotation by ``angle`` (rad) about the unit ``axis``."""
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
-
-
 def _pose(R: np.ndarray, origin: np.ndarray) -> np.ndarray:
     C = np.eye(4)
     C[:3, :3], C[:3, 3] = R, origin
@@ -84,14 +86,14 @@ def render_source_pairs(domain: SourceDomain, motion: SourceMotion, num_pairs: i
         direction = rng.normal(size=3) * np.array([1.0, 1.0, motion.forward_share])
         t = direction / np.linalg.norm(direction) * rng.uniform(*motion.translation_mm)
         axis = rng.normal(size=3)
-        dR = _rotation(axis / np.linalg.norm(axis), np.deg2rad(rng.uniform(*motion.rotation_deg)))
+        dR = rotation_about(axis / np.linalg.norm(axis), np.deg2rad(rng.uniform(*motion.rotation_deg)))
         C1, C2 = _pose(R, origin), _pose(R @ dR, origin + R @ t)
         ambient = rng.uniform(*domain.ambient)
         views = []
         for C in (C1, C2):
             rays = scene_rays(K, C[:3, :3], h, w)
             views.append(render_rays(scene, C[:3, 3].astype(np.float32), rays, light, ambient, rng, domain.noise_std))
-        first[i] = np.round(views[0][0] * 255.0).reshape(h, w, 3)
-        second[i] = np.round(views[1][0] * 255.0).reshape(h, w, 3)
+        first[i] = to_uint8(views[0][0]).reshape(h, w, 3)
+        second[i] = to_uint8(views[1][0]).reshape(h, w, 3)
         motions[i], Ks[i], depth[i] = np.linalg.inv(C2) @ C1, K, views[0][1].reshape(h, w)
     return SourcePairs(first, second, motions, Ks, depth, seconds=time.time() - start)
