@@ -11,14 +11,10 @@ a test (docs/training.md, "The pose net at the demo's learning rate")::
     python benchmarks/pose_supervised.py --pairs 2000 --steps 2000 --learning_rates 1e-3 1e-4 \\
         --output_json pose_supervised.json --save_dir pose_supervised
 
-Loss per pair, on the pose net's ``T_{0→1}`` for the input ``[first, second]``: ``1 − cos(t̂, t)`` (the
-translation's direction) + 0.3·``|log‖t̂‖ − log‖t‖|`` (its length) + ``--rotation_weight``·``‖r̂ − r‖₁ / 0.02``
-(axis-angle, radians; 0.02 rad ≈ 1.1°, the demo's rotation per frame); or, with ``--loss flow``, the mean
-pixel distance between where the predicted and the true motion move ``--flow_points`` pixels of the first view
-(its true depth and K): what the warp of training needs, whichever mix of rotation and translation makes it.
-The true translation (and depth) is taken ×``--translation_scale`` (mm → about the units of the stand-in
-depth network's first depth). Augmented as ``train.py`` augments: a horizontal flip (the motion mirrored,
-``F·T·F``) and the pair in either order (the inverse motion). Reported every ``--eval_every`` steps on the
+The losses (``--loss motion``: direction, log length and axis-angle terms; ``--loss flow``: the pixel motion
+under the first view's true depth), the units (``--translation_scale``) and the augmentation are
+``endoufm.training.pose_standin``'s, which also makes the shipped pose stand-in
+(``scripts/pretrain_pose_standin.py``: this training at one learning rate). Reported every ``--eval_every`` steps on the
 held-out pairs (the first ``--val_fraction``), in evaluation mode: the median cosine of the predicted and the
 true translation directions, the median rotation error (degrees) beside that of predicting no rotation, the
 median flow error (pixels) beside that of predicting no motion, and the training loss. ``--pairs_cache F.npz``
@@ -31,7 +27,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from typing import Dict, List
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -39,9 +34,6 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from endoufm.io.atomic import write_json  # noqa: E402
-
-MIRROR = (-1.0, 1.0, 1.0)
-"""A horizontal flip mirrors x: translation ``F·t``, axis-angle ``−F·r`` (an axial vector), F = diag(MIRROR)."""
 
 
 def parse_args(argv) -> argparse.Namespace:
@@ -79,141 +71,15 @@ def parse_args(argv) -> argparse.Namespace:
     return args
 
 
-def axis_angle(R):
-    """Axis-angle vectors ``N×3`` (radians) of rotations ``N×3×3`` (numpy; angles below π)."""
-    import numpy as np
-
-    angle = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
-    s = np.sin(angle)
-    factor = np.where(s > 1e-9, angle / (2.0 * np.where(s > 1e-9, s, 1.0)), 0.5)
-    return w * factor[:, None]
-
-
-def augment(first, second, rot, trans, flip, swap):
-    """The batch as ``train.py`` sees it: ``flip`` (B bool) mirrors both views and the motion; ``swap`` (B bool)
-    feeds ``[second, first]`` with the inverse motion. Returns (a, b, rot, trans) for the pose net's ``T_{0→1}``
-    on ``[a, b]``."""
-    import torch
-
-    from endoufm import geometry
-
-    F = torch.tensor(MIRROR)
-    f4 = flip[:, None, None, None]
-    first, second = torch.where(f4, first.flip(3), first), torch.where(f4, second.flip(3), second)
-    rot = torch.where(flip[:, None], -F * rot, rot)
-    trans = torch.where(flip[:, None], F * trans, trans)
-    inverse = torch.linalg.inv(geometry.transformation_from_parameters(rot[:, None], trans[:, None]))
-    s4 = swap[:, None, None, None]
-    a, b = torch.where(s4, second, first), torch.where(s4, first, second)
-    return a, b, torch.where(swap[:, None], -rot, rot), torch.where(swap[:, None], inverse[:, :3, 3], trans)
-
-
-def pose_loss(rot_pred, trans_pred, rot, trans, rotation_weight: float):
-    """The loss of the module docstring, averaged over the batch."""
-    import torch
-
-    cos = torch.nn.functional.cosine_similarity(trans_pred, trans, dim=1)
-    length = (torch.log(trans_pred.norm(dim=1) + 1e-8) - torch.log(trans.norm(dim=1) + 1e-8)).abs()
-    rotation = (rot_pred - rot).abs().sum(1) / 0.02
-    return ((1 - cos) + 0.3 * length + rotation_weight * rotation).mean()
-
-
-def moved_points(points, rot, trans):
-    """``points`` (B×M×3) under the motion ``(rot, trans)`` (axis-angle, translation B×3): ``R·X + t``."""
-    from endoufm import geometry
-
-    T = geometry.transformation_from_parameters(rot[:, None], trans[:, None])
-    return points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-
-
-def augment_points(points, K, rot, trans, flip, swap, width: int):
-    """The first view's points (B×M×3, its camera) and K (B×3×3) for the augmented pair of :func:`augment`
-    (``rot``, ``trans``: the motion before augmentation): a swap starts from the second camera (``T·X``), a flip
-    mirrors x and the principal point (``cx → W − 1 − cx``)."""
-    import torch
-
-    points = torch.where(swap[:, None, None], moved_points(points, rot, trans), points)
-    points = torch.where(flip[:, None, None], points * torch.tensor(MIRROR), points)
-    K_flip = K.clone()
-    K_flip[:, 0, 2] = width - 1 - K[:, 0, 2]
-    return points, torch.where(flip[:, None, None], K_flip, K)
-
-
-def pixel_motion(points, K, rot, trans):
-    """Pixel positions (B×M×2) of ``points`` (B×M×3, the input-first camera) in the other camera under the
-    motion ``(rot, trans)`` (the pose net's ``T_{0→1}``)."""
-    p = moved_points(points, rot, trans) @ K.transpose(1, 2)
-    return p[..., :2] / p[..., 2:].clamp(min=1e-6)
-
-
-def flow_error(points, K, rot_pred, trans_pred, rot, trans):
-    """Mean pixel distance (per pair, B) between where the predicted and the true motion move the points."""
-    return (pixel_motion(points, K, rot_pred, trans_pred) - pixel_motion(points, K, rot, trans)).norm(dim=-1).mean(1)
-
-
-def held_out_scores(net, first, second, rot, trans, points=None, K=None) -> Dict[str, float]:
-    """Median direction cosine and rotation errors (degrees) on the held-out pairs, evaluation mode."""
-    import math
-
-    import torch
-
-    was_training = net.training
-    net.eval()
-    with torch.no_grad():
-        rot_pred, trans_pred = net(first, second)
-    net.train(was_training)
-    rot_pred, trans_pred = rot_pred.reshape(-1, 3), trans_pred.reshape(-1, 3)
-    cos = torch.nn.functional.cosine_similarity(trans_pred, trans, dim=1)
-    deg = 180.0 / math.pi
-    scores = {"direction_cosine": float(cos.median()),
-              "rotation_error_deg": float((rot_pred - rot).norm(dim=1).median() * deg),
-              "no_rotation_error_deg": float(rot.norm(dim=1).median() * deg)}
-    if points is not None:
-        zero = torch.zeros_like(rot)
-        scores["flow_error_px"] = float(flow_error(points, K, rot_pred, trans_pred, rot, trans).median())
-        scores["no_motion_flow_px"] = float(flow_error(points, K, zero, zero, rot, trans).median())
-    return scores
-
-
 def train_one(args, lr: float, data: Dict) -> List[Dict[str, float]]:
-    """One learning rate: the seeded pose net trained ``--steps`` steps; the held-out rows."""
+    """One learning rate: the seeded pose net trained ``--steps`` steps (``train_pose_on_pairs``); the rows."""
     import torch
 
-    from endoufm.networks.pose import PoseNet
+    from endoufm.training.pose_standin import scores_line, train_pose_on_pairs
 
-    torch.manual_seed(args.seed)
-    net = PoseNet(args.pose_encoder, output_scale=args.pose_output_scale)
-    optimizer = torch.optim.Adam(net.parameters(), lr=lr, betas=(0.9, 0.999))
-    batches = torch.Generator().manual_seed(args.seed + 1)  # the same batches for every learning rate
-    n_val, n = data["n_val"], data["first"].shape[0]
-    rows, start = [], time.time()
-    for step in range(1, args.steps + 1):
-        idx = torch.randint(n_val, n, (args.batch_size,), generator=batches)
-        flip, swap = torch.rand(2, args.batch_size, generator=batches) < 0.5
-        a, b, rot, trans = augment(data["first"][idx], data["second"][idx], data["rot"][idx], data["trans"][idx],
-                                   flip, swap)
-        rot_pred, trans_pred = net(a, b)
-        rot_pred, trans_pred = rot_pred.reshape(-1, 3), trans_pred.reshape(-1, 3)
-        if args.loss == "flow":
-            points, K = augment_points(data["points"][idx], data["K"][idx], data["rot"][idx], data["trans"][idx],
-                                       flip, swap, a.shape[-1])
-            loss = flow_error(points, K, rot_pred, trans_pred, rot, trans).mean()
-        else:
-            loss = pose_loss(rot_pred, trans_pred, rot, trans, args.rotation_weight)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        if step % args.eval_every == 0 or step == args.steps:
-            row = {"learning_rate": lr, "step": step, "train_loss": float(loss.detach())}
-            row.update(held_out_scores(net, *(data[k][:n_val] for k in ("first", "second", "rot", "trans", "points",
-                                                                          "K"))))
-            row["seconds"] = time.time() - start
-            rows.append(row)
-            print(f"lr {lr:g} step {step}: loss {row['train_loss']:.3f}, held-out direction cosine "
-                  f"{row['direction_cosine']:+.3f}, rotation error {row['rotation_error_deg']:.2f}° "
-                  f"(none: {row['no_rotation_error_deg']:.2f}°), flow error {row['flow_error_px']:.2f} px (no motion: "
-                  f"{row['no_motion_flow_px']:.2f} px)", flush=True)
+    net, rows = train_pose_on_pairs(data, args.steps, lr, args.batch_size, args.seed, args.pose_encoder,
+                                    args.pose_output_scale, args.loss, args.rotation_weight, args.eval_every,
+                                    lambda row: print(scores_line(row), flush=True))
     if args.save_dir:
         from endoufm.io.atomic import atomic_write
 
@@ -247,39 +113,15 @@ def rendered_pairs(args):
     return pairs
 
 
-def first_view_points(pairs, count: int, seed: int, scale: float):
-    """``count`` random pixels with depth per pair, back-projected into the first camera: N×count×3 (mm × scale)."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    n, h, w = pairs.depth.shape
-    points = np.zeros((n, count, 3))
-    for i in range(n):
-        valid = np.flatnonzero(np.isfinite(pairs.depth[i]))
-        if valid.size == 0:
-            raise SystemExit(f"pose_supervised: rendered pair {i} has no pixel with depth")
-        pick = rng.choice(valid, count, replace=valid.size < count)
-        v, u = np.divmod(pick, w)
-        rays = np.stack([u, v, np.ones_like(u)], 1).astype(np.float64) @ np.linalg.inv(pairs.K[i]).T
-        points[i] = rays * pairs.depth[i].reshape(-1)[pick, None] * scale
-    return points
-
-
 def load_pairs(args) -> Dict:
-    """The pairs as tensors in the pose net's layout and the loss's units (translations and points × scale)."""
-    import torch
+    """The pairs as tensors in the pose net's layout and the loss's units (``pose_standin.pairs_as_tensors``)."""
+    from endoufm.training.pose_standin import pairs_as_tensors
 
-    pairs = rendered_pairs(args)
-
-    def images(x):
-        return torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255.0
-
-    points = first_view_points(pairs, args.flow_points, args.data_seed, args.translation_scale)
-    return {"first": images(pairs.first), "second": images(pairs.second),
-            "rot": torch.from_numpy(axis_angle(pairs.motion[:, :3, :3])).float(),
-            "trans": torch.from_numpy(pairs.motion[:, :3, 3] * args.translation_scale).float(),
-            "points": torch.from_numpy(points).float(), "K": torch.from_numpy(pairs.K).float(),
-            "n_val": int(args.pairs * args.val_fraction), "seconds": pairs.seconds}
+    try:
+        return pairs_as_tensors(rendered_pairs(args), args.flow_points, args.data_seed, args.translation_scale,
+                                int(args.pairs * args.val_fraction))
+    except ValueError as exc:
+        raise SystemExit(f"pose_supervised: {exc}") from None
 
 
 def main(argv=None) -> int:

@@ -36,10 +36,14 @@ decomp_adapter_blocks: 2
 decomp_res_dsc_blocks: []
 decomp_decoder_train: heads
 sam_input_size: [128, 160]
-# pose: the test-size ResNet, trained from scratch (no stand-in for ImageNet's ResNet-18); its output factor
-# monodepth2's 0.01, not the authors' 0.001 (matched to SCARED's slow camera): the rendered cameras move ~10x
-# farther per frame (docs/paper_vs_code.md, docs/training.md)
+# pose: the test-size ResNet, the whole pose net pretrained on source-domain pairs (the pose stand-in, made by
+# scripts/pretrain_pose_standin.py) and frozen: the paper trains its pose net from ImageNet's ResNet-18, and
+# trained here it stops reading the motion within the demo's steps (docs/paper_vs_code.md, docs/standin.md);
+# --train_pose true trains it. Its output factor monodepth2's 0.01, not the authors' 0.001 (matched to SCARED's
+# slow camera): the rendered cameras move ~10x farther per frame (docs/paper_vs_code.md, docs/training.md)
 pose_encoder: tiny
+pose_ckpt: pretrained/standin_pose_tiny.pth
+train_pose: false
 pose_output_scale: 0.01
 # the paper's loss weights, L_mes on (SLIC label maps stand in for SAM's automatic masks in the demo)
 lambda_ms: 1.0

@@ -35,6 +35,7 @@ EXPECTED_GROUPS = {
     "scripts/prepare_scared.py": [],
     "scripts/scale_robustness.py": [],
     "scripts/pretrain_standin.py": [],
+    "scripts/pretrain_pose_standin.py": [],
     "benchmarks/ablations_miniature.py": [],
     "benchmarks/bench_inference.py": TRAINING + ["inference benchmark"],
     "benchmarks/bench_train_step.py": TRAINING + ["benchmark"],

@@ -1,6 +1,6 @@
-"""Source-domain view pairs (endoufm/datasets/source_pairs.py) and the supervised pose benchmark
-(benchmarks/pose_supervised.py): the recorded motion is the one that maps the first view onto the second, checked
-by warping pixels with the first view's depth and K (the pinhole model written here), flips and swaps included."""
+"""Source-domain view pairs (endoufm/datasets/source_pairs.py) and the supervised pose training
+(endoufm.training.pose_standin, benchmarks/pose_supervised.py): the recorded motion is the one that maps the first
+view onto the second, checked by warping pixels with the first view's depth and K (the pinhole model written here), flips and swaps included."""
 
 import json
 
@@ -12,6 +12,7 @@ import torch
 from benchmarks import pose_supervised
 from endoufm.datasets.source_domain import SourceDomain
 from endoufm.datasets.source_pairs import SourceMotion, render_source_pairs
+from endoufm.training import pose_standin
 
 H, W = 64, 80
 
@@ -58,7 +59,7 @@ def test_pairs_are_deterministic_per_seed(pairs):
 def test_axis_angle_inverts_rodrigues(pairs):
     from endoufm import geometry
 
-    r = pose_supervised.axis_angle(pairs.motion[:, :3, :3])
+    r = pose_standin.axis_angle(pairs.motion[:, :3, :3])
     R = geometry.rot_from_axisangle(torch.from_numpy(r)[:, None].float())[:, :3, :3].numpy()
     assert np.allclose(R, pairs.motion[:, :3, :3], atol=1e-5)
     assert np.all(np.linalg.norm(r, axis=1) <= np.deg2rad(2.5) + 1e-6)
@@ -69,13 +70,13 @@ def test_the_augmented_motion_maps_the_augmented_views(pairs):
     the motion is the inverse."""
     from endoufm import geometry
 
-    r = torch.from_numpy(pose_supervised.axis_angle(pairs.motion[:, :3, :3])).float()
+    r = torch.from_numpy(pose_standin.axis_angle(pairs.motion[:, :3, :3])).float()
     t = torch.from_numpy(pairs.motion[:, :3, 3]).float()
     img = torch.from_numpy(pairs.first).permute(0, 3, 1, 2).float()
     img2 = torch.from_numpy(pairs.second).permute(0, 3, 1, 2).float()
     n = len(pairs)
     flip, swap = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
-    a, b, rf, tf = pose_supervised.augment(img, img2, r, t, flip, swap)
+    a, b, rf, tf = pose_standin.augment(img, img2, r, t, flip, swap)
     T_flip = geometry.transformation_from_parameters(rf[:, None], tf[:, None]).double().numpy()
     for i in range(n):
         K = pairs.K[i].copy()
@@ -84,7 +85,7 @@ def test_the_augmented_motion_maps_the_augmented_views(pairs):
         err, _ = warp_error(first, b[i].permute(1, 2, 0).numpy(), pairs.depth[i][:, ::-1], K, T_flip[i])
         unflipped, _ = warp_error(first, b[i].permute(1, 2, 0).numpy(), pairs.depth[i][:, ::-1], K, pairs.motion[i])
         assert err < 0.03 and err < 0.8 * unflipped, (i, err, unflipped)
-    a, b, rs, ts = pose_supervised.augment(img, img2, r, t, ~flip, ~swap)
+    a, b, rs, ts = pose_standin.augment(img, img2, r, t, ~flip, ~swap)
     assert torch.equal(a, img2) and torch.equal(b, img)
     T_swap = geometry.transformation_from_parameters(rs[:, None], ts[:, None]).double().numpy()
     assert np.allclose(T_swap, np.linalg.inv(pairs.motion), atol=1e-4)
@@ -121,17 +122,17 @@ def project(K, X):
 def test_flow_targets_follow_the_augmentation(pairs):
     """Where the true motion moves the first view's points, computed here with the pinhole model: a flip mirrors
     the pixel (u → W−1−u), a swap moves the second camera's points back to where the first view saw them."""
-    pts = torch.from_numpy(pose_supervised.first_view_points(pairs, 16, 0, 1.0)).float()
+    pts = torch.from_numpy(pose_standin.first_view_points(pairs, 16, 0, 1.0)).float()
     K = torch.from_numpy(pairs.K).float()
-    r = torch.from_numpy(pose_supervised.axis_angle(pairs.motion[:, :3, :3])).float()
+    r = torch.from_numpy(pose_standin.axis_angle(pairs.motion[:, :3, :3])).float()
     t = torch.from_numpy(pairs.motion[:, :3, 3]).float()
     img = torch.zeros(len(pairs), 3, H, W)
     n = len(pairs)
     for flip_on, swap_on in ((False, False), (True, False), (False, True), (True, True)):
         flip, swap = torch.full((n,), flip_on), torch.full((n,), swap_on)
-        _, _, ra, ta = pose_supervised.augment(img, img, r, t, flip, swap)
-        P, Ka = pose_supervised.augment_points(pts, K, r, t, flip, swap, W)
-        got = pose_supervised.pixel_motion(P, Ka, ra, ta).numpy()
+        _, _, ra, ta = pose_standin.augment(img, img, r, t, flip, swap)
+        P, Ka = pose_standin.augment_points(pts, K, r, t, flip, swap, W)
+        got = pose_standin.pixel_motion(P, Ka, ra, ta).numpy()
         for i in range(n):
             X = pts[i].double().numpy()
             Xs = X @ pairs.motion[i][:3, :3].T + pairs.motion[i][:3, 3]
@@ -140,8 +141,8 @@ def test_flow_targets_follow_the_augmentation(pairs):
                 want[:, 0] = W - 1 - want[:, 0]
             assert np.allclose(got[i], want, atol=2e-3), (flip_on, swap_on, i)
         zero = torch.zeros_like(ra)
-        assert torch.all(pose_supervised.flow_error(P, Ka, ra, ta, ra, ta) < 1e-6)
-        assert torch.all(pose_supervised.flow_error(P, Ka, zero, zero, ra, ta) > 0.1)
+        assert torch.all(pose_standin.flow_error(P, Ka, ra, ta, ra, ta) < 1e-6)
+        assert torch.all(pose_standin.flow_error(P, Ka, zero, zero, ra, ta) > 0.1)
 
 
 def test_the_flow_loss_trains_and_the_pairs_cache_is_reused_or_refused(tmp_path, capsys):

@@ -376,12 +376,12 @@ def test_a_depth_stand_in_whose_output_is_constant_is_refused():
 def test_the_same_stand_in_tensors_give_the_same_file_bytes(tmp_path):
     """The SHA-256 standin.json records can be reproduced: the archive inside the file does not carry the
     temporary file's name (which differs with the file name and the process)."""
-    from endoufm.training.standin import _save
+    from endoufm.training.standin import save_state
 
     state = {"a": torch.arange(6.0).reshape(2, 3), "b": torch.ones(4)}
     (tmp_path / "two").mkdir()
-    _save(state, str(tmp_path / "one.pth"))
-    _save(state, str(tmp_path / "two" / "other.pth"))
+    save_state(state, str(tmp_path / "one.pth"))
+    save_state(state, str(tmp_path / "two" / "other.pth"))
     assert _sha256(str(tmp_path / "one.pth")) == _sha256(str(tmp_path / "two" / "other.pth"))
     loaded = torch.load(str(tmp_path / "one.pth"), map_location="cpu", weights_only=True)
     assert set(loaded) == {"a", "b"} and torch.equal(loaded["a"], state["a"])

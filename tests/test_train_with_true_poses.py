@@ -89,3 +89,113 @@ def test_a_bad_true_pose_scale_is_one_error_line():
     for bad in (["--true_pose_scale"], ["--true_pose_scale", "zero"], ["--true_pose_scale", "0"]):
         with pytest.raises(SystemExit, match="--true_pose_scale needs a positive number"):
             twp.main(bad)
+
+
+# --true_motion_form: the true motion without its rotation, or the translation-only motion fitted to its pixel motion
+
+
+def _rotation(axis, degrees) -> np.ndarray:
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    th = np.deg2rad(degrees)
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def _scene(tmp_path, frames=range(1, 5)):
+    """A SCARED-layout folder whose frames see a tilted plane: frame_data (pose, KL in pixels) and scene_points."""
+    from endoufm.datasets.synthetic import _write_tiff_points
+
+    data = str(tmp_path / "scene")
+    h, w = 48, 64
+    K = np.array([[52.0, 0, 32.0], [0, 50.0, 24.0], [0, 0, 1.0]])
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    depth = 40.0 + 0.4 * v + 0.1 * u  # a plane, farther towards the bottom and right
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    for k in frames:
+        pose = np.eye(4)
+        pose[:3, :3] = _rotation([0.3, 1.0, 0.2], 1.5 * k)
+        pose[:3, 3] = [2.0 * k, -0.5 * k, 0.3 * k]
+        folder = os.path.join(data, FOLDER, "data")
+        os.makedirs(os.path.join(folder, "frame_data"), exist_ok=True)
+        with open(os.path.join(folder, "frame_data", f"frame_data{k - 1:06d}.json"), "w") as f:
+            import json
+
+            json.dump({"camera-pose": pose.tolist(), "camera-calibration": {"KL": K.tolist(), "DL": [0] * 5}}, f)
+        _write_tiff_points(os.path.join(folder, "scene_points", f"scene_points{k - 1:06d}.tiff"),
+                           (rays * depth[..., None]).astype(np.float32))
+    return data, K, rays * depth[..., None]
+
+
+def _pixels(T, X, K):
+    q = (X @ T[:3, :3].T + T[:3, 3]) @ K.T
+    return q[..., :2] / q[..., 2:]
+
+
+def test_no_rotation_keeps_the_translation_and_drops_the_rotation():
+    from benchmarks.common.motion import motion_in_form
+
+    T = np.eye(4)
+    T[:3, :3] = _rotation([1, 0, 0], 2.0)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    got = motion_in_form(T, "no_rotation")
+    np.testing.assert_array_equal(got[:3, :3], np.eye(3))
+    np.testing.assert_array_equal(got[:3, 3], T[:3, 3])
+    assert motion_in_form(T, "full") is T
+
+
+def test_translation_fit_is_the_least_squares_translation_of_the_pixel_motion(tmp_path):
+    from benchmarks.common.motion import frame_points, translation_fit
+
+    data, K, X = _scene(tmp_path)
+    points, K_read = frame_points(data, FOLDER, 2, stride=1)
+    np.testing.assert_allclose(K_read, K)
+    np.testing.assert_allclose(points.T.reshape(X.shape), X, rtol=1e-5)  # every pixel, the plane's points
+    T = np.eye(4)
+    T[:3, :3] = _rotation([0.2, 1.0, 0.0], 1.5)
+    T[:3, 3] = [1.5, -0.4, 0.8]
+    fit = translation_fit(T, points, K)
+    np.testing.assert_array_equal(fit[:3, :3], np.eye(3))
+
+    def mse(t):
+        M = np.eye(4)
+        M[:3, 3] = t
+        return float(((_pixels(M, X, K) - _pixels(T, X, K)) ** 2).sum(-1).mean())
+
+    best = mse(fit[:3, 3])
+    for step in np.eye(3):  # a minimum: every nudge of the translation moves the pixels farther
+        for sign in (-1.0, 1.0):
+            assert mse(fit[:3, 3] + sign * 1e-3 * step) > best
+    assert best < mse(T[:3, 3])  # better than keeping the true translation without its rotation
+    pure = np.eye(4)
+    pure[:3, 3] = [0.7, 0.2, -0.5]
+    np.testing.assert_allclose(translation_fit(pure, points, K), pure, atol=1e-6)  # no rotation: the truth
+
+
+def test_samples_carry_the_motion_in_the_form_and_a_missing_depth_is_one_error_line(tmp_path, monkeypatch):
+    import pytest
+
+    from benchmarks.common.motion import motion_in_form, true_motion
+
+    data, K, _ = _scene(tmp_path)
+    ds, _ = _dataset(tmp_path, monkeypatch, flip=False)
+    for form in ("no_rotation", "translation_fit"):
+        formed = twp.WithTrueMotion(ds.dataset, data, scale=0.5, form=form)
+        formed.prepare()
+        assert len(formed.fit_errors) == 2 and all(e >= 0 for e in formed.fit_errors)
+        assert all(e < n for e, n in zip(formed.fit_errors, formed.no_motion_errors))
+        for f in (-1, 1):
+            want = motion_in_form(true_motion(data, FOLDER, 2, [f])[f], form, data, FOLDER, 2)
+            want[:3, 3] *= 0.5
+            np.testing.assert_allclose(formed.motion(FOLDER, 2)[f], want, atol=1e-9)
+    os.remove(os.path.join(data, FOLDER, "data", "scene_points", "scene_points000001.tiff"))
+    formed = twp.WithTrueMotion(ds.dataset, data, scale=0.5, form="translation_fit")
+    with pytest.raises(SystemExit, match=r"no scene_points TIFF for dataset1/keyframe1 frame 2 .*translation_fit"):
+        formed.prepare()
+
+
+def test_a_bad_true_motion_form_is_one_error_line():
+    import pytest
+
+    for bad in (["--true_motion_form"], ["--true_motion_form", "half"]):
+        with pytest.raises(SystemExit, match="--true_motion_form needs one of full, no_rotation, translation_fit"):
+            twp.main(bad)

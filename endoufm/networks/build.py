@@ -24,7 +24,7 @@ from .decomposition import DecompositionNet
 from .depth_net import ADAPTER_TARGETS, DepthNet, depth_taps
 from .pose import POSE_PRESETS, PoseNet
 from .pretrained.depth_anything import load_depth_anything_checkpoint
-from .pretrained.resnet import load_resnet_depth_encoder, load_resnet_pose_encoder
+from .pretrained.resnet import load_pose_checkpoint, load_resnet_depth_encoder
 from .pretrained.sam import load_sam_encoder
 from .resnet_depth import INPUT_NORMS, ResNetDepthNet
 from .sam_encoder import SAM_PRESETS, SAMImageEncoder
@@ -177,16 +177,18 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
 
 
 def build_pose_net(opts: argparse.Namespace) -> nn.Module:
-    """PoseNet (``pose_encoder``), the torchvision ResNet-18 checkpoint loaded strictly (``pose_ckpt``;
-    conv1 duplicated and halved). Every parameter trains."""
+    """PoseNet (``pose_encoder``), ``pose_ckpt`` loaded strictly: a torchvision ResNet-18 into the encoder (conv1
+    duplicated and halved) or a whole pose network (the stand-in). Every parameter trains unless ``train_pose``
+    is false (frozen, evaluation mode)."""
     if opts.pose_encoder not in POSE_PRESETS:
         raise ValueError(f"option pose_encoder: {opts.pose_encoder!r} is not one of {sorted(POSE_PRESETS)}")
     norm = getattr(opts, "pose_input_norm", "none")
     if norm not in INPUT_NORMS:
         raise ValueError(f"option pose_input_norm: {norm!r} is not one of {list(INPUT_NORMS)}")
-    net = PoseNet(opts.pose_encoder, input_norm=norm, output_scale=getattr(opts, "pose_output_scale", 0.001))
+    net = PoseNet(opts.pose_encoder, input_norm=norm, output_scale=getattr(opts, "pose_output_scale", 0.001),
+                  frozen=not getattr(opts, "train_pose", True))
     if opts.pose_ckpt:
-        load_resnet_pose_encoder(net, opts.pose_ckpt)
+        load_pose_checkpoint(net, opts.pose_ckpt)
     return freeze_for_training(net)
 
 

@@ -123,14 +123,18 @@ class PoseNet(nn.Module):
     """``PoseNet(a, b)`` on two ``B×3×H×W`` frames in [0, 1] → ``(axisangle B×3, translation B×3)``.
 
     The caller orders the pair (monodepth2: ``[I_f, I_0]`` for f < 0, then invert; ``[I_0, I_f]`` for f > 0).
-    Every parameter trains. ``input_norm``: "none" ([0, 1] frames, IID-SfMLearner / EndoUFM) or "monodepth2"
+    Every parameter trains, unless ``frozen`` (``--train_pose false``): then none does and the network stays in
+    evaluation mode while the others train (its BatchNorm keeps the statistics it was pretrained with; docs/
+    standin.md, "The pose stand-in"). ``input_norm``: "none" ([0, 1] frames, IID-SfMLearner / EndoUFM) or "monodepth2"
     (``(x − 0.45) / 0.225``, monodepth2's ResnetEncoder, for pose files of repositories that keep it).
     ``output_scale``: the decoder's output factor (0.001 IID-/AF-SfMLearner; monodepth2 0.01).
     """
 
     def __init__(self, config: "PoseEncoderConfig | str" = "resnet18", input_norm: str = "none",
-                 output_scale: float = 0.001) -> None:
+                 output_scale: float = 0.001, frozen: bool = False) -> None:
         super().__init__()
+        self.frozen = bool(frozen)
+        self.whole_pretrained = False  # set by pretrained.resnet.load_pose_checkpoint for a whole pose-net file
         normalise_input(torch.zeros(1), input_norm)  # checks the value
         self.input_norm = input_norm
         if isinstance(config, str):
@@ -147,13 +151,18 @@ class PoseNet(nn.Module):
                              f"{tuple(b.shape)}")
         return self.decoder(self.encoder(normalise_input(torch.cat([a, b], dim=1), self.input_norm)))
 
+    def train(self, mode: bool = True) -> "PoseNet":
+        """``nn.Module.train``; a frozen pose net stays in evaluation mode."""
+        return super().train(mode and not self.frozen)
+
     def trainable_parameters(self) -> List[nn.Parameter]:
-        return list(self.parameters())
+        return [] if self.frozen else list(self.parameters())
 
     def pretrained_tensors(self) -> List[torch.Tensor]:
-        """The weights a torchvision ResNet file provides (the encoder's parameters; they all train, and the
-        BatchNorm statistics change in training, so a checkpoint keeps every tensor of this network)."""
-        return list(self.encoder.parameters())
+        """The weights the ``--pose_ckpt`` file provides: the encoder's parameters for a torchvision ResNet file,
+        every parameter for a whole pose network (the stand-in). BatchNorm statistics are not among them (they
+        change in training), so a checkpoint keeps them."""
+        return list(self.parameters()) if self.whole_pretrained else list(self.encoder.parameters())
 
     def set_step(self, step: int) -> None:
         """No phase-dependent tensors."""

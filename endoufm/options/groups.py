@@ -180,7 +180,12 @@ def add_decomposition_options(p: argparse.ArgumentParser) -> None:
 def add_pose_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("pose network")
     g.add_argument("--pose_ckpt", type=str, default=None,
-                   help="torchvision ImageNet resnet18-*.pth for the pose encoder; none = random weights")
+                   help="the pose network's pretrained file: a torchvision ImageNet resnet18-*.pth (the encoder, as "
+                        "the paper) or a whole pose network in the weights_N/pose.pth layout (encoder and decoder; "
+                        "e.g. the stand-in pretrained/standin_pose_tiny.pth, docs/standin.md); none = random weights")
+    g.add_argument("--train_pose", type=parse_bool, default=True,
+                   help="train the pose network (the paper); false = frozen: no parameter trains and it stays in "
+                        "evaluation mode (configs/tiny_standin.yaml with the pose stand-in, docs/paper_vs_code.md)")
     g.add_argument("--pose_encoder", type=str, default="resnet18", choices=["resnet18", "tiny"],
                    help="pose encoder ('tiny' = test-size model)")
     g.add_argument("--pose_input_norm", type=str, default="none", choices=["none", "monodepth2"],

@@ -41,6 +41,7 @@ from ..networks.sam_encoder import SAMImageEncoder
 
 __all__ = ["StandinSettings", "DEPTH_LOSSES", "affine_invariant_loss", "median_mad_loss", "shift_free_loss",
            "pretrain_depth_anything", "pretrain_medsam", "sam_checkpoint_state", "pretrain_standins", "sha256_of",
+           "save_state",
            "STANDIN_MANIFEST"]
 
 STANDIN_MANIFEST = "standin.json"
@@ -282,7 +283,7 @@ def sha256_of(path: str) -> str:
     return h.hexdigest()
 
 
-def _save(state: Dict[str, torch.Tensor], path: str) -> None:
+def save_state(state: Dict[str, torch.Tensor], path: str) -> None:
     """Write ``state`` atomically. Through a file object, so the zip archive's folder is torch's fixed
     ``archive/`` and not the temporary file's name: the same tensors give the same bytes and SHA-256."""
     with atomic_write(path) as tmp, open(tmp, "wb") as f:
@@ -318,7 +319,7 @@ def pretrain_standins(out_dir: str, settings: StandinSettings, names: Dict[str, 
     files = {}
     for key, state in (("depth_anything", depth_net.state_dict()), ("medsam", sam_checkpoint_state(encoder))):
         path = os.path.join(out_dir, names[key])
-        _save(state, path)
+        save_state(state, path)
         files[key] = {"file": names[key], "sha256": sha256_of(path), "bytes": os.path.getsize(path),
                       "tensors": len(state), "parameters": int(sum(v.numel() for v in state.values()))}
     manifest = {"settings": settings.as_dict(), "files": files, "log": log_lines,

@@ -15,7 +15,8 @@ from torch import nn
 
 from .common import load_checkpoint_file, load_strict
 
-__all__ = ["IGNORED_PREFIXES", "expand_conv1", "load_resnet_pose_encoder", "load_resnet_depth_encoder"]
+__all__ = ["IGNORED_PREFIXES", "expand_conv1", "load_resnet_pose_encoder", "load_resnet_depth_encoder",
+           "is_whole_pose_state", "load_pose_checkpoint"]
 
 IGNORED_PREFIXES = ("fc.",)
 
@@ -49,6 +50,30 @@ def load_resnet_pose_encoder(pose: nn.Module, checkpoint: Union[str, Mapping[str
     absent_counters = [k for k in own if k.endswith(".num_batches_tracked") and k not in state]
     load_strict(encoder, state, source, ignore_missing=absent_counters)
     return ignored
+
+
+def is_whole_pose_state(state: Mapping[str, torch.Tensor]) -> bool:
+    """Whether a state dict is a whole ``PoseNet`` (``encoder.*`` and ``decoder.*`` keys: ``weights_N/pose.pth``,
+    the pose stand-in) rather than a torchvision ResNet (``conv1.*``, ``layer1.*`` …)."""
+    return bool(state) and all(k.startswith(("encoder.", "decoder.")) for k in state) and \
+        any(k.startswith("decoder.") for k in state)
+
+
+def load_pose_checkpoint(pose: nn.Module, checkpoint: Union[str, Mapping[str, torch.Tensor]]) -> str:
+    """``--pose_ckpt``: a torchvision ResNet file into the encoder (:func:`load_resnet_pose_encoder`) or a whole
+    pose network (the ``weights_N/pose.pth`` layout, e.g. ``pretrained/standin_pose_tiny.pth``) into encoder and
+    decoder, strictly either way (``*.num_batches_tracked`` may be absent). Returns ``"resnet"`` or ``"whole"``
+    and sets ``pose.whole_pretrained``."""
+    source = checkpoint if isinstance(checkpoint, str) else "pose state dict"
+    state = load_checkpoint_file(checkpoint) if isinstance(checkpoint, str) else checkpoint
+    if not is_whole_pose_state(state):
+        load_resnet_pose_encoder(pose, state, source)
+        pose.whole_pretrained = False
+        return "resnet"
+    absent_counters = [k for k in pose.state_dict() if k.endswith(".num_batches_tracked") and k not in state]
+    load_strict(pose, state, source, ignore_missing=absent_counters)
+    pose.whole_pretrained = True
+    return "whole"
 
 
 def load_resnet_depth_encoder(depth: nn.Module, checkpoint: Union[str, Mapping[str, torch.Tensor]],
