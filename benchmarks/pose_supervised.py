@@ -73,18 +73,14 @@ def parse_args(argv) -> argparse.Namespace:
 
 def train_one(args, lr: float, data: Dict) -> List[Dict[str, float]]:
     """One learning rate: the seeded pose net trained ``--steps`` steps (``train_pose_on_pairs``); the rows."""
-    import torch
-
     from endoufm.training.pose_standin import scores_line, train_pose_on_pairs
+    from endoufm.training.standin import save_state
 
     net, rows = train_pose_on_pairs(data, args.steps, lr, args.batch_size, args.seed, args.pose_encoder,
                                     args.pose_output_scale, args.loss, args.rotation_weight, args.eval_every,
                                     lambda row: print(scores_line(row), flush=True))
     if args.save_dir:
-        from endoufm.io.atomic import atomic_write
-
-        with atomic_write(os.path.join(args.save_dir, f"pose_lr{lr:g}.pth")) as tmp:
-            torch.save(net.state_dict(), tmp)
+        save_state(net.state_dict(), os.path.join(args.save_dir, f"pose_lr{lr:g}.pth"))
     return rows
 
 

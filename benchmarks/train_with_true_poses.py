@@ -35,7 +35,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from benchmarks.common.motion import MOTION_FORMS, motion_in_form, pixel_motion_error, true_motion  # noqa: E402,E501
+from benchmarks.common.motion import (  # noqa: E402
+    MOTION_FORMS,
+    frame_points,
+    motion_in_form,
+    pixel_motion_error,
+    true_motion,
+)
 from endoufm.options import parse_options  # noqa: E402
 
 MIRROR = (-1.0, 1.0, 1.0, 1.0)
@@ -57,12 +63,12 @@ class WithTrueMotion:
         if (folder, frame) not in self.motions:
             import numpy as np
 
-            from benchmarks.common.motion import frame_points
-
             true = true_motion(self.data_path, folder, frame, self.offsets)
-            formed = {f: motion_in_form(T, self.form, self.data_path, folder, frame) for f, T in true.items()}
-            if self.form != "full":
+            if self.form == "full":
+                formed = true
+            else:  # the frame's true points, read once for the fit and for its error
                 points, K = frame_points(self.data_path, folder, frame)
+                formed = {f: motion_in_form(T, self.form, points, K) for f, T in true.items()}
                 self.fit_errors += [pixel_motion_error(formed[f], true[f], points, K) for f in true]
                 self.no_motion_errors += [pixel_motion_error(np.eye(4), true[f], points, K) for f in true]
             self.motions[(folder, frame)] = formed

@@ -73,14 +73,11 @@ def main(argv=None):
     if args.pose_encoder not in POSE_PRESETS:
         raise EndoUFMError(f"option --pose_encoder: {args.pose_encoder!r} is not one of {sorted(POSE_PRESETS)}")
 
-    import torch
-
     from endoufm.datasets.source_domain import SourceDomain
     from endoufm.datasets.source_pairs import SourceMotion, render_source_pairs
     from endoufm.training.pose_standin import PoseStandinSettings, pretrain_pose_standin, scores_line
 
     settings = PoseStandinSettings(**{k: v for k, v in vars(args).items() if k not in ("out", "overwrite")})
-    torch.set_num_threads(args.num_threads)
     pairs = render_source_pairs(SourceDomain(), SourceMotion(), args.pairs, args.data_seed)
     print(f"rendered {len(pairs)} source-domain pairs in {pairs.seconds:.0f} s", flush=True)
     manifest = pretrain_pose_standin(args.out, name, settings, pairs,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from typing import Dict, Iterable, Optional, Sequence, Tuple
@@ -102,3 +103,9 @@ def tiny_options():
     values = load_config_file(os.path.join(ROOT, "configs", "tiny.yaml"), build_parser(GROUPS.keys()))
     values.pop("__other__")
     return options_from_dict(values)
+
+
+def sha256_file(path: str) -> str:
+    """The file's SHA-256 (hex), computed here rather than by the code under test."""
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()

@@ -1,7 +1,6 @@
 """The pose stand-in (docs/standin.md, "The pose stand-in"): the shipped file and its manifest, the strict
 ``--pose_ckpt`` loader for both layouts, ``--train_pose false``, and the script that makes the file."""
 
-import hashlib
 import json
 import os
 import subprocess
@@ -10,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from data_fixtures import sha256_file
 
 from endoufm.checkpoints import network_state
 from endoufm.networks.build import build_networks
@@ -24,16 +24,12 @@ POSE_FILE = os.path.join(PRETRAINED, "standin_pose_tiny.pth")
 CONFIG = os.path.join(ROOT, "configs", "tiny_standin.yaml")
 
 
-def _sha256(path):
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
-
 
 def test_the_shipped_pose_stand_in_matches_its_manifest_and_loads_strictly_as_a_whole_pose_net():
     with open(os.path.join(PRETRAINED, "standin_pose.json")) as f:
         manifest = json.load(f)
     assert manifest["file"]["file"] == os.path.basename(POSE_FILE)
-    assert _sha256(POSE_FILE) == manifest["file"]["sha256"]
+    assert sha256_file(POSE_FILE) == manifest["file"]["sha256"]
     net = PoseNet("tiny", output_scale=manifest["settings"]["pose_output_scale"])
     assert load_pose_checkpoint(net, POSE_FILE) == "whole" and net.whole_pretrained
     state = torch.load(POSE_FILE, map_location="cpu", weights_only=True)
@@ -121,7 +117,7 @@ def test_the_pose_script_writes_a_file_the_loader_accepts_and_refuses_to_replace
     with open(os.path.join(out, "standin_pose.json")) as f:
         manifest = json.load(f)
     path = os.path.join(out, manifest["file"]["file"])
-    assert _sha256(path) == manifest["file"]["sha256"]
+    assert sha256_file(path) == manifest["file"]["sha256"]
     assert load_pose_checkpoint(PoseNet("tiny", output_scale=0.01), path) == "whole"
     assert [r["step"] for r in manifest["log"]] == [3] and np.isfinite(manifest["log"][0]["flow_error_px"])
     again = subprocess.run(cmd, cwd=str(tmp_path), capture_output=True, text=True)

@@ -3,7 +3,6 @@ official loaders and match their checksums; configs/tiny_standin.yaml names them
 with the paper's trainable set; the pretraining script writes files the loaders accept; its loss and its
 source domain are what they say."""
 
-import hashlib
 import json
 import os
 import subprocess
@@ -12,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from data_fixtures import sha256_file
 
 from endoufm.networks.build import build_networks
 from endoufm.networks.depth_anything import load_depth_anything_relative
@@ -28,10 +28,6 @@ DA_FILE = os.path.join(PRETRAINED, "standin_depth_anything_vit_standin.pth")
 SAM_FILE = os.path.join(PRETRAINED, "standin_medsam_vit_standin.pth")
 
 
-def _sha256(path):
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
-
 
 def test_shipped_files_match_the_manifest_checksums():
     with open(os.path.join(PRETRAINED, "standin.json")) as f:
@@ -39,7 +35,7 @@ def test_shipped_files_match_the_manifest_checksums():
     for key, path in (("depth_anything", DA_FILE), ("medsam", SAM_FILE)):
         info = manifest["files"][key]
         assert info["file"] == os.path.basename(path)
-        assert _sha256(path) == info["sha256"], f"{path} differs from the one standin.json records"
+        assert sha256_file(path) == info["sha256"], f"{path} differs from the one standin.json records"
         assert os.path.getsize(path) == info["bytes"]
 
 
@@ -291,7 +287,7 @@ def test_pretraining_script_writes_files_the_loaders_accept(tmp_path):
         manifest = json.load(f)
     da = os.path.join(out, manifest["files"]["depth_anything"]["file"])
     sam = os.path.join(out, manifest["files"]["medsam"]["file"])
-    assert _sha256(da) == manifest["files"]["depth_anything"]["sha256"]
+    assert sha256_file(da) == manifest["files"]["depth_anything"]["sha256"]
     load_depth_anything_relative(da, "tiny", "v1")
     load_sam_encoder(SAMImageEncoder("tiny"), sam)
     assert manifest["settings"]["domain"]["octaves"] and manifest["log"] and manifest["seconds"]["total"] > 0
@@ -382,6 +378,6 @@ def test_the_same_stand_in_tensors_give_the_same_file_bytes(tmp_path):
     (tmp_path / "two").mkdir()
     save_state(state, str(tmp_path / "one.pth"))
     save_state(state, str(tmp_path / "two" / "other.pth"))
-    assert _sha256(str(tmp_path / "one.pth")) == _sha256(str(tmp_path / "two" / "other.pth"))
+    assert sha256_file(str(tmp_path / "one.pth")) == sha256_file(str(tmp_path / "two" / "other.pth"))
     loaded = torch.load(str(tmp_path / "one.pth"), map_location="cpu", weights_only=True)
     assert set(loaded) == {"a", "b"} and torch.equal(loaded["a"], state["a"])

@@ -174,7 +174,7 @@ def test_translation_fit_is_the_least_squares_translation_of_the_pixel_motion(tm
 def test_samples_carry_the_motion_in_the_form_and_a_missing_depth_is_one_error_line(tmp_path, monkeypatch):
     import pytest
 
-    from benchmarks.common.motion import motion_in_form, true_motion
+    from benchmarks.common.motion import frame_points, motion_in_form, true_motion
 
     data, K, _ = _scene(tmp_path)
     ds, _ = _dataset(tmp_path, monkeypatch, flip=False)
@@ -184,7 +184,7 @@ def test_samples_carry_the_motion_in_the_form_and_a_missing_depth_is_one_error_l
         assert len(formed.fit_errors) == 2 and all(e >= 0 for e in formed.fit_errors)
         assert all(e < n for e, n in zip(formed.fit_errors, formed.no_motion_errors))
         for f in (-1, 1):
-            want = motion_in_form(true_motion(data, FOLDER, 2, [f])[f], form, data, FOLDER, 2)
+            want = motion_in_form(true_motion(data, FOLDER, 2, [f])[f], form, *frame_points(data, FOLDER, 2))
             want[:3, 3] *= 0.5
             np.testing.assert_allclose(formed.motion(FOLDER, 2)[f], want, atol=1e-9)
     os.remove(os.path.join(data, FOLDER, "data", "scene_points", "scene_points000001.tiff"))

@@ -68,15 +68,19 @@ def frame_points(data_path: str, folder: str, frame: int, stride: int = 4):
     return (np.linalg.inv(K) @ pixels) * z[keep], K
 
 
+def project(K, R, t, points):
+    """Pixels (2×M) of ``points`` (3×M, camera frame) moved by ``R·X + t`` and projected by ``K``; numpy arrays or
+    torch tensors alike."""
+    q = K @ (R @ points + t.reshape(3, 1))
+    return q[:2] / q[2:]
+
+
 def pixel_motion_error(T_a, T_b, points, K) -> float:
     """Mean pixel distance between where ``T_a`` and ``T_b`` (4×4) move ``points`` (3×M, camera frame), ``K``."""
     import numpy as np
 
-    def project(T):
-        q = K @ (T[:3, :3] @ points + T[:3, 3:4])
-        return q[:2] / q[2:]
-
-    return float(np.linalg.norm(project(T_a) - project(T_b), axis=0).mean())
+    moved = [project(K, T[:3, :3], T[:3, 3], points) for T in (T_a, T_b)]
+    return float(np.linalg.norm(moved[0] - moved[1], axis=0).mean())
 
 
 def translation_fit(T, points, K):
@@ -88,19 +92,14 @@ def translation_fit(T, points, K):
 
     X, Kt = torch.from_numpy(np.asarray(points, np.float64)), torch.from_numpy(np.asarray(K, np.float64))
     Tt = torch.from_numpy(np.asarray(T, np.float64))
-
-    def project(R, t):
-        q = Kt @ (R @ X + t[:, None])
-        return q[:2] / q[2:]
-
-    target = project(Tt[:3, :3], Tt[:3, 3])
+    target = project(Kt, Tt[:3, :3], Tt[:3, 3], X)
     identity = torch.eye(3, dtype=torch.float64)
     t = Tt[:3, 3].clone().requires_grad_(True)
     optimiser = torch.optim.LBFGS([t], max_iter=100, line_search_fn="strong_wolfe")
 
     def closure():
         optimiser.zero_grad()
-        loss = ((project(identity, t) - target) ** 2).sum(0).mean()
+        loss = ((project(Kt, identity, t, X) - target) ** 2).sum(0).mean()
         loss.backward()
         return loss
 
@@ -115,9 +114,9 @@ MOTION_FORMS = ("full", "no_rotation", "translation_fit")
 translation-only motion fitted to the true motion's pixel motion."""
 
 
-def motion_in_form(T, form: str, data_path: str = "", folder: str = "", frame: int = 0):
-    """``T`` (4×4, mm) in the ``form`` of :data:`MOTION_FORMS` (``translation_fit`` reads the frame's true
-    points: :func:`frame_points`)."""
+def motion_in_form(T, form: str, points=None, K=None):
+    """``T`` (4×4, mm) in the ``form`` of :data:`MOTION_FORMS`; ``translation_fit`` needs the target frame's true
+    ``points`` and ``K`` (:func:`frame_points`)."""
     import numpy as np
 
     if form == "full":
@@ -127,5 +126,5 @@ def motion_in_form(T, form: str, data_path: str = "", folder: str = "", frame: i
         out[:3, 3] = T[:3, 3]
         return out
     if form == "translation_fit":
-        return translation_fit(T, *frame_points(data_path, folder, frame))
+        return translation_fit(T, points, K)
     raise ValueError(f"motion form {form!r} is not one of {MOTION_FORMS}")
