@@ -6,7 +6,7 @@ stand-in; it records each run's trainable parameter count and time. docs/experim
 miniature") has the table this wrote and how to read it.
 
     python scripts/demo.py --out demo --steps 1      # once: the demo's data (or any SCARED-layout folder)
-    python benchmarks/ablations_miniature.py --data demo/data --steps 40 --seeds 1 2 \\
+    python benchmarks/ablations_miniature.py --data demo/data --seeds 1 2 \\
         --output_json ablations_miniature.json [--rows endoufm lora rank2 ...] [--num_threads 2] \\
         [--table_md table.md]
     python benchmarks/ablations_miniature.py --data demo/data --output_json ablations_miniature.json \\
@@ -111,10 +111,16 @@ def markdown_table(results: dict) -> str:
 
 def parse_args(argv=None) -> argparse.Namespace:
     from endoufm.options import new_parser
+    from scripts.demo import RECIPES  # the demo's schedule (torch-free)
 
+    demo = RECIPES["standin"]
     p = new_parser(__doc__)
     p.add_argument("--data", required=True, help="SCARED-layout dataset with splits/ (train, val, test, gt_depths)")
-    p.add_argument("--steps", type=int, default=40, help="training steps per run (the demo's)")
+    p.add_argument("--steps", type=int, default=demo["steps"], help="training steps per run (default: the demo's)")
+    p.add_argument("--lr_milestones", type=int, nargs="*", default=demo["lr_milestones"],
+                   help="train.py's --lr_milestones (default: the demo's; none: the config's)")
+    p.add_argument("--selection_metric", default=demo["selection_metric"],
+                   help="train.py's --selection_metric (default: the demo's)")
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="training seeds (train.py --seed)")
     p.add_argument("--rows", nargs="+", default=None, help="rows to run (default: all)")
     p.add_argument("--out", default="/tmp/ablations_miniature", help="folder for the run folders")
@@ -142,15 +148,24 @@ def trainable_parameters(weights: str) -> int:
     return int(sum(p.numel() for net in nets.values() for p in net.trainable_parameters()))
 
 
-def run_one(args, name: str, extra: List[str], seed: int) -> dict:
+def train_argv(args, extra: List[str], model: str, seed: int) -> List[str]:
+    """``train.py``'s options for one run: ``CONFIG`` with the row's overlay ``extra``, ``--steps`` steps, the
+    schedule's ``--lr_milestones`` (epochs of the data; none: the config's) and ``--selection_metric``, into
+    ``<--out>/<model>``."""
     data = os.path.abspath(args.data)
     split = os.path.join(data, "splits")
+    milestones = ["--lr_milestones", *map(str, args.lr_milestones)] if args.lr_milestones else []
+    return ["--config", CONFIG, *extra, "--data_path", data, "--split", split, "--eval_split", split,
+            "--log_dir", os.path.abspath(args.out), "--model_name", model, "--max_steps", str(args.steps),
+            "--num_epochs", "1000", *milestones, "--selection_metric", args.selection_metric,
+            "--seed", str(seed), "--num_threads", str(args.num_threads), "--overwrite"]
+
+
+def run_one(args, name: str, extra: List[str], seed: int) -> dict:
     model = f"{name}_seed{seed}"
     runs = os.path.abspath(args.out)
     start = time.time()
-    cmd = [sys.executable, "train.py", "--config", CONFIG, *extra, "--data_path", data, "--split", split,
-           "--eval_split", split, "--log_dir", runs, "--model_name", model, "--max_steps", str(args.steps),
-           "--num_epochs", "1000", "--seed", str(seed), "--num_threads", str(args.num_threads), "--overwrite"]
+    cmd = [sys.executable, "train.py", *train_argv(args, extra, model, seed)]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if out.returncode:
         raise SystemExit(f"ablations_miniature: training failed: {' '.join(cmd)}\n{out.stderr[-3000:]}")
@@ -158,7 +173,9 @@ def run_one(args, name: str, extra: List[str], seed: int) -> dict:
     from endoufm.training.run_folder import best_weights_folder  # torch-free, but after parsing
 
     models = os.path.join(runs, model, "models")
-    result = {"row": name, "seed": seed, "options": extra, "steps": args.steps, "train_seconds": round(seconds, 1)}
+    result = {"row": name, "seed": seed, "options": extra, "steps": args.steps,
+              "lr_milestones": args.lr_milestones, "selection_metric": args.selection_metric,
+              "train_seconds": round(seconds, 1)}
     for key, folder in (("last", os.path.join(models, "weights_last")),
                         ("selected", best_weights_folder(os.path.join(runs, model)))):
         js = os.path.join(runs, f"{model}_{key}.json")
@@ -180,11 +197,19 @@ def main(argv=None) -> int:
     unknown = [n for n in names if n not in table]
     if unknown:
         raise SystemExit(f"ablations_miniature: unknown row(s) {unknown}; rows: {', '.join(table)}")
-    results = {"config": CONFIG, "data": os.path.abspath(args.data), "steps": args.steps, "runs": [],
+    results = {"config": CONFIG, "data": os.path.abspath(args.data), "steps": args.steps,
+               "lr_milestones": args.lr_milestones or [], "selection_metric": args.selection_metric, "runs": [],
                "zero_shot": {}}
     if os.path.isfile(args.output_json):
         with open(args.output_json) as f:
             results = json.load(f)
+        # files written before these keys: the config's milestones, the default selection
+        held = (results.get("steps"), results.get("lr_milestones") or [], results.get("selection_metric", "auto"))
+        asked = (args.steps, args.lr_milestones or [], args.selection_metric)
+        if names and held != asked:
+            raise SystemExit(f"ablations_miniature: {args.output_json} holds runs of --steps {held[0]} "
+                             f"--lr_milestones {held[1]} --selection_metric {held[2]}, not {asked[0]} {asked[1]} "
+                             f"{asked[2]}: name another --output_json")
     split = os.path.join(os.path.abspath(args.data), "splits")
     for alignment in ("median", "lstsq"):
         if alignment not in results["zero_shot"]:

@@ -3,8 +3,8 @@
 --snapshot_every_steps N``), depth and pose. A diagnostic, not a unit test (docs/training.md, "What the demo's
 40 steps sample").
 
-The demo trains 40 steps, inside its first epoch, so ``benchmarks/learning_check.py`` (one row per epoch) sees one
-point; this sees one per snapshot::
+The demo trains two epochs (78 steps), so ``benchmarks/learning_check.py`` (one row per epoch) sees two points; this
+sees one per snapshot::
 
     python train.py --config configs/tiny_standin.yaml --data_path D --split D/splits --eval_split D/splits \\
         --max_steps 80 --num_epochs 1000 --snapshot_every_steps 10 --log_dir runs --model_name curve

@@ -10,15 +10,15 @@ paper's regime"):
    models of ``pretrained/`` (``scripts/pretrain_standin.py``, docs/standin.md: pretrained on a source domain
    unlike these frames) frozen; RVLoRA + Res-DSC + the disparity heads, the decomposition's adapters and
    heads and Φ_L training; the pose stand-in (``scripts/pretrain_pose_standin.py``) frozen; the paper's
-   losses with L_mes;
+   losses with L_mes; two epochs of the data (78 steps), lr ×0.1 after the first;
 4. evaluate depth (``evaluate_depth.py``) of the zero-shot Depth Anything stand-in (``--baseline
    depth_anything``; median scaling, and least-squares scale-and-shift), of the epoch the validation split
-   selected (``models/best.json``) and of the last weights, and pose (``evaluate_pose.py``) of the selected
-   weights; print the numbers, each labelled, and the verdict (selected and last ≤ 0.85 × the zero-shot
-   AbsRel with median scaling, the paper's protocol) beside the constant-depth level (a map with no relief:
-   the stand-in's median-scaled zero-shot is above it, so read the check with it), and write
-   ``<out>/summary.md`` (metrics tables,
-   montages of a few frames, the trajectory plot): open it first.
+   selected (``models/best.json``, by the val frames' photometric error) and of the last weights, and pose
+   (``evaluate_pose.py``) of the selected weights; print the numbers, each labelled, and the verdict (selected
+   and last ≤ 0.85 × the zero-shot AbsRel with median scaling, the paper's protocol) beside the constant-depth
+   level (a map with no relief: the stand-in's median-scaled zero-shot is above it, so read the check with
+   it), and write ``<out>/summary.md`` (metrics tables, montages of a few frames, the trajectory plot): open
+   it first.
 
 ``--recipe random`` runs the previous releases' demo instead: ``configs/tiny.yaml`` with random weights and
 the whole depth network trained at lr 3e-4 (no pretrained features for adapters to adapt), compared with the
@@ -67,10 +67,14 @@ def run(cmd, quiet: bool = False, stage: str = "") -> None:
 
 
 RECIPES = {
-    # the paper's regime on the shipped stand-ins (docs/standin.md); schedule and lr from the config
+    # the paper's regime on the shipped stand-ins (docs/standin.md), lr from the config; two epochs of the demo
+    # data (39 steps each) with the paper's one x0.1 decay after the first, the epoch chosen by the val frames'
+    # photometric error (docs/training.md, "The demo's schedule and selection": at a constant 1e-3 the depth
+    # broke down by step 80, and the default criterion preferred the first epoch, on the data seeds they were
+    # chosen on)
     # --baseline_size: the zero-shot stand-in's input, as it was pretrained (pretrained/standin.json)
-    "standin": {"config": "configs/tiny_standin.yaml", "model": "tiny_standin", "steps": 40, "extra": [],
-                "baseline": ["--baseline_size", "112"]},
+    "standin": {"config": "configs/tiny_standin.yaml", "model": "tiny_standin", "steps": 78, "lr_milestones": [1],
+                "selection_metric": "photometric", "extra": [], "baseline": ["--baseline_size", "112"]},
     # the previous releases' demo: random weights, so the whole depth network trains (docs/training.md)
     "random": {"config": "configs/tiny.yaml", "model": "tiny", "steps": 450, "lr_milestones": [7],
                "extra": ["--train_depth_encoder", "true", "--train_dpt", "true", "--learning_rate", "3e-4",
@@ -90,7 +94,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--recipe", default="standin", choices=sorted(RECIPES),
                    help="standin: configs/tiny_standin.yaml on the shipped stand-ins (the paper's regime); random: "
                         "configs/tiny.yaml, random weights, the whole depth network trained")
-    p.add_argument("--steps", type=int, default=None, help="training steps (default: standin 40, random 450)")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: standin 78, random 450)")
     p.add_argument("--sequences", type=int, default=4, help="synthetic sequences (the last one is the test one)")
     p.add_argument("--frames", type=int, default=60, help="frames per synthetic sequence")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic data")
@@ -99,8 +103,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--num_threads", type=int, default=0,
                    help="torch CPU threads of every step (train.py's --num_threads; 0 = torch's default)")
     p.add_argument("--lr_milestones", type=int, nargs="+", default=None,
-                   help="train.py's --lr_milestones (default: the config's for standin; 7 for random, where at "
-                        "a constant 3e-4 the depth formed by epoch 6 and then degraded, docs/training.md)")
+                   help="train.py's --lr_milestones (default: 1 for standin, the decay after the first of its two "
+                        "epochs; 7 for random, where at a constant 3e-4 the depth formed by epoch 6 and then "
+                        "degraded, docs/training.md)")
     p.add_argument("--visualize_every", type=int, default=5,
                    help="pictures of every N-th test frame (evaluate_depth.py --visualize_every)")
     args = unify_booleans(p).parse_args(argv)
@@ -181,9 +186,11 @@ def train(args: argparse.Namespace, out: str, common: list):
         weights = {"weights_init": os.path.join(out, "weights_init")}
         save_networks(weights["weights_init"], build_seeded(opts, NETWORK_NAMES), opts)
     epochs = 1000  # --max_steps ends the run
-    milestones = ["--lr_milestones", *map(str, args.lr_milestones)] if args.lr_milestones else []
+    schedule = ["--lr_milestones", *map(str, args.lr_milestones)] if args.lr_milestones else []
+    selection = RECIPES[args.recipe].get("selection_metric")
+    schedule += ["--selection_metric", selection] if selection else []
     run([sys.executable, "train.py", *common, "--log_dir", runs, "--model_name", model, "--max_steps",
-         str(args.steps), "--num_epochs", str(epochs), *milestones,
+         str(args.steps), "--num_epochs", str(epochs), *schedule,
          "--overwrite"],  # a rerun starts afresh
         stage="3 training")
     return os.path.join(runs, model), weights

@@ -1,6 +1,8 @@
 """benchmarks/ablations_miniature.py: every row is a valid change of configs/tiny_standin.yaml that does what its
 name says (the options are parsed as train.py parses them; no training here)."""
 
+import pytest
+
 from benchmarks import ablations_miniature as ablations
 from endoufm.networks.build import build_networks
 from endoufm.options import parse_options
@@ -64,3 +66,22 @@ def test_markdown_table_means_over_seeds_and_ratio_to_endoufm():
     # lora: mean last (0.12 + 0.15) / 2 = 0.135; / EndoUFM's 0.090 = 1.50; mean selected 0.12
     assert lora[1:] == ["0.120", "0.150", "0.135", "1.50", "0.120", "900", "100"]
     assert "0.340 (median)" in lines[-1] and "0.075 (lstsq)" in lines[-1]
+
+
+def test_runs_take_the_demos_schedule_and_a_results_file_of_another_is_refused(tmp_path):
+    from scripts.demo import RECIPES
+
+    args = ablations.parse_args(["--data", str(tmp_path), "--output_json", str(tmp_path / "r.json")])
+    demo = RECIPES["standin"]
+    assert (args.steps, args.lr_milestones, args.selection_metric) == (
+        demo["steps"], demo["lr_milestones"], demo["selection_metric"]) == (78, [1], "photometric")
+    argv = ablations.train_argv(args, ["--lambda_mes", "0"], "m", 3)
+    opts = parse_options(argv)  # as train.py parses it
+    assert (opts.max_steps, opts.lr_milestones, opts.selection_metric, opts.seed, opts.lambda_mes) == (
+        78, [1], "photometric", 3, 0.0)
+    none = ablations.parse_args(["--data", str(tmp_path), "--output_json", "x", "--lr_milestones"])
+    assert parse_options(ablations.train_argv(none, [], "m", 1)).lr_milestones == _opts([]).lr_milestones == [2]
+    (tmp_path / "r.json").write_text('{"steps": 40, "runs": [], "zero_shot": {}}')
+    with pytest.raises(SystemExit, match=r"r.json holds runs of --steps 40 --lr_milestones \[\] --selection_metric "
+                                         r"auto, not 78 \[1\] photometric"):
+        ablations.main(["--data", str(tmp_path), "--output_json", str(tmp_path / "r.json"), "--rows", "endoufm"])

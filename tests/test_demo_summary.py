@@ -62,3 +62,27 @@ def test_demo_verdict_compares_selected_and_last_with_the_median_scaled_zero_sho
     random = {"weights_init": {"abs_rel": 0.2}, "weights_5": {"abs_rel": 0.1}, "weights_last": {"abs_rel": 0.17}}
     assert not demo.verdict(argparse.Namespace(recipe="random"), random, "weights_5")["passed"]
     assert "FAILS" in demo.verdict_line(demo.verdict(argparse.Namespace(recipe="random"), random, "weights_5"))
+
+
+def test_demo_trains_two_epochs_with_the_decay_after_the_first_and_the_photometric_selection(tmp_path, monkeypatch):
+    """The demo's training command, as train.py parses it: the schedule and selection of docs/training.md ("The
+    demo's schedule and selection"), and an explicit --lr_milestones / --steps replacing the recipe's."""
+    from endoufm.options import parse_options
+
+    demo = _demo()
+    commands = []
+    monkeypatch.setattr(demo, "run", lambda cmd, **kw: commands.append(cmd))
+
+    def train_opts(argv):
+        commands.clear()
+        demo.train(demo.parse_args(argv), str(tmp_path), ["--config", "configs/tiny_standin.yaml"])
+        (cmd,) = commands
+        assert cmd[1] == "train.py"
+        return parse_options(cmd[2:])
+
+    opts = train_opts([])
+    # 2 epochs of the demo data's 156 training frames at batch 4 (39 steps each), x0.1 after the first
+    assert (opts.max_steps, opts.lr_milestones, opts.scheduler_gamma, opts.batch_size) == (78, [1], 0.1, 4)
+    assert opts.selection_metric == "photometric" and opts.learning_rate == 1e-3
+    opts = train_opts(["--steps", "20", "--lr_milestones", "3"])
+    assert (opts.max_steps, opts.lr_milestones, opts.selection_metric) == (20, [3], "photometric")
