@@ -37,37 +37,27 @@ from endoufm.io.atomic import write_json  # noqa: E402
 
 
 def parse_args(argv) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--pairs", type=int, default=2000, help="source-domain pairs rendered (held-out ones included)")
-    p.add_argument("--val_fraction", type=float, default=0.1, help="share of the pairs held out")
-    p.add_argument("--data_seed", type=int, default=0, help="seed of the rendered pairs")
-    p.add_argument("--seed", type=int, default=0, help="seed of the pose net's initialisation and the batches")
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--batch_size", type=int, default=8)
+    from endoufm.options import (
+        OptionsError,
+        add_pose_pretraining_options,
+        check_pose_pretraining_options,
+        new_parser,
+    )
+
+    p = new_parser(__doc__)
+    add_pose_pretraining_options(p, steps=2000, loss="motion", eval_every=200)
     p.add_argument("--learning_rates", type=float, nargs="+", default=[1e-3, 1e-4])
-    p.add_argument("--pose_encoder", default="tiny", help="PoseNet preset (configs/tiny_standin.yaml: tiny)")
-    p.add_argument("--pose_output_scale", type=float, default=0.01,
-                   help="the pose decoder's output factor (configs/tiny_standin.yaml: 0.01)")
-    p.add_argument("--translation_scale", type=float, default=0.003,
-                   help="the true translation (mm) is taken times this")
-    p.add_argument("--loss", choices=["motion", "flow"], default="motion",
-                   help="motion: direction, length and axis-angle terms; flow: the pixel motion the pose makes "
-                        "with the first view's true depth against the true one's")
-    p.add_argument("--rotation_weight", type=float, default=1.0, help="--loss motion: the rotation term's weight")
-    p.add_argument("--flow_points", type=int, default=256, help="--loss flow: pixels per pair (valid depth)")
     p.add_argument("--pairs_cache", default=None,
                    help="an .npz of the rendered pairs: read if it exists (same --pairs and --data_seed), else written")
-    p.add_argument("--eval_every", type=int, default=200)
-    p.add_argument("--num_threads", type=int, default=2)
     p.add_argument("--save_dir", default=None, help="keep each learning rate's last pose net here")
     p.add_argument("--output_json", default=None)
     args = p.parse_args(argv)
-    n_val = int(args.pairs * args.val_fraction)
-    if n_val < 1 or args.pairs - n_val < 1:
-        p.error(f"--pairs {args.pairs} with --val_fraction {args.val_fraction}: needs at least one held-out and "
-                "one training pair")
-    if args.steps < 1 or args.batch_size < 1 or args.eval_every < 1 or min(args.learning_rates) <= 0:
-        p.error("--steps, --batch_size, --eval_every and every --learning_rates must be positive")
+    try:
+        check_pose_pretraining_options(args)
+    except OptionsError as exc:
+        p.error(str(exc))
+    if min(args.learning_rates) <= 0:
+        p.error("option --learning_rates: every value must be positive")
     return args
 
 

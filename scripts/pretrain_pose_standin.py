@@ -23,30 +23,12 @@ if ROOT not in sys.path:
 
 
 def parse_args(argv=None):
-    from endoufm.options import new_parser
+    from endoufm.options import add_pose_pretraining_options, new_parser
 
     p = new_parser(__doc__)
     p.add_argument("--out", required=True, help="folder for the .pth file and standin_pose.json")
-    p.add_argument("--pairs", type=int, default=2000, help="source-domain pairs rendered (held-out ones included)")
-    p.add_argument("--val_fraction", type=float, default=0.1, help="share of the pairs held out (the logged scores)")
-    p.add_argument("--data_seed", type=int, default=0, help="seed of the rendered pairs")
-    p.add_argument("--seed", type=int, default=0, help="seed of the pose net's initialisation and the batches")
-    p.add_argument("--steps", type=int, default=6000)
-    p.add_argument("--batch_size", type=int, default=8)
+    add_pose_pretraining_options(p, steps=6000, loss="flow", eval_every=1000)
     p.add_argument("--learning_rate", type=float, default=1e-4, help="Adam, constant")
-    p.add_argument("--pose_encoder", default="tiny", help="PoseNet preset (configs/tiny_standin.yaml: tiny)")
-    p.add_argument("--pose_output_scale", type=float, default=0.01,
-                   help="the pose decoder's output factor (configs/tiny_standin.yaml: 0.01)")
-    p.add_argument("--translation_scale", type=float, default=0.003,
-                   help="the true translation and depth (mm) are taken times this (about the units of the stand-in "
-                        "depth network's first depth)")
-    p.add_argument("--loss", choices=["flow", "motion"], default="flow",
-                   help="flow: the pixel motion the pose makes under the first view's true depth against the true "
-                        "one's; motion: direction, length and axis-angle terms")
-    p.add_argument("--rotation_weight", type=float, default=1.0, help="--loss motion: the rotation term's weight")
-    p.add_argument("--flow_points", type=int, default=256, help="--loss flow: pixels per pair (valid depth)")
-    p.add_argument("--eval_every", type=int, default=1000, help="held-out scores every N steps (the log)")
-    p.add_argument("--num_threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--overwrite", action="store_true", help="replace an existing pose stand-in in --out")
     return p.parse_args(argv)
 
@@ -54,20 +36,14 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     from endoufm.errors import EndoUFMError  # torch after parsing: --help stays fast
+    from endoufm.options import check_pose_pretraining_options
 
     name = f"standin_pose_{args.pose_encoder}.pth"
     if os.path.exists(os.path.join(args.out, name)) and not args.overwrite:
         raise EndoUFMError(f"{args.out} already holds {name}: give --overwrite to replace it")
-    for option, value in (("--pairs", args.pairs), ("--steps", args.steps), ("--batch_size", args.batch_size),
-                          ("--eval_every", args.eval_every), ("--flow_points", args.flow_points)):
-        if value < 1:
-            raise EndoUFMError(f"option {option}: expected a positive number, got {value}")
-    n_val = int(args.pairs * args.val_fraction)
-    if n_val < 1 or args.pairs - n_val < 1:
-        raise EndoUFMError(f"option --val_fraction: {args.val_fraction} of --pairs {args.pairs} leaves no held-out "
-                           "or no training pair")
-    if not args.learning_rate > 0 or not args.translation_scale > 0:
-        raise EndoUFMError("options --learning_rate and --translation_scale: expected positive numbers")
+    check_pose_pretraining_options(args)
+    if not args.learning_rate > 0:
+        raise EndoUFMError(f"option --learning_rate: expected a positive number, got {args.learning_rate}")
     from endoufm.networks.pose import POSE_PRESETS
 
     if args.pose_encoder not in POSE_PRESETS:

@@ -12,6 +12,7 @@ Options come from three places, later ones winning:
 - ``checks``: ``check_options`` and ``OptionsError``;
 - ``stored``: ``save_options`` / ``load_options`` (``opts.json`` of every run and ``weights_N/``), and which options
   a resume or a comparison of runs ignores;
+- ``pose_pretraining``: the options of supervised pose training on source-domain pairs and their check;
 - ``runtime``: threads and device.
 
 This package imports no torch at module level (every ``--help`` returns at once); this file is its public
@@ -40,6 +41,7 @@ from .parser import (
     parse_options,
     unify_booleans,
 )
+from .pose_pretraining import add_pose_pretraining_options, check_pose_pretraining_options
 from .runtime import apply_num_threads, resolve_device
 from .stored import (
     BOOKKEEPING_OPTIONS,
@@ -61,5 +63,5 @@ __all__ = [
     "BOOKKEEPING_OPTIONS", "EXECUTION_OPTIONS", "RESUME_MAY_CHANGE", "GROUPING_IGNORES",
     "apply_num_threads", "resolve_device",
     "add_evaluate_depth_options", "add_evaluate_pose_options", "add_predict_options", "EVAL_STORED_DATA_KEYS",
-    "CAMERA_PRESETS", "drop_option",
+    "CAMERA_PRESETS", "drop_option", "add_pose_pretraining_options", "check_pose_pretraining_options",
 ]
