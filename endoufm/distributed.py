@@ -1,7 +1,8 @@
 """Distributed training, owned here: the process group (``ProcessGroup``: rank, world size and local rank from
 torchrun's environment, each process's device, ``init_process_group``, barriers, the reductions of the Trainer's
-logged values), the DDP wrapper of a step's model (``data_parallel``), and a BatchNorm that normalises with the
-global batch (``GlobalBatchNorm2d``).
+logged values), the DDP wrapper of a step's model (``data_parallel``), a BatchNorm that normalises with the
+global batch (``GlobalBatchNorm2d``), and the sums over processes that make L_mes that of the global batch
+(``sum_over_processes``, ``max_over_processes``).
 
 PyTorch's ``SyncBatchNorm`` runs on GPUs only. ``GlobalBatchNorm2d`` does the same on any backend (gloo on
 CPU included) with differentiable all-reduces, so N DDP processes compute what one process with the whole
@@ -22,6 +23,22 @@ from torch import nn
 from .options import resolve_device
 
 
+class _AllReduceSum(torch.autograd.Function):
+    """Sum over the processes whose backward sums the gradient over the processes too: what
+    ``torch.distributed.nn.functional.all_reduce`` does, which this torch deprecates (its suggested
+    replacement is a private module)."""
+
+    @staticmethod
+    def forward(ctx, tensor: torch.Tensor) -> torch.Tensor:
+        out = tensor.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return _AllReduceSum.apply(grad)
+
+
 class GlobalBatchNorm2d(nn.BatchNorm2d):
     """``BatchNorm2d`` whose training-mode statistics are those of the batch over all processes.
 
@@ -31,12 +48,10 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce  # inside: needs dist.is_available()
-
         dims = (0, 2, 3)
         count = torch.tensor([float(x.numel() // x.shape[1])], device=x.device)
         dist.all_reduce(count)
-        total = all_reduce(torch.cat([x.sum(dims), (x * x).sum(dims)]))
+        total = _AllReduceSum.apply(torch.cat([x.sum(dims), (x * x).sum(dims)]))
         mean, sq_mean = (total / count).chunk(2)
         var = sq_mean - mean * mean
         if self.track_running_stats and self.running_mean is not None:
@@ -129,6 +144,28 @@ class ProcessGroup:
         gathered: List[Any] = [None] * self.world_size
         dist.all_gather_object(gathered, obj)
         return gathered
+
+
+def in_process_group() -> bool:
+    """Whether this process is one of several of a torchrun launch (an initialised group of more than one)."""
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def sum_over_processes(values: torch.Tensor) -> torch.Tensor:
+    """``values`` summed over the processes, differentiably (the backward all-reduces the gradient, so with
+    DDP's averaging each process's parameters get the gradient of the global sum); as they are for one
+    process. Every process must call it, in the same order (training steps only: ranks differ in validation)."""
+    return _AllReduceSum.apply(values) if in_process_group() else values
+
+
+def max_over_processes(value: int, device: torch.device) -> int:
+    """The largest ``value`` of the processes (``value`` for one process), exchanged on ``device`` (the
+    backend's: CUDA for nccl); the same calling rule."""
+    if not in_process_group():
+        return value
+    t = torch.tensor([value], dtype=torch.int64, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return int(t)
 
 
 def data_parallel(model: nn.Module, device: torch.device, sync_bn: bool, find_unused_parameters: bool

@@ -22,7 +22,7 @@ from typing import Callable, Dict, Mapping, Optional, Sequence, Tuple
 import torch
 import torch.nn.functional as F
 
-from endoufm import geometry
+from endoufm import distributed, geometry
 
 __all__ = [
     "SSIM_C1",
@@ -93,12 +93,23 @@ def photometric_error(pred: torch.Tensor, target: torch.Tensor, ssim_weight: flo
     return ssim_weight * ssim_loss(pred, target).mean(1, keepdim=True) + (1 - ssim_weight) * l1
 
 
+def _over_global_batch(values: torch.Tensor) -> bool:
+    """Whether a batch-pooled loss is pooled over every process's share of the batch: in a DDP training step
+    (grad enabled, ``values`` in the graph, several processes). Then N processes compute what one process
+    with the whole batch would; validation (no grad; ranks hold different val shares) pools its own share."""
+    return torch.is_grad_enabled() and values.requires_grad and distributed.in_process_group()
+
+
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Σ(values·M)/ΣM over the whole batch (``B×1×H×W`` each); 0 when no pixel is valid (ΣM = 0)."""
+    """Σ(values·M)/ΣM over the whole batch (``B×1×H×W`` each; under DDP the global batch, both sums
+    all-reduced: ``_over_global_batch``); 0 when no pixel is valid (ΣM = 0)."""
     if values.shape != mask.shape:
         raise ValueError(f"masked mean: values {tuple(values.shape)} and mask {tuple(mask.shape)} differ")
+    total, count = (values * mask).sum(), mask.sum()
+    if _over_global_batch(values):
+        total, count = distributed.sum_over_processes(torch.stack([total, count.to(total.dtype)])).unbind()
     # M is binary, so clamping the count at 1 only changes the 0/0 case (then the result is 0, not NaN).
-    return (values * mask).sum() / mask.sum().clamp_min(1.0)
+    return total / count.clamp_min(1.0)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -246,6 +257,10 @@ def mask_guided_smoothness(disp: torch.Tensor, image: torch.Tensor, labels: torc
       e_x(p) (e_y(p)) is dropped when p and its right (lower) neighbour have different labels. |M_i|, the
       ``min_pixels`` test and L are unchanged.
 
+    Under torchrun (a DDP training step), M_i and L are those of the global batch — the per-label sums and
+    counts and the largest label all-reduced over the processes (``_over_global_batch``) — so N processes
+    compute what one process with the whole batch would (tested).
+
     Vectorised over labels (``scatter_add`` / ``bincount``): no Python loop over regions.
     """
     if variant not in MES_VARIANTS:
@@ -274,9 +289,14 @@ def mask_guided_smoothness(disp: torch.Tensor, image: torch.Tensor, labels: torc
 
     flat_labels = labels.reshape(-1)
     num_labels = int(flat_labels.max()) + 1
+    global_batch = _over_global_batch(disp)
+    if global_batch:
+        num_labels = distributed.max_over_processes(num_labels, disp.device)
     sums = torch.zeros(num_labels, device=disp.device, dtype=per_pixel.dtype)
     sums = sums.scatter_add(0, flat_labels, per_pixel.reshape(-1))
     counts = torch.bincount(flat_labels, minlength=num_labels).to(per_pixel.dtype)
+    if global_batch:
+        sums, counts = distributed.sum_over_processes(sums), distributed.sum_over_processes(counts)
     keep = counts >= min_pixels
     per_label = torch.where(keep, sums / counts.clamp_min(1.0), torch.zeros_like(sums))
     return per_label.sum() / num_labels

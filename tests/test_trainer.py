@@ -116,6 +116,34 @@ def test_run_folder_checkpoints_and_exact_resume(tiny_opts, synthetic, tmp_path)
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=k)
 
 
+def test_resume_from_a_step_snapshot_continues_exactly(tiny_opts, synthetic, tmp_path):
+    """``--resume models/step_S`` (a ``--snapshot_every_steps`` folder inside an epoch) continues the run from step
+    S as it went on the first time: the same losses step by step and the same last weights."""
+    import copy
+    import shutil
+
+    base = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, snapshot_every_steps=1)
+    full = copy.copy(base)
+    full.model_name = "full"
+    history_full = Trainer(full).train()
+    n = len(history_full)
+    s = n // 2 + 1  # inside the second epoch
+    run = os.path.join(base.log_dir, "full")
+    copied = os.path.join(base.log_dir, "again")
+    shutil.copytree(run, copied)
+    resumed = copy.copy(base)
+    resumed.model_name = "again"
+    resumed.resume = os.path.join(copied, "models", f"step_{s}")
+    history_resumed = Trainer(resumed).train()
+    assert len(history_resumed) == n - s
+    for a, b in zip(history_full[s:], history_resumed):
+        assert a["total"] == pytest.approx(b["total"], rel=1e-5, abs=1e-7)
+    _, nets_full = load_networks(os.path.join(run, "models", "weights_last"), ("depth",))
+    _, nets_res = load_networks(os.path.join(copied, "models", "weights_last"), ("depth",))
+    for (k, a), b in zip(nets_full["depth"].state_dict().items(), nets_res["depth"].state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=k)
+
+
 def test_trainable_only_checkpoint_of_a_run_loads(tiny_opts, synthetic, tmp_path):
     opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, max_steps=1, save_trainable_only=True)
     Trainer(opts).train()
@@ -152,14 +180,13 @@ def test_nonfinite_loss_stops_with_step_and_term(tiny_opts, synthetic, tmp_path,
 
 
 @pytest.mark.slow
-def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
-    opts = small_opts(tiny_opts, synthetic, tmp_path, lambda_mes=0.0, max_steps=2, batch_size=4,
-                      num_epochs=1, save_frequency=100)
-    args = ["--config", os.path.join(ROOT, "configs", "tiny.yaml"), "--data_path", opts.data_path,
+def _one_and_two_processes(config: str, opts, extra) -> dict:
+    """Train ``config`` on the test data as ``<log_dir>/one`` (one process) and ``<log_dir>/two`` (torchrun, 2
+    processes), 2 steps at the global batch 4 on 1 thread each; the logged step losses of each run."""
+    args = ["--config", os.path.join(ROOT, "configs", config), "--data_path", opts.data_path,
             "--split", opts.split, "--eval_split", opts.eval_split, "--height", "64", "--width", "80",
-            "--sam_input_size", "64", "80", "--batch_size", "4", "--max_steps", "2", "--lambda_mes", "0",
-            "--num_epochs", "2", "--save_frequency", "1",
-            "--log_dir", opts.log_dir, "--num_threads", "1", "--num_workers", "0", "--device", "cpu"]
+            "--sam_input_size", "64", "80", "--batch_size", "4", "--max_steps", "2", "--num_epochs", "2",
+            "--log_dir", opts.log_dir, "--num_threads", "1", "--num_workers", "0", "--device", "cpu", *extra]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     train = os.path.join(ROOT, "train.py")
     one = subprocess.run([sys.executable, train, *args, "--model_name", "one"], env=env, cwd=ROOT,
@@ -167,21 +194,33 @@ def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
     assert one.returncode == 0, one.stderr[-3000:]
     two = run_torchrun(2, [train, *args, "--model_name", "two"], env=env, cwd=ROOT)
     assert two.returncode == 0, two.stderr[-3000:]
-    def losses(name):
+    losses = {}
+    for name in ("one", "two"):
         with open(os.path.join(opts.log_dir, name, "losses.jsonl")) as f:
-            return [json.loads(line)["total"] for line in f]
+            losses[name] = [json.loads(line)["total"] for line in f]
+    return losses
 
-    assert losses("one") == pytest.approx(losses("two"), rel=1e-3)
+
+def _update_and_gap(init, one, two):
+    """(‖one − init‖, ‖one − two‖) over the parameters ``one`` trains (networks' state dicts), and their names."""
+    sd0, sd1, sd2 = init.state_dict(), one.state_dict(), two.state_dict()
+    ids = {id(p) for p in one.trainable_parameters()}
+    trained = [k for k, p in one.named_parameters() if id(p) in ids]
+    update = sum(float((sd1[k] - sd0[k]).norm()) ** 2 for k in trained) ** 0.5
+    gap = sum(float((sd1[k] - sd2[k]).norm()) ** 2 for k in trained) ** 0.5
+    return update, gap, trained
+
+
+def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
+    opts = small_opts(tiny_opts, synthetic, tmp_path)
+    losses = _one_and_two_processes("tiny.yaml", opts, ["--lambda_mes", "0", "--save_frequency", "1"])
+    assert losses["one"] == pytest.approx(losses["two"], rel=1e-3)
     names = ("depth", "decomposition", "adjust", "pose")
     _, init = load_networks(os.path.join(opts.log_dir, "one", "models", "weights_0"), names)  # after step 1
     _, one = load_networks(os.path.join(opts.log_dir, "one", "models", "weights_last"), names)
     _, two = load_networks(os.path.join(opts.log_dir, "two", "models", "weights_last"), names)
     for name in names:
-        sd0, sd1, sd2 = init[name].state_dict(), one[name].state_dict(), two[name].state_dict()
-        ids = {id(p) for p in one[name].trainable_parameters()}
-        trained = [k for k, p in one[name].named_parameters() if id(p) in ids]
-        update = sum(float((sd1[k] - sd0[k]).norm()) ** 2 for k in trained) ** 0.5
-        differ = sum(float((sd1[k] - sd2[k]).norm()) ** 2 for k in trained) ** 0.5
+        update, differ, _ = _update_and_gap(init[name], one[name], two[name])
         assert update > 0, f"{name} did not train"
         # Adam normalises every gradient element, which amplifies float noise in tiny gradients: compare the
         # step-2 updates as a whole (pose included: its BatchNorm uses the global batch, GlobalBatchNorm2d).
@@ -189,9 +228,39 @@ def test_ddp_two_processes_equal_one(tiny_opts, synthetic, tmp_path):
         # CPU (< 0.1 % on another); per-rank statistics (--sync_bn false, the bug this guards) give 229 %.
         tolerance = 3e-2 if name == "pose" else 1e-3
         assert differ < tolerance * update, f"{name}: DDP update differs by {differ / update:.2%}"
+        sd1, sd2 = one[name].state_dict(), two[name].state_dict()
         for k in sd1:
             if "running" in k:
                 torch.testing.assert_close(sd1[k], sd2[k], rtol=1e-3, atol=1e-5, msg=f"{name}.{k}")
+
+
+def test_ddp_two_processes_equal_one_in_the_papers_regime(tiny_opts, synthetic, tmp_path):
+    """configs/tiny_standin.yaml under torchrun (the paper's regime: frozen stand-in encoders with their
+    adapters, the frozen pose stand-in, L_mes on) trains as one process does: the same losses and updates.
+    L_ms, L_a and L_mes pool the whole batch (docs/training.md, "Several GPUs"): pooled per process, the depth
+    update was 4.4 % away from one process's (measured); pooled over the global batch, 0.02 %."""
+    opts = small_opts(tiny_opts, synthetic, tmp_path)
+    masks = str(tmp_path / "masks")  # SLIC label maps, as the demo makes them
+    subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "generate_masks.py"), "--data_path", opts.data_path,
+                    "--split", opts.split, "--method", "slic", "--mask_dir", masks, "--quiet"], check=True, cwd=ROOT)
+    losses = _one_and_two_processes("tiny_standin.yaml", opts, ["--mask_dir", masks, "--log_frequency", "1",
+                                                                "--snapshot_every_steps", "2"])
+    assert len(losses["one"]) == 2 and losses["one"] == pytest.approx(losses["two"], rel=1e-3)
+    names = ("depth", "decomposition", "adjust", "pose")
+    models = {run: os.path.join(opts.log_dir, run, "models") for run in ("one", "two")}
+    _, init = load_networks(os.path.join(models["one"], "step_0"), names)  # the initialisation
+    _, one = load_networks(os.path.join(models["one"], "step_2"), names)
+    _, two = load_networks(os.path.join(models["two"], "step_2"), names)
+    for name in names:
+        update, differ, trained = _update_and_gap(init[name], one[name], two[name])
+        if name == "pose":  # the pose stand-in is frozen: nothing trains, nothing moves
+            assert not trained
+            for k, v in init[name].state_dict().items():
+                torch.testing.assert_close(one[name].state_dict()[k], v, msg=k)
+                torch.testing.assert_close(two[name].state_dict()[k], v, msg=k)
+            continue
+        assert update > 0, f"{name} did not train"
+        assert differ < 1e-3 * update, f"{name}: DDP update differs by {differ / update:.2%}"
 
 
 def test_validation_reports_depth_metrics_when_val_has_gt_and_selects_on_them(tiny_opts, synthetic, tmp_path):

@@ -293,7 +293,7 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                    help="networks that start from random weights on purpose under --require_pretrained "
                         "(e.g. decomposition for the no-SAM ablations; all = every one)")
     g.add_argument("--resume", type=str, nargs="?", const="last", default=None,
-                   help="continue a run: a weights_N folder, or no value for <run>/models/weights_last")
+                   help="continue a run: a weights_N or step_S folder, or no value for <run>/models/weights_last")
     g.add_argument("--overwrite", action="store_true",
                    help="start afresh in an existing run folder: delete its contents first (without it, a run "
                         "folder that holds a run is refused unless --resume)")
