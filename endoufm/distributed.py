@@ -1,8 +1,8 @@
 """Distributed training, owned here: the process group (``ProcessGroup``: rank, world size and local rank from
 torchrun's environment, each process's device, ``init_process_group``, barriers, the reductions of the Trainer's
 logged values), the DDP wrapper of a step's model (``data_parallel``), a BatchNorm that normalises with the
-global batch (``GlobalBatchNorm2d``), and the sums over processes that make L_mes that of the global batch
-(``sum_over_processes``, ``max_over_processes``).
+global batch (``GlobalBatchNorm2d``), and the sums over processes that make the batch-pooled losses (L_ms,
+L_a, L_mes: ``endoufm.losses``) those of the global batch (``sum_over_processes``, ``max_over_processes``).
 
 PyTorch's ``SyncBatchNorm`` runs on GPUs only. ``GlobalBatchNorm2d`` does the same on any backend (gloo on
 CPU included) with differentiable all-reduces, so N DDP processes compute what one process with the whole
@@ -21,6 +21,11 @@ import torch.distributed as dist
 from torch import nn
 
 from .options import resolve_device
+
+
+def in_process_group() -> bool:
+    """Whether this process is one of several of a torchrun launch (an initialised group of more than one)."""
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
 
 class _AllReduceSum(torch.autograd.Function):
@@ -46,7 +51,7 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+        if not (self.training and in_process_group()):
             return super().forward(x)
         dims = (0, 2, 3)
         count = torch.tensor([float(x.numel() // x.shape[1])], device=x.device)
@@ -144,11 +149,6 @@ class ProcessGroup:
         gathered: List[Any] = [None] * self.world_size
         dist.all_gather_object(gathered, obj)
         return gathered
-
-
-def in_process_group() -> bool:
-    """Whether this process is one of several of a torchrun launch (an initialised group of more than one)."""
-    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
 
 def sum_over_processes(values: torch.Tensor) -> torch.Tensor:

@@ -296,7 +296,7 @@ def mask_guided_smoothness(disp: torch.Tensor, image: torch.Tensor, labels: torc
     sums = sums.scatter_add(0, flat_labels, per_pixel.reshape(-1))
     counts = torch.bincount(flat_labels, minlength=num_labels).to(per_pixel.dtype)
     if global_batch:
-        sums, counts = distributed.sum_over_processes(sums), distributed.sum_over_processes(counts)
+        sums, counts = distributed.sum_over_processes(torch.stack([sums, counts])).unbind()  # one all-reduce
     keep = counts >= min_pixels
     per_label = torch.where(keep, sums / counts.clamp_min(1.0), torch.zeros_like(sums))
     return per_label.sum() / num_labels
