@@ -19,7 +19,8 @@ where one exists; DV-LoRA runs EndoDAC's switch (``--dvlora_train_vectors true``
 trainer, whose u, v never train, so that row would be RVLoRA's network exactly), scaled as the run is (a third of
 the steps, EndoDAC's 20,000 of ~57,000).
 Heavy (minutes per run on 2 CPU cores): a benchmark, not a test. Results are appended run by run to
-``--output_json`` (a rerun skips the runs already there).
+``--output_json`` (a rerun skips the runs already there); a file measured on other data (its split folder's
+fingerprint, ``data_sha256``), at another schedule or with another ``--num_threads`` is refused.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -79,27 +81,33 @@ ROW_TEXT = {
 
 def markdown_table(results: dict) -> str:
     """The miniature table of a results JSON (rows in ``ROW_TEXT``'s order): per row the last AbsRel of each
-    seed, their mean, its ratio to EndoUFM's mean, the mean selected AbsRel, the trainable parameters and the
-    seconds per run."""
+    seed, their mean and sample standard deviation, the mean's ratio to EndoUFM's, on how many of the seeds both
+    ran the row ended worse than EndoUFM did with the same seed (the same batches and draws: a paired
+    comparison), the mean selected AbsRel, the trainable parameters and the seconds per run."""
     by_row: Dict[str, List[dict]] = {}
     for r in results["runs"]:
         by_row.setdefault(r["row"], []).append(r)
     seeds = sorted({r["seed"] for r in results["runs"]})
-    ref = by_row.get("endoufm")
-    ref_mean = sum(r["abs_rel_last"] for r in ref) / len(ref) if ref else None
-    head = ["row", *[f"last, seed {s}" for s in seeds], "last, mean", "× EndoUFM", "selected, mean",
-            "trainable", "s / run"]
+    ref = {r["seed"]: r["abs_rel_last"] for r in by_row.get("endoufm", [])}
+    ref_mean = statistics.fmean(ref.values()) if ref else None
+    head = ["row", *[f"last, seed {s}" for s in seeds], "last, mean ± sd", "× EndoUFM",
+            "worse than EndoUFM (same seed)", "selected, mean", "trainable", "s / run"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     order = [n for n in ROW_TEXT if n in by_row] + [n for n in by_row if n not in ROW_TEXT]
     for name in order:
         runs = by_row[name]
         per_seed = {r["seed"]: r for r in runs}
-        last = sum(r["abs_rel_last"] for r in runs) / len(runs)
-        selected = sum(r["abs_rel_selected"] for r in runs) / len(runs)
+        last = [r["abs_rel_last"] for r in runs]
+        sd = f" ± {statistics.stdev(last):.3f}" if len(last) > 1 else ""
+        paired = [s for s in per_seed if s in ref]
+        worse = ("—" if name == "endoufm" or not paired else
+                 f"{sum(per_seed[s]['abs_rel_last'] > ref[s] for s in paired)} of {len(paired)}")
         cells = [ROW_TEXT.get(name, name), *[f"{per_seed[s]['abs_rel_last']:.3f}" if s in per_seed else "—"
                                              for s in seeds],
-                 f"{last:.3f}", f"{last / ref_mean:.2f}" if ref_mean else "—", f"{selected:.3f}",
-                 f"{runs[0]['trainable_parameters']:,}", f"{sum(r['train_seconds'] for r in runs) / len(runs):.0f}"]
+                 f"{statistics.fmean(last):.3f}{sd}",
+                 f"{statistics.fmean(last) / ref_mean:.2f}" if ref_mean else "—", worse,
+                 f"{statistics.fmean(r['abs_rel_selected'] for r in runs):.3f}",
+                 f"{runs[0]['trainable_parameters']:,}", f"{statistics.fmean(r['train_seconds'] for r in runs):.0f}"]
         lines.append("| " + " | ".join(cells) + " |")
     zs = results.get("zero_shot", {})
     if zs:
@@ -188,29 +196,49 @@ def run_one(args, name: str, extra: List[str], seed: int) -> dict:
     return result
 
 
+def refuse_other_runs(args, held: dict, asked: dict) -> None:
+    """Exit with one line if the results file ``held`` was measured on other data (``data_sha256``: the split
+    folder's fingerprint, ``endoufm.datasets.splits.split_folder_fingerprint``), at another schedule or with
+    another thread count than the runs ``asked`` would append."""
+    if held.get("data_sha256") != asked["data_sha256"]:
+        what = ("was written before data fingerprints" if "data_sha256" not in held
+                else f"holds runs on other data ({held.get('data')}: another split folder fingerprint)")
+        raise SystemExit(f"ablations_miniature: {args.output_json} {what}, not --data {args.data}: "
+                         "name another --output_json")
+    # files written before these keys: the config's milestones, the default selection, 2 threads
+    keys = ("steps", "lr_milestones", "selection_metric", "num_threads")
+    old = (held.get("steps"), held.get("lr_milestones") or [], held.get("selection_metric", "auto"),
+           held.get("num_threads", 2))
+    new = tuple(asked[k] for k in keys)
+    if old != new:
+        raise SystemExit(f"ablations_miniature: {args.output_json} holds runs of "
+                         + " ".join(f"--{k} {v}" for k, v in zip(keys, old)) + ", not "
+                         + " ".join(map(str, new)) + ": name another --output_json")
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from scripts import demo  # the zero-shot stand-in's command (after parsing: --help stays fast)
+    from endoufm.datasets.splits import split_folder_fingerprint  # after parsing: --help stays fast
+    from scripts import demo  # the zero-shot stand-in's command
 
     table = rows(args.steps)
     names = [] if args.rows == ["none"] else (args.rows or list(table))
     unknown = [n for n in names if n not in table]
     if unknown:
         raise SystemExit(f"ablations_miniature: unknown row(s) {unknown}; rows: {', '.join(table)}")
-    results = {"config": CONFIG, "data": os.path.abspath(args.data), "steps": args.steps,
-               "lr_milestones": args.lr_milestones or [], "selection_metric": args.selection_metric, "runs": [],
+    split = os.path.join(os.path.abspath(args.data), "splits")
+    if not os.path.isdir(split):
+        raise SystemExit(f"ablations_miniature: --data {args.data}: expected a dataset folder holding splits/")
+    results = {"config": CONFIG, "data": os.path.abspath(args.data), "data_sha256": split_folder_fingerprint(split),
+               "steps": args.steps, "lr_milestones": args.lr_milestones or [],
+               "selection_metric": args.selection_metric, "num_threads": args.num_threads, "runs": [],
                "zero_shot": {}}
     if os.path.isfile(args.output_json):
+        asked = results
         with open(args.output_json) as f:
             results = json.load(f)
-        # files written before these keys: the config's milestones, the default selection
-        held = (results.get("steps"), results.get("lr_milestones") or [], results.get("selection_metric", "auto"))
-        asked = (args.steps, args.lr_milestones or [], args.selection_metric)
-        if names and held != asked:
-            raise SystemExit(f"ablations_miniature: {args.output_json} holds runs of --steps {held[0]} "
-                             f"--lr_milestones {held[1]} --selection_metric {held[2]}, not {asked[0]} {asked[1]} "
-                             f"{asked[2]}: name another --output_json")
-    split = os.path.join(os.path.abspath(args.data), "splits")
+        if names:
+            refuse_other_runs(args, results, asked)
     for alignment in ("median", "lstsq"):
         if alignment not in results["zero_shot"]:
             js = os.path.join(os.path.abspath(args.out), f"zero_shot_{alignment}.json")

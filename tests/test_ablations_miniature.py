@@ -1,9 +1,13 @@
 """benchmarks/ablations_miniature.py: every row is a valid change of configs/tiny_standin.yaml that does what its
 name says (the options are parsed as train.py parses them; no training here)."""
 
+import json
+
+import numpy as np
 import pytest
 
 from benchmarks import ablations_miniature as ablations
+from endoufm.datasets.splits import split_folder_fingerprint
 from endoufm.networks.build import build_networks
 from endoufm.options import parse_options
 
@@ -57,14 +61,19 @@ def test_markdown_table_means_over_seeds_and_ratio_to_endoufm():
 
     results = {"zero_shot": {"median": 0.34, "lstsq": 0.075},
                "runs": [run("endoufm", 1, 0.10, 0.11, 1000, 100), run("endoufm", 2, 0.08, 0.09, 1000, 120),
-                        run("lora", 1, 0.12, 0.10, 900, 90), run("lora", 2, 0.15, 0.14, 900, 110)]}
+                        run("lora", 1, 0.12, 0.10, 900, 90), run("lora", 2, 0.15, 0.14, 900, 110),
+                        run("vera", 1, 0.09, 0.09, 800, 80), run("vera", 3, 0.20, 0.20, 800, 80)]}
     lines = ablations.markdown_table(results).splitlines()
-    assert lines[0].startswith("| row | last, seed 1 | last, seed 2 | last, mean | × EndoUFM |")
-    endoufm = [c.strip() for c in lines[2].strip("|").split("|")]
-    lora = [c.strip() for c in lines[3].strip("|").split("|")]
-    assert endoufm[1:] == ["0.100", "0.080", "0.090", "1.00", "0.100", "1,000", "110"]
-    # lora: mean last (0.12 + 0.15) / 2 = 0.135; / EndoUFM's 0.090 = 1.50; mean selected 0.12
-    assert lora[1:] == ["0.120", "0.150", "0.135", "1.50", "0.120", "900", "100"]
+    assert lines[0] == ("| row | last, seed 1 | last, seed 2 | last, seed 3 | last, mean ± sd | × EndoUFM | "
+                        "worse than EndoUFM (same seed) | selected, mean | trainable | s / run |")
+    endoufm, lora, vera = ([c.strip() for c in line.strip("|").split("|")] for line in lines[2:5])
+    # EndoUFM: mean 0.09, sample sd of (0.10, 0.08) = 0.01414
+    assert endoufm[1:] == ["0.100", "0.080", "—", "0.090 ± 0.014", "1.00", "—", "0.100", "1,000", "110"]
+    # lora: mean last (0.12 + 0.15) / 2 = 0.135, sd 0.0212; / EndoUFM's 0.090 = 1.50; worse on seeds 1 and 2;
+    # mean selected 0.12
+    assert lora[1:] == ["0.120", "0.150", "—", "0.135 ± 0.021", "1.50", "2 of 2", "0.120", "900", "100"]
+    # vera: better on seed 1 (0.09 < 0.10); seed 3 has no EndoUFM run to pair with
+    assert vera[1:] == ["0.090", "—", "0.200", "0.145 ± 0.078", "1.61", "0 of 1", "0.145", "800", "80"]
     assert "0.340 (median)" in lines[-1] and "0.075 (lstsq)" in lines[-1]
 
 
@@ -81,7 +90,51 @@ def test_runs_take_the_demos_schedule_and_a_results_file_of_another_is_refused(t
         78, [1], "photometric", 3, 0.0)
     none = ablations.parse_args(["--data", str(tmp_path), "--output_json", "x", "--lr_milestones"])
     assert parse_options(ablations.train_argv(none, [], "m", 1)).lr_milestones == _opts([]).lr_milestones == [2]
-    (tmp_path / "r.json").write_text('{"steps": 40, "runs": [], "zero_shot": {}}')
+    (tmp_path / "splits").mkdir()
+    (tmp_path / "splits" / "test_files.txt").write_text("dataset1/keyframe1 0 l\n")
+    fingerprint = split_folder_fingerprint(str(tmp_path / "splits"))
+    (tmp_path / "r.json").write_text(json.dumps({"steps": 40, "data_sha256": fingerprint, "runs": [],
+                                                 "zero_shot": {}}))
     with pytest.raises(SystemExit, match=r"r.json holds runs of --steps 40 --lr_milestones \[\] --selection_metric "
-                                         r"auto, not 78 \[1\] photometric"):
+                                         r"auto --num_threads 2, not 78 \[1\] photometric 2"):
         ablations.main(["--data", str(tmp_path), "--output_json", str(tmp_path / "r.json"), "--rows", "endoufm"])
+
+
+def _split_folder(folder, depth_value: float, lines: str = "dataset1/keyframe1 0 l\n", save=np.savez_compressed):
+    folder.mkdir(parents=True)
+    (folder / "test_files.txt").write_text(lines)
+    save(folder / "gt_depths.npz", data=np.full((2, 4, 5), depth_value, np.float32))
+    return str(folder)
+
+
+def test_a_results_file_of_other_data_is_refused_before_any_run(tmp_path):
+    """Runs appended to a results file must be on the data its runs were measured on: the split folder's
+    fingerprint (split files and GT arrays) is recorded, and another is refused in one line, as is a file written
+    before fingerprints; the same arrays in other .npz bytes (compression, write times) are the same data."""
+    a = _split_folder(tmp_path / "a" / "splits", 10.0)
+    same = _split_folder(tmp_path / "same" / "splits", 10.0, save=np.savez)  # other bytes, the same arrays
+    other_gt = _split_folder(tmp_path / "gt" / "splits", 10.5)
+    other_lines = _split_folder(tmp_path / "lines" / "splits", 10.0, "dataset1/keyframe1 1 l\n")
+    assert split_folder_fingerprint(a) == split_folder_fingerprint(same)
+    assert len({split_folder_fingerprint(f) for f in (a, other_gt, other_lines)}) == 3
+
+    held = {"steps": 78, "lr_milestones": [1], "selection_metric": "photometric", "data": str(tmp_path / "a"),
+            "data_sha256": split_folder_fingerprint(a), "runs": [], "zero_shot": {}}
+    results = tmp_path / "r.json"
+    results.write_text(json.dumps(held))
+    for data in ("gt", "lines"):
+        with pytest.raises(SystemExit, match=r"r.json holds runs on other data .*a: another split folder "
+                                             rf"fingerprint\), not --data .*{data}: name another --output_json"):
+            ablations.main(["--data", str(tmp_path / data), "--output_json", str(results), "--rows", "endoufm",
+                            "--out", str(tmp_path / "runs")])
+    assert not (tmp_path / "runs").exists()  # refused before any evaluation or training
+    with pytest.raises(SystemExit, match=r"holds runs of .* --num_threads 2, not 78 \[1\] photometric 1"):
+        ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm",
+                        "--num_threads", "1", "--out", str(tmp_path / "runs")])
+    assert not (tmp_path / "runs").exists()
+    del held["data_sha256"]
+    results.write_text(json.dumps(held))
+    with pytest.raises(SystemExit, match="r.json was written before data fingerprints"):
+        ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm"])
+    with pytest.raises(SystemExit, match="--data .*nowhere: expected a dataset folder holding splits/"):
+        ablations.main(["--data", str(tmp_path / "nowhere"), "--output_json", str(results)])

@@ -16,10 +16,13 @@ Split values (``opts.split`` for train/val, ``opts.eval_split`` for test):
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 from dataclasses import dataclass
 from typing import List, Optional
+
+import numpy as np
 
 from ..errors import EndoUFMError
 from ..io.atomic import write_text
@@ -34,6 +37,7 @@ __all__ = [
     "resolve_split_folder",
     "split_file_path",
     "is_pose_sequence_file",
+    "split_folder_fingerprint",
 ]
 
 SPLITS_ROOT = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "splits"))
@@ -192,3 +196,24 @@ def frame_lines_in_folders(data_path: str, dataset: str, subfolder: str, pattern
         raise DatasetError(f"no {dataset} frames ({example}) under {data_path}")
     return lines
 
+
+def split_folder_fingerprint(folder: str) -> str:
+    """Hex SHA-256 of what a split folder holds: the names and bytes of its files, and for ``.npz`` files (the GT
+    depths and poses) the name, dtype, shape and bytes of each array, not the archive's bytes (which carry write
+    times). Subfolders and the images the splits name are not read: it tells datasets with other frames or GT
+    apart (another ``scripts/make_synthetic.py --seed``), not two folders whose images differ behind the same GT."""
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(folder)):
+        path = os.path.join(folder, name)
+        if not os.path.isfile(path):
+            continue
+        h.update(name.encode() + b"\0")
+        if name.endswith(".npz"):
+            with np.load(path, allow_pickle=False) as z:
+                for key in sorted(z.files):
+                    a = np.ascontiguousarray(z[key])
+                    h.update(f"{key}:{a.dtype.str}:{a.shape}".encode() + b"\0" + a.tobytes())
+        else:
+            with open(path, "rb") as f:
+                h.update(f.read())
+    return h.hexdigest()

@@ -32,8 +32,9 @@ import torch
 from .. import geometry
 from ..datasets.source_pairs import SourcePairs
 from ..io.atomic import write_json
+from ..io.checksum import sha256_of
 from ..networks.pose import PoseNet
-from .standin import save_state, sha256_of
+from .standin import save_state
 
 __all__ = ["PoseStandinSettings", "POSE_LOSSES", "POSE_STANDIN_MANIFEST", "axis_angle", "augment", "pose_loss",
            "moved_points", "augment_points", "pixel_motion", "flow_error", "held_out_scores", "first_view_points",
@@ -48,23 +49,25 @@ POSE_STANDIN_MANIFEST = "standin_pose.json"
 
 @dataclass(frozen=True)
 class PoseStandinSettings:
-    """What the pose stand-in is made with (``scripts/pretrain_pose_standin.py``'s options)."""
+    """What the pose stand-in is made with: ``scripts/pretrain_pose_standin.py``'s options, whose defaults (the
+    shipped build: ``endoufm.options.pose_pretraining`` and the script) are the only ones; no field has a default
+    here."""
 
-    pairs: int = 2000
-    val_fraction: float = 0.1
-    data_seed: int = 0
-    seed: int = 0
-    steps: int = 6000
-    batch_size: int = 8
-    learning_rate: float = 1e-4
-    pose_encoder: str = "tiny"
-    pose_output_scale: float = 0.01
-    translation_scale: float = 0.003
-    loss: str = "flow"
-    rotation_weight: float = 1.0
-    flow_points: int = 256
-    eval_every: int = 1000
-    num_threads: int = 2
+    pairs: int
+    val_fraction: float
+    data_seed: int
+    seed: int
+    steps: int
+    batch_size: int
+    learning_rate: float
+    pose_encoder: str
+    pose_output_scale: float
+    translation_scale: float
+    loss: str
+    rotation_weight: float
+    flow_points: int
+    eval_every: int
+    num_threads: int
 
     def as_dict(self) -> Dict[str, Any]:
         return asdict(self)

@@ -20,11 +20,10 @@ SHA-256 sums, the settings, the source domain, the log and the time it took to `
 
 from __future__ import annotations
 
-import hashlib
 import os
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any, Callable, Dict, List
 
 import numpy as np
@@ -35,14 +34,14 @@ from torch import nn
 from ..datasets.source_domain import SourceDomain, SourceViews, render_source_views
 from ..errors import EndoUFMError
 from ..io.atomic import atomic_write, write_json
+from ..io.checksum import sha256_of
 from ..networks.decomposition import DecompositionNet
 from ..networks.depth_anything import DepthAnythingRelative, preprocess_for_depth_anything
 from ..networks.sam_encoder import SAMImageEncoder
 
 __all__ = ["StandinSettings", "DEPTH_LOSSES", "affine_invariant_loss", "median_mad_loss", "shift_free_loss",
-           "pretrain_depth_anything", "pretrain_medsam", "sam_checkpoint_state", "pretrain_standins", "sha256_of",
-           "save_state",
-           "STANDIN_MANIFEST"]
+           "pretrain_depth_anything", "pretrain_medsam", "sam_checkpoint_state", "pretrain_standins",
+           "save_state", "STANDIN_MANIFEST"]
 
 STANDIN_MANIFEST = "standin.json"
 """The manifest beside the stand-in files: settings, source domain, log, time, SHA-256 of each file."""
@@ -50,22 +49,23 @@ STANDIN_MANIFEST = "standin.json"
 
 @dataclass
 class StandinSettings:
-    """What ``scripts/pretrain_standin.py`` trains (its options)."""
+    """What ``scripts/pretrain_standin.py`` trains: its options, whose defaults (the shipped build) are the only
+    ones; no field has a default here."""
 
-    depth_encoder: str = "standin"
-    sam_encoder: str = "standin"
-    views: int = 1000
-    val_views: int = 96
-    depth_steps: int = 2700
-    sam_steps: int = 500
-    batch_size: int = 8
-    learning_rate: float = 5e-4
-    baseline_size: int = 112
-    shift_free_weight: float = 0.0
-    depth_loss: str = "median_mad"
-    seed: int = 0
-    num_threads: int = 2
-    domain: SourceDomain = field(default_factory=SourceDomain)
+    depth_encoder: str
+    sam_encoder: str
+    views: int
+    val_views: int
+    depth_steps: int
+    sam_steps: int
+    batch_size: int
+    learning_rate: float
+    baseline_size: int
+    shift_free_weight: float
+    depth_loss: str
+    seed: int
+    num_threads: int
+    domain: SourceDomain
 
     def as_dict(self) -> Dict[str, Any]:
         d = asdict(self)
@@ -273,14 +273,6 @@ def pretrain_medsam(views: SourceViews, val: SourceViews, settings: StandinSetti
 def sam_checkpoint_state(encoder: SAMImageEncoder) -> Dict[str, torch.Tensor]:
     """The encoder's state dict under SAM's official names (``image_encoder.*``)."""
     return {f"image_encoder.{k}": v.detach().clone().contiguous() for k, v in encoder.state_dict().items()}
-
-
-def sha256_of(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def save_state(state: Dict[str, torch.Tensor], path: str) -> None:
