@@ -98,14 +98,14 @@ def markdown_table(results: dict) -> str:
         runs = by_row[name]
         per_seed = {r["seed"]: r for r in runs}
         last = [r["abs_rel_last"] for r in runs]
+        mean = statistics.fmean(last)
         sd = f" ± {statistics.stdev(last):.3f}" if len(last) > 1 else ""
         paired = [s for s in per_seed if s in ref]
         worse = ("—" if name == "endoufm" or not paired else
                  f"{sum(per_seed[s]['abs_rel_last'] > ref[s] for s in paired)} of {len(paired)}")
         cells = [ROW_TEXT.get(name, name), *[f"{per_seed[s]['abs_rel_last']:.3f}" if s in per_seed else "—"
                                              for s in seeds],
-                 f"{statistics.fmean(last):.3f}{sd}",
-                 f"{statistics.fmean(last) / ref_mean:.2f}" if ref_mean else "—", worse,
+                 f"{mean:.3f}{sd}", f"{mean / ref_mean:.2f}" if ref_mean else "—", worse,
                  f"{statistics.fmean(r['abs_rel_selected'] for r in runs):.3f}",
                  f"{runs[0]['trainable_parameters']:,}", f"{statistics.fmean(r['train_seconds'] for r in runs):.0f}"]
         lines.append("| " + " | ".join(cells) + " |")

@@ -19,13 +19,13 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import zipfile
 from dataclasses import dataclass
 from typing import List, Optional
 
-import numpy as np
-
 from ..errors import EndoUFMError
 from ..io.atomic import write_text
+from ..io.checksum import sha256_of, sha256_of_stream
 
 __all__ = [
     "DatasetError",
@@ -199,9 +199,10 @@ def frame_lines_in_folders(data_path: str, dataset: str, subfolder: str, pattern
 
 def split_folder_fingerprint(folder: str) -> str:
     """Hex SHA-256 of what a split folder holds: the names and bytes of its files, and for ``.npz`` files (the GT
-    depths and poses) the name, dtype, shape and bytes of each array, not the archive's bytes (which carry write
-    times). Subfolders and the images the splits name are not read: it tells datasets with other frames or GT
-    apart (another ``scripts/make_synthetic.py --seed``), not two folders whose images differ behind the same GT."""
+    depths and poses) the names and bytes of their ``.npy`` members (each array's header and data), not the
+    archive's bytes (which carry write times and the compression). Streamed: no array is loaded. Subfolders and
+    the images the splits name are not read: it tells datasets with other frames or GT apart (another
+    ``scripts/make_synthetic.py --seed``), not two folders whose images differ behind the same GT."""
     h = hashlib.sha256()
     for name in sorted(os.listdir(folder)):
         path = os.path.join(folder, name)
@@ -209,11 +210,10 @@ def split_folder_fingerprint(folder: str) -> str:
             continue
         h.update(name.encode() + b"\0")
         if name.endswith(".npz"):
-            with np.load(path, allow_pickle=False) as z:
-                for key in sorted(z.files):
-                    a = np.ascontiguousarray(z[key])
-                    h.update(f"{key}:{a.dtype.str}:{a.shape}".encode() + b"\0" + a.tobytes())
+            with zipfile.ZipFile(path) as archive:
+                for member in sorted(archive.namelist()):
+                    with archive.open(member) as f:
+                        h.update(member.encode() + b"\0" + sha256_of_stream(f).encode())
         else:
-            with open(path, "rb") as f:
-                h.update(f.read())
+            h.update(sha256_of(path).encode())
     return h.hexdigest()
