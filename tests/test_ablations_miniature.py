@@ -33,7 +33,7 @@ def test_every_row_parses_and_differs_from_the_reference_as_named():
         "rank8": {"adapter_rank": 8, "decomp_adapter_rank": 8},
         "no_res_dsc": {"res_dsc_blocks": []},
         "no_mes": {"lambda_mes": 0.0},
-        "random_decomposition_encoder": {"medsam_ckpt": ""},
+        "random_decomposition_encoder": {"medsam_ckpt": None},  # no file: random weights
         "full_finetuning": {"train_depth_encoder": True, "train_dpt": True, "depth_adapter": "none"},
     }
     assert set(rows) == set(expected) | {"endoufm"}

@@ -125,3 +125,19 @@ def test_several_configs_apply_in_order(tmp_path):
     opts = parse_options(["--config", str(base), "--config", str(overlay)])
     assert (opts.batch_size, opts.adapter_rank) == (3, 8)
     assert opts.config == [str(base), str(overlay)]
+
+
+@pytest.mark.parametrize("off", ["none", "None", ""])
+def test_a_checkpoint_a_config_names_is_taken_back_with_none(tmp_path, off):
+    """``--pose_ckpt none`` (the help's 'none = random weights') over a config naming a file: no file is loaded,
+    and the name 'none' is not looked up as a path."""
+    ckpt = tmp_path / "pose.pth"
+    ckpt.write_bytes(b"")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"pose_ckpt: {ckpt}\nmedsam_ckpt: {ckpt}\ndepth_anything_ckpt: none\n")
+    opts = parse_options(["--config", str(cfg), "--pose_ckpt", off])
+    assert opts.pose_ckpt is None
+    assert opts.medsam_ckpt == str(ckpt)  # untouched
+    assert opts.depth_anything_ckpt is None  # 'none' in a config file too
+    for name in ("depth_anything_ckpt", "depth_resnet_ckpt", "medsam_ckpt", "pose_ckpt"):
+        assert getattr(parse_options([f"--{name}", off]), name) is None

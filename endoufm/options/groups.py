@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from typing import Callable, Dict
 
-__all__ = ["parse_bool", "GROUPS", "TRAIN_GROUPS", "EVAL_DEPTH_GROUPS", "EVAL_POSE_GROUPS", "MASK_GROUPS"]
+__all__ = ["parse_bool", "checkpoint_path", "GROUPS", "TRAIN_GROUPS", "EVAL_DEPTH_GROUPS", "EVAL_POSE_GROUPS", "MASK_GROUPS"]
 
 
 def parse_bool(text: str) -> bool:
@@ -23,6 +23,14 @@ def parse_bool(text: str) -> bool:
     if low in ("0", "false", "no", "off"):
         return False
     raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {text!r}")
+
+
+def checkpoint_path(text: str):
+    """A ``*_ckpt`` option's value: a file path, or ``none`` (any case) / an empty string for no file (random
+    weights), so a command line can take back a checkpoint a config names."""
+    if text is None or str(text).strip().lower() in ("", "none"):
+        return None
+    return str(text)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -95,7 +103,7 @@ def add_backbone_options(p: argparse.ArgumentParser) -> None:
                         "shipped stand-in's size, docs/standin.md)")
     g.add_argument("--depth_anything_version", type=str, default="v1", choices=["v1", "v2"],
                    help="v1 taps the last 4 blocks, v2 the blocks its checkpoints expect (2,5,8,11 for S/B)")
-    g.add_argument("--depth_anything_ckpt", type=str, default=None,
+    g.add_argument("--depth_anything_ckpt", type=checkpoint_path, default=None,
                    help="official Depth Anything V1/V2 checkpoint (.pth); none = random weights")
 
 
@@ -105,7 +113,7 @@ def add_depth_options(p: argparse.ArgumentParser) -> None:
                    help="depth network: depth_anything (EndoUFM's ViT + adapters + Res-DSC + DPT) or resnet18 "
                         "(monodepth2's ResnetEncoder(18) + DepthDecoder, as AF-/IID-SfMLearner; the depth-network "
                         "options of the ViT do not apply to it)")
-    g.add_argument("--depth_resnet_ckpt", type=str, default=None,
+    g.add_argument("--depth_resnet_ckpt", type=checkpoint_path, default=None,
                    help="--depth_net resnet18: torchvision ImageNet resnet18-*.pth for its encoder; none = random")
     g.add_argument("--resnet_input_norm", type=str, default="monodepth2", choices=["monodepth2", "none"],
                    help="--depth_net resnet18: input normalisation of its encoder: monodepth2 "
@@ -153,7 +161,7 @@ def add_decomposition_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--decomp_encoder", type=str, default="sam_vit_b", choices=["sam_vit_b", "tiny", "standin"],
                    help="SAM image encoder of the decomposition network ('tiny' = test-size model, 'standin' = the "
                         "shipped stand-in's size, docs/standin.md)")
-    g.add_argument("--medsam_ckpt", type=str, default=None,
+    g.add_argument("--medsam_ckpt", type=checkpoint_path, default=None,
                    help="MedSAM (medsam_vit_b.pth) or SAM ViT-B checkpoint; none = random weights")
     g.add_argument("--decomp_adapter", type=str, default="rvlora",
                    choices=["rvlora", "lora", "vera", "dvlora", "none"], help="adapter of the SAM encoder")
@@ -179,7 +187,7 @@ def add_decomposition_options(p: argparse.ArgumentParser) -> None:
 
 def add_pose_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("pose network")
-    g.add_argument("--pose_ckpt", type=str, default=None,
+    g.add_argument("--pose_ckpt", type=checkpoint_path, default=None,
                    help="the pose network's pretrained file: a torchvision ImageNet resnet18-*.pth (the encoder, as "
                         "the paper) or a whole pose network in the weights_N/pose.pth layout (encoder and decoder; "
                         "e.g. the stand-in pretrained/standin_pose_tiny.pth, docs/standin.md); none = random weights")
