@@ -141,3 +141,11 @@ def test_a_checkpoint_a_config_names_is_taken_back_with_none(tmp_path, off):
     assert opts.depth_anything_ckpt is None  # 'none' in a config file too
     for name in ("depth_anything_ckpt", "depth_resnet_ckpt", "medsam_ckpt", "pose_ckpt"):
         assert getattr(parse_options([f"--{name}", off]), name) is None
+
+
+def test_none_in_a_config_is_not_looked_up_as_a_path(tmp_path):
+    """A config's ``pose_ckpt: none`` means no file even where a file named ``none`` lies beside the config."""
+    (tmp_path / "none").write_bytes(b"")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("pose_ckpt: none\n")
+    assert parse_options(["--config", str(cfg)]).pose_ckpt is None

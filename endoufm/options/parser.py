@@ -15,7 +15,7 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 import yaml
 
 from .checks import OptionsError, check_options
-from .groups import GROUPS, TRAIN_GROUPS, parse_bool
+from .groups import GROUPS, TRAIN_GROUPS, checkpoint_path, parse_bool
 
 __all__ = ["HelpFormatter", "BOOL_METAVAR", "unify_booleans", "new_parser", "build_parser", "load_config_file",
            "parse_options", "options_from_dict", "list_options", "known_actions", "resolve_config_path",
@@ -147,8 +147,9 @@ def resolve_config_path(config_path: str, value: str) -> str:
     """A relative checkpoint path written in a config file, looked up in the config's folder and then in each
     folder above it (so ``configs/x.yaml`` can name ``pretrained/y.pth`` relative to the repository root, from
     any working directory); the first folder that holds it wins. Absolute paths, and relative ones found
-    nowhere, are returned unchanged (the loader then names the missing file)."""
-    if not value or os.path.isabs(value):
+    nowhere, are returned unchanged (the loader then names the missing file), and so is a value that names no file
+    (``none``, :func:`~endoufm.options.groups.checkpoint_path`): it is never looked up as a path."""
+    if checkpoint_path(value) is None or os.path.isabs(value):
         return value
     folder = os.path.dirname(os.path.abspath(config_path))
     while True:
