@@ -229,11 +229,14 @@ def main(argv=None) -> int:
     split = os.path.join(os.path.abspath(args.data), "splits")
     if not os.path.isdir(split):
         raise SystemExit(f"ablations_miniature: --data {args.data}: expected a dataset folder holding splits/")
-    results = {"config": CONFIG, "data": os.path.abspath(args.data), "data_sha256": split_folder_fingerprint(split),
+    held = os.path.isfile(args.output_json)
+    # the fingerprint reads every GT array: only for runs to append or a results file to start
+    fingerprint = split_folder_fingerprint(split) if names or not held else None
+    results = {"config": CONFIG, "data": os.path.abspath(args.data), "data_sha256": fingerprint,
                "steps": args.steps, "lr_milestones": args.lr_milestones or [],
                "selection_metric": args.selection_metric, "num_threads": args.num_threads, "runs": [],
                "zero_shot": {}}
-    if os.path.isfile(args.output_json):
+    if held:
         asked = results
         with open(args.output_json) as f:
             results = json.load(f)

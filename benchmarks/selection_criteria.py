@@ -15,7 +15,7 @@ Criteria (all on the val samples, target + its neighbours, no augmentation):
   predicted depth and poses (``--selection_metric photometric``);
 - ``photometric_wide``: the same with sources ``±--wide`` frames away (the pose net predicts those poses
   directly): a longer baseline, so the depth matters more relative to what a pose can compensate (val lines
-  whose ±wide neighbours do not exist are left out of this one and the next);
+  whose ±wide neighbours do not exist are left out of this one and the next, not of the others);
 - ``photometric_composed``: the same sources, with ``T_{0→±wide}`` the product of the adjacent-frame poses;
 - ``depth_consistency``: SC-SfMLearner's geometric consistency, ``|z(T_{0→f}·X_0) − D_f(p')| / (z + D_f(p'))``
   averaged over the valid pixels and the ±1 sources, with ``D_f`` the depth net's prediction on frame f sampled
@@ -162,19 +162,18 @@ def epoch_criteria(folder: str, data: str, splits: str, wide_frames: int) -> Dic
             rec["photometric"].append(float(validation_photometric_error(inputs, outputs, opts)))
             rec["depth_consistency"].append(float(validation_depth_consistency(nets["depth"], inputs, outputs,
                                                                                opts)))
-            try:
+            if all(os.path.isfile(p) for p in val_wide.frame_paths(i).values()):  # else no wide term here
                 winputs = torch.utils.data.default_collate([val_wide[i]])
-            except Exception:  # a neighbour ±wide frames away does not exist: no wide term for this line
-                continue
-            for key, value in wide_photometric(nets, opts, outputs, winputs, wide_frames).items():
-                rec[key].append(value)
+                for key, value in wide_photometric(nets, opts, outputs, winputs, wide_frames).items():
+                    rec[key].append(value)
             _, d = geometry.disp_to_depth(outputs[("disp", 0)], opts.min_depth, opts.max_depth)
             rec["relief"].append(float(d.std() / d.mean()))
             rec["saturated"].append(saturated_share(outputs[("disp", 0)]))
             rec["disp_mean"].append(float(outputs[("disp", 0)].mean()))
             rec["translation_over_depth"].append(translation_over_depth(outputs["poses"][1], d))
     rec.pop("photometric_consistency")
-    row = {k: float(np.mean(v)) for k, v in rec.items()}
+    row = {k: float(np.mean(v)) for k, v in rec.items() if v}  # no val line with ±wide neighbours: no wide terms
+    row["wide_lines"] = len(rec["photometric_wide"])
     row["photometric_consistency"] = row["photometric"] + row["depth_consistency"]  # as the trainer's
     return row
 
@@ -190,6 +189,9 @@ def summarize(names: List[str], results: Dict[str, Dict[str, float]], from_epoch
     print(f"\nepochs {scored[0][8:]}-{scored[-1][8:]}: best test AbsRel {results[best]['abs_rel']:.4f} "
           f"at epoch {best[8:]}")
     for c in CRITERIA:
+        if any(c not in results[n] for n in scored):  # photometric_wide / _composed: no line had ±wide frames
+            print(f"{c:18s} not measured (no val line has neighbours ±--wide frames away)")
+            continue
         pick = min(scored, key=lambda n: results[n][c])
         rho = _spearman([results[n][c] for n in scored], ar)
         summary[c] = {"picks_epoch": int(pick[8:]), "abs_rel_of_pick": results[pick]["abs_rel"],

@@ -53,11 +53,13 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.training and in_process_group()):
             return super().forward(x)
-        dims = (0, 2, 3)
-        count = torch.tensor([float(x.numel() // x.shape[1])], device=x.device)
-        dist.all_reduce(count)
-        total = _AllReduceSum.apply(torch.cat([x.sum(dims), (x * x).sum(dims)]))
-        mean, sq_mean = (total / count).chunk(2)
+        dims, c = (0, 2, 3), x.shape[1]
+        xf = x.float()  # statistics in float32 under autocast too
+        count = torch.full((1,), float(x.numel() // c), device=x.device)
+        # one collective per layer: the sums, the sums of squares and the pixel count (ranks' batches may differ)
+        total = _AllReduceSum.apply(torch.cat([xf.sum(dims), (xf * xf).sum(dims), count]))
+        count = total[-1].detach()
+        mean, sq_mean = total[:c] / count, total[c:2 * c] / count
         var = sq_mean - mean * mean
         if self.track_running_stats and self.running_mean is not None:
             with torch.no_grad():
@@ -66,10 +68,10 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
                 self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
                 self.running_var.mul_(1 - m).add_(var.detach() * n / max(n - 1, 1), alpha=m)
                 self.num_batches_tracked.add_(1)
-        y = (x - mean[None, :, None, None]) * torch.rsqrt(var[None, :, None, None] + self.eps)
+        y = (xf - mean[None, :, None, None]) * torch.rsqrt(var[None, :, None, None] + self.eps)
         if self.affine:
             y = y * self.weight[None, :, None, None] + self.bias[None, :, None, None]
-        return y
+        return y.to(x.dtype)
 
 
 def convert_to_global_batchnorm(module: nn.Module) -> nn.Module:

@@ -138,3 +138,28 @@ def test_a_results_file_of_other_data_is_refused_before_any_run(tmp_path):
         ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm"])
     with pytest.raises(SystemExit, match="--data .*nowhere: expected a dataset folder holding splits/"):
         ablations.main(["--data", str(tmp_path / "nowhere"), "--output_json", str(results)])
+
+
+def test_the_table_of_runs_already_there_reads_no_data(tmp_path, monkeypatch):
+    """``--rows none --table_md`` redraws the table of a results file: it neither trains nor evaluates nor reads the
+    data's GT arrays (their fingerprint is for runs to append); the same call without a results file starts one."""
+    import endoufm.datasets.splits as splits
+
+    _split_folder(tmp_path / "d" / "splits", 10.0)
+    held = {"steps": 78, "data_sha256": "recorded", "zero_shot": {"median": 0.3, "lstsq": 0.1},
+            "runs": [{"row": "endoufm", "seed": 1, "abs_rel_last": 0.2, "abs_rel_selected": 0.25,
+                      "trainable_parameters": 10, "train_seconds": 5}]}
+    (tmp_path / "r.json").write_text(json.dumps(held))
+
+    def unread(folder):
+        raise AssertionError(f"fingerprinted {folder}")
+
+    monkeypatch.setattr(splits, "split_folder_fingerprint", unread)
+    ablations.main(["--data", str(tmp_path / "d"), "--output_json", str(tmp_path / "r.json"), "--rows", "none",
+                    "--table_md", str(tmp_path / "t.md"), "--out", str(tmp_path / "runs")])
+    assert f"| {ablations.ROW_TEXT['endoufm']} | 0.200 |" in (tmp_path / "t.md").read_text()
+    assert json.loads((tmp_path / "r.json").read_text()) == held
+    assert not (tmp_path / "runs").exists()
+    with pytest.raises(AssertionError, match="fingerprinted .*d.splits"):
+        ablations.main(["--data", str(tmp_path / "d"), "--output_json", str(tmp_path / "new.json"),
+                        "--rows", "none", "--out", str(tmp_path / "runs")])

@@ -93,3 +93,34 @@ def test_composed_poses_chain_the_adjacent_pairs():
     assert torch.allclose(two[2], T12 @ direct[1], atol=1e-5)
     Tm1m2 = tfp(*pose_net(inputs[("color_aug", -2, 0)], inputs[("color_aug", -1, 0)]), invert=True)
     assert torch.allclose(two[-2], Tm1m2 @ direct[-1], atol=1e-5)
+
+
+def test_lines_without_wide_neighbours_keep_their_other_criteria(tmp_path, capfd):
+    """A val line whose ±wide neighbours do not exist drops only the wide terms: the other criteria and the
+    diagnostics still average over every val line, and the missing frames are not read (no decoder warning)."""
+    import numpy as np
+    from data_fixtures import tiny_options
+    from test_trainer import small_opts
+
+    from endoufm.datasets.synthetic import make_synthetic_dataset
+    from endoufm.training.trainer import Trainer
+
+    data = make_synthetic_dataset(str(tmp_path / "data"), num_sequences=1, frames_per_sequence=8, height=64,
+                                  width=80, seed=5)
+    opts = small_opts(tiny_options(), data, tmp_path, lambda_mes=0.0, num_epochs=1, batch_size=1, max_steps=2)
+    Trainer(opts).train()
+    folder = os.path.join(opts.log_dir, opts.model_name, "models", "weights_last")
+    capfd.readouterr()
+    near = sc.epoch_criteria(folder, data["data_path"], data["split_dir"], 1)  # ±1: every val line has them
+    far = sc.epoch_criteria(folder, data["data_path"], data["split_dir"], 50)  # ±50: none has
+    assert "imread" not in capfd.readouterr().err
+    assert near["wide_lines"] > 0 and far["wide_lines"] == 0
+    assert "photometric_wide" in near and "photometric_wide" not in far and "photometric_composed" not in far
+    for key in ("val_loss", "photometric", "depth_consistency", "relief", "saturated", "disp_mean",
+                "translation_over_depth"):
+        assert np.isfinite(far[key]) and abs(far[key] - near[key]) < 1e-6, key
+    # the sources ±1 with the directly predicted poses are the photometric criterion's own
+    assert abs(near["photometric_wide"] - near["photometric"]) < 1e-5
+    results = {"weights_0": dict(far, abs_rel=0.2), "weights_1": dict(far, abs_rel=0.1)}
+    summary = sc.summarize(["weights_0", "weights_1"], results, 0)
+    assert "photometric_wide" not in summary and summary["photometric"]["picks_epoch"] in (0, 1)
