@@ -10,7 +10,7 @@ miniature") has the table this wrote and how to read it.
         --output_json ablations_miniature.json [--rows endoufm lora rank2 ...] [--num_threads 2] \\
         [--table_md table.md]
     python benchmarks/ablations_miniature.py --data demo/data --output_json ablations_miniature.json \\
-        --rows none --table_md table.md      # the table of the runs already there
+        --rows none --table_md table.md [--also_json other.json]   # the table of the runs already there
 
 Rows (``ROWS``): the PEFT method of the depth ViT (frozen = no adapter, LoRA, VeRA, DV-LoRA, RVLoRA = EndoUFM),
 the rank (2 / 4 / 8), Res-DSC off, L_mes off, the random decomposition encoder instead of the MedSAM stand-in,
@@ -20,7 +20,8 @@ trainer, whose u, v never train, so that row would be RVLoRA's network exactly),
 the steps, EndoDAC's 20,000 of ~57,000).
 Heavy (minutes per run on 2 CPU cores): a benchmark, not a test. Results are appended run by run to
 ``--output_json`` (a rerun skips the runs already there); a file measured on other data (its split folder's
-fingerprint, ``data_sha256``), at another schedule or with another ``--num_threads`` is refused.
+fingerprint, ``data_sha256``), on another CPU (``cpu``: the same run ends a few per cent apart on another one),
+at another schedule or with another ``--num_threads`` is refused; ``--also_json`` pools such files in one table.
 """
 
 from __future__ import annotations
@@ -109,10 +110,15 @@ def markdown_table(results: dict) -> str:
                  f"{statistics.fmean(r['abs_rel_selected'] for r in runs):.3f}",
                  f"{runs[0]['trainable_parameters']:,}", f"{statistics.fmean(r['train_seconds'] for r in runs):.0f}"]
         lines.append("| " + " | ".join(cells) + " |")
-    zs = results.get("zero_shot", {})
-    if zs:
+    sources = results.get("sources") or [{"zero_shot": results.get("zero_shot", {})}]
+    for source in sources:
+        zs = source["zero_shot"]
+        if not zs:
+            continue
+        where = (f" (seeds {', '.join(map(str, source['seeds']))}: {source['file']}, {source['cpu']})"
+                 if len(sources) > 1 else "")
         lines.append("")
-        lines.append("Zero-shot stand-in on the same test frames: AbsRel " + ", ".join(
+        lines.append(f"Zero-shot stand-in on the same test frames{where}: AbsRel " + ", ".join(
             f"{v:.3f} ({k})" for k, v in zs.items()) + ".")
     return "\n".join(lines) + "\n"
 
@@ -136,6 +142,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output_json", required=True, help="results, appended run by run (a rerun skips done runs)")
     p.add_argument("--table_md", default=None,
                    help="also write the markdown table of --output_json's runs here (with --rows none: no training)")
+    p.add_argument("--also_json", nargs="+", default=[],
+                   help="with --table_md: the table pools these results files' runs too (the same data, schedule "
+                        "and threads, e.g. other seeds run on another CPU; each file's CPU is named)")
     return p.parse_args(argv)
 
 
@@ -196,24 +205,73 @@ def run_one(args, name: str, extra: List[str], seed: int) -> dict:
     return result
 
 
+def this_cpu() -> str:
+    """The CPU and the kernels this torch picks on it (``cpu`` of a results file): the same runs on another CPU
+    end a few per cent apart (docs/experiments.md, "The paper's tables in miniature")."""
+    import torch
+
+    from endoufm.devices import cpu_model
+
+    return f"{cpu_model()}, {torch.backends.cpu.get_cpu_capability()} kernels"
+
+
 def refuse_other_runs(args, held: dict, asked: dict) -> None:
     """Exit with one line if the results file ``held`` was measured on other data (``data_sha256``: the split
-    folder's fingerprint, ``endoufm.datasets.splits.split_folder_fingerprint``), at another schedule or with
-    another thread count than the runs ``asked`` would append."""
+    folder's fingerprint, ``endoufm.datasets.splits.split_folder_fingerprint``), on another CPU, at another
+    schedule or with another thread count than the runs ``asked`` would append."""
     if held.get("data_sha256") != asked["data_sha256"]:
         what = ("was written before data fingerprints" if "data_sha256" not in held
                 else f"holds runs on other data ({held.get('data')}: another split folder fingerprint)")
         raise SystemExit(f"ablations_miniature: {args.output_json} {what}, not --data {args.data}: "
                          "name another --output_json")
-    # files written before these keys: the config's milestones, the default selection, 2 threads
-    keys = ("steps", "lr_milestones", "selection_metric", "num_threads")
-    old = (held.get("steps"), held.get("lr_milestones") or [], held.get("selection_metric", "auto"),
-           held.get("num_threads", 2))
-    new = tuple(asked[k] for k in keys)
+    if held.get("cpu") != asked["cpu"]:
+        what = "was written before CPU records" if "cpu" not in held else f"was measured on {held['cpu']}"
+        raise SystemExit(f"ablations_miniature: {args.output_json} {what}, not on this CPU ({asked['cpu']}): "
+                         "name another --output_json (--also_json pools files in one table)")
+    old, new = schedule(held), schedule(asked)
     if old != new:
         raise SystemExit(f"ablations_miniature: {args.output_json} holds runs of "
-                         + " ".join(f"--{k} {v}" for k, v in zip(keys, old)) + ", not "
+                         + " ".join(f"--{k} {v}" for k, v in zip(SCHEDULE_KEYS, old)) + ", not "
                          + " ".join(map(str, new)) + ": name another --output_json")
+
+
+SCHEDULE_KEYS = ("steps", "lr_milestones", "selection_metric", "num_threads")
+
+
+def schedule(results: dict) -> tuple:
+    """A results file's ``SCHEDULE_KEYS``; files written before a key ran the config's milestones, the default
+    selection, 2 threads."""
+    return (results.get("steps"), results.get("lr_milestones") or [], results.get("selection_metric", "auto"),
+            results.get("num_threads", 2))
+
+
+def pooled_results(paths: List[str]) -> dict:
+    """The runs of several results files as one, for the table (``--also_json``): the same data (fingerprint),
+    schedule and thread count, no row and seed twice; ``sources`` names each file's CPU, seeds and zero-shot."""
+    pooled: dict = {"runs": [], "sources": []}
+    where: Dict[tuple, str] = {}
+    first = None
+    for path in paths:
+        try:
+            with open(path) as f:
+                held = json.load(f)
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"ablations_miniature: results file {path}: {exc}")
+        mine = (held.get("data_sha256"), *schedule(held))
+        first = first or (path, mine)
+        if mine != first[1]:
+            raise SystemExit(f"ablations_miniature: {path} holds runs of other data or another schedule than "
+                             f"{first[0]} (data_sha256, {', '.join(SCHEDULE_KEYS)}): {mine} against {first[1]}")
+        for r in held["runs"]:
+            if (r["row"], r["seed"]) in where:
+                raise SystemExit(f"ablations_miniature: {r['row']} seed {r['seed']} is in both "
+                                 f"{where[(r['row'], r['seed'])]} and {path}")
+            where[(r["row"], r["seed"])] = path
+            pooled["runs"].append(r)
+        pooled["sources"].append({"file": os.path.basename(path), "cpu": held.get("cpu", "CPU not recorded"),
+                                  "seeds": sorted({r["seed"] for r in held["runs"]}),
+                                  "zero_shot": held.get("zero_shot", {})})
+    return pooled
 
 
 def main(argv=None) -> int:
@@ -221,6 +279,8 @@ def main(argv=None) -> int:
     from endoufm.datasets.splits import split_folder_fingerprint  # after parsing: --help stays fast
     from scripts import demo  # the zero-shot stand-in's command
 
+    if args.also_json and not args.table_md:
+        raise SystemExit("ablations_miniature: --also_json pools results files for the table: name --table_md")
     table = rows(args.steps)
     names = [] if args.rows == ["none"] else (args.rows or list(table))
     unknown = [n for n in names if n not in table]
@@ -234,7 +294,8 @@ def main(argv=None) -> int:
     fingerprint = split_folder_fingerprint(split) if names or not held else None
     results = {"config": CONFIG, "data": os.path.abspath(args.data), "data_sha256": fingerprint,
                "steps": args.steps, "lr_milestones": args.lr_milestones or [],
-               "selection_metric": args.selection_metric, "num_threads": args.num_threads, "runs": [],
+               "selection_metric": args.selection_metric, "num_threads": args.num_threads,
+               "cpu": this_cpu() if names or not held else None, "runs": [],
                "zero_shot": {}}
     if held:
         asked = results
@@ -262,7 +323,8 @@ def main(argv=None) -> int:
                   f"({r['selected']}), {r['trainable_parameters']} trainable, {r['train_seconds']:.0f} s", flush=True)
     write_json(args.output_json, results, indent=2)
     if args.table_md:
-        write_text(args.table_md, markdown_table(results))
+        write_text(args.table_md, markdown_table(pooled_results([args.output_json, *args.also_json])
+                                                 if args.also_json else results))
         print(f"-> wrote {args.table_md}")
     return 0
 

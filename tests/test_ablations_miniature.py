@@ -2,6 +2,7 @@
 name says (the options are parsed as train.py parses them; no training here)."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -93,8 +94,8 @@ def test_runs_take_the_demos_schedule_and_a_results_file_of_another_is_refused(t
     (tmp_path / "splits").mkdir()
     (tmp_path / "splits" / "test_files.txt").write_text("dataset1/keyframe1 0 l\n")
     fingerprint = split_folder_fingerprint(str(tmp_path / "splits"))
-    (tmp_path / "r.json").write_text(json.dumps({"steps": 40, "data_sha256": fingerprint, "runs": [],
-                                                 "zero_shot": {}}))
+    (tmp_path / "r.json").write_text(json.dumps({"steps": 40, "data_sha256": fingerprint, "cpu": ablations.this_cpu(),
+                                                 "runs": [], "zero_shot": {}}))
     with pytest.raises(SystemExit, match=r"r.json holds runs of --steps 40 --lr_milestones \[\] --selection_metric "
                                          r"auto --num_threads 2, not 78 \[1\] photometric 2"):
         ablations.main(["--data", str(tmp_path), "--output_json", str(tmp_path / "r.json"), "--rows", "endoufm"])
@@ -119,7 +120,7 @@ def test_a_results_file_of_other_data_is_refused_before_any_run(tmp_path):
     assert len({split_folder_fingerprint(f) for f in (a, other_gt, other_lines)}) == 3
 
     held = {"steps": 78, "lr_milestones": [1], "selection_metric": "photometric", "data": str(tmp_path / "a"),
-            "data_sha256": split_folder_fingerprint(a), "runs": [], "zero_shot": {}}
+            "data_sha256": split_folder_fingerprint(a), "cpu": ablations.this_cpu(), "runs": [], "zero_shot": {}}
     results = tmp_path / "r.json"
     results.write_text(json.dumps(held))
     for data in ("gt", "lines"):
@@ -132,6 +133,16 @@ def test_a_results_file_of_other_data_is_refused_before_any_run(tmp_path):
         ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm",
                         "--num_threads", "1", "--out", str(tmp_path / "runs")])
     assert not (tmp_path / "runs").exists()
+    # the same runs on another CPU end a few per cent apart: a file is one CPU's
+    for cpu, what in (("Other CPU, AVX2 kernels", "was measured on Other CPU, AVX2 kernels"),
+                      (None, "was written before CPU records")):
+        results.write_text(json.dumps({k: v for k, v in dict(held, cpu=cpu).items() if v is not None}))
+        with pytest.raises(SystemExit, match=rf"r.json {what}, not on this CPU \({re.escape(ablations.this_cpu())}\): "
+                                             r"name another --output_json"):
+            ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm",
+                            "--out", str(tmp_path / "runs")])
+    assert not (tmp_path / "runs").exists()
+    results.write_text(json.dumps(held))
     del held["data_sha256"]
     results.write_text(json.dumps(held))
     with pytest.raises(SystemExit, match="r.json was written before data fingerprints"):
@@ -163,3 +174,38 @@ def test_the_table_of_runs_already_there_reads_no_data(tmp_path, monkeypatch):
     with pytest.raises(AssertionError, match="fingerprinted .*d.splits"):
         ablations.main(["--data", str(tmp_path / "d"), "--output_json", str(tmp_path / "new.json"),
                         "--rows", "none", "--out", str(tmp_path / "runs")])
+
+
+def test_results_files_of_two_cpus_pool_into_one_table(tmp_path):
+    """``--also_json``: seeds run on another CPU join the table, paired with EndoUFM's run of the same seed and
+    file; each file's CPU and zero-shot are named; files of other data or schedules, a row and seed in two files
+    and ``--also_json`` without ``--table_md`` are refused in one line."""
+    def run(row, seed, last):
+        return {"row": row, "seed": seed, "abs_rel_last": last, "abs_rel_selected": last,
+                "trainable_parameters": 10, "train_seconds": 5}
+
+    _split_folder(tmp_path / "d" / "splits", 10.0)
+    base = {"steps": 78, "lr_milestones": [1], "selection_metric": "photometric", "num_threads": 2,
+            "data_sha256": "same"}
+    a = dict(base, cpu="CPU A", zero_shot={"median": 0.3, "lstsq": 0.1},
+             runs=[run("endoufm", 1, 0.20), run("lora", 1, 0.30)])
+    b = dict(base, cpu="CPU B", zero_shot={"median": 0.31, "lstsq": 0.11},
+             runs=[run("endoufm", 5, 0.10), run("lora", 5, 0.05)])
+    for name, held in (("a.json", a), ("b.json", b), ("old.json", dict(b, steps=40)),
+                       ("twice.json", dict(b, runs=[run("lora", 1, 0.3)]))):
+        (tmp_path / name).write_text(json.dumps(held))
+    argv = ["--data", str(tmp_path / "d"), "--output_json", str(tmp_path / "a.json"), "--rows", "none",
+            "--table_md", str(tmp_path / "t.md")]
+    ablations.main(argv + ["--also_json", str(tmp_path / "b.json")])
+    lines = (tmp_path / "t.md").read_text().splitlines()
+    lora = [c.strip() for c in lines[3].strip("|").split("|")]
+    # seeds 1 and 5; mean (0.30 + 0.05) / 2 = 0.175 against EndoUFM's 0.15; worse on seed 1 only
+    assert lora[1:6] == ["0.300", "0.050", "0.175 ± 0.177", "1.17", "1 of 2"]
+    assert "(seeds 1: a.json, CPU A): AbsRel 0.300 (median), 0.100 (lstsq)." in lines[-3]
+    assert "(seeds 5: b.json, CPU B): AbsRel 0.310 (median), 0.110 (lstsq)." in lines[-1]
+    with pytest.raises(SystemExit, match=r"old.json holds runs of other data or another schedule than .*a.json"):
+        ablations.main(argv + ["--also_json", str(tmp_path / "old.json")])
+    with pytest.raises(SystemExit, match=r"lora seed 1 is in both .*a.json and .*twice.json"):
+        ablations.main(argv + ["--also_json", str(tmp_path / "twice.json")])
+    with pytest.raises(SystemExit, match="--also_json pools results files for the table: name --table_md"):
+        ablations.main(argv[:-2] + ["--also_json", str(tmp_path / "b.json")])
