@@ -291,12 +291,12 @@ def main(argv=None) -> int:
         raise SystemExit(f"ablations_miniature: --data {args.data}: expected a dataset folder holding splits/")
     held = os.path.isfile(args.output_json)
     # the fingerprint reads every GT array: only for runs to append or a results file to start
-    fingerprint = split_folder_fingerprint(split) if names or not held else None
-    results = {"config": CONFIG, "data": os.path.abspath(args.data), "data_sha256": fingerprint,
+    recorded = bool(names) or not held
+    results = {"config": CONFIG, "data": os.path.abspath(args.data),
+               "data_sha256": split_folder_fingerprint(split) if recorded else None,
                "steps": args.steps, "lr_milestones": args.lr_milestones or [],
                "selection_metric": args.selection_metric, "num_threads": args.num_threads,
-               "cpu": this_cpu() if names or not held else None, "runs": [],
-               "zero_shot": {}}
+               "cpu": this_cpu() if recorded else None, "runs": [], "zero_shot": {}}
     if held:
         asked = results
         with open(args.output_json) as f:

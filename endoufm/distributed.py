@@ -55,9 +55,9 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
             return super().forward(x)
         dims, c = (0, 2, 3), x.shape[1]
         xf = x.float()  # statistics in float32 under autocast too
-        count = torch.full((1,), float(x.numel() // c), device=x.device)
+        pixels = torch.full((1,), float(x.numel() // c), device=x.device)
         # one collective per layer: the sums, the sums of squares and the pixel count (ranks' batches may differ)
-        total = _AllReduceSum.apply(torch.cat([xf.sum(dims), (xf * xf).sum(dims), count]))
+        total = _AllReduceSum.apply(torch.cat([xf.sum(dims), (xf * xf).sum(dims), pixels]))
         count = total[-1].detach()
         mean, sq_mean = total[:c] / count, total[c:2 * c] / count
         var = sq_mean - mean * mean

@@ -142,7 +142,6 @@ def test_a_results_file_of_other_data_is_refused_before_any_run(tmp_path):
             ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm",
                             "--out", str(tmp_path / "runs")])
     assert not (tmp_path / "runs").exists()
-    results.write_text(json.dumps(held))
     del held["data_sha256"]
     results.write_text(json.dumps(held))
     with pytest.raises(SystemExit, match="r.json was written before data fingerprints"):
