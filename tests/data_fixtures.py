@@ -109,3 +109,14 @@ def sha256_file(path: str) -> str:
     """The file's SHA-256 (hex), computed here rather than by the code under test."""
     with open(path, "rb") as f:
         return hashlib.sha256(f.read()).hexdigest()
+
+
+def digest(folder):
+    """{relative path: sha1} of every file under ``folder`` (what 'unchanged' means here)."""
+    out = {}
+    for dirpath, _, files in os.walk(folder):
+        for name in files:
+            path = os.path.join(dirpath, name)
+            with open(path, "rb") as f:
+                out[os.path.relpath(path, folder)] = hashlib.sha1(f.read()).hexdigest()
+    return out
