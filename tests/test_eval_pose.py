@@ -154,6 +154,24 @@ def test_cli_errors(tmp_path):
 # ---------------------------------------------------------------------------------------------- model path
 
 
+def test_model_path_reads_a_pose_split_of_any_name_without_depth_gt(tmp_path, tiny_opts):
+    """A user's own pose split (not named test_files_sequence*) over frames that have no depth GT files."""
+    from endoufm.checkpoints import build_seeded, save_networks
+
+    weights = save_networks(str(tmp_path / "weights_0"), build_seeded(tiny_opts, ("pose",)), tiny_opts)
+    frames_dir = tmp_path / "data" / "dataset2" / "keyframe1" / "image_02" / "data"
+    frames_dir.mkdir(parents=True)
+    rng = np.random.default_rng(3)
+    for f in range(1, 8):
+        cv2.imwrite(str(frames_dir / f"{f:010d}.png"), rng.integers(0, 256, (128, 160, 3)).astype(np.uint8))
+    split = tmp_path / "my_clip.txt"
+    split.write_text("".join(f"dataset2/keyframe1\t{f}\tl\n" for f in range(1, 7)))
+    np.savez(tmp_path / "my_clip_poses.npz", data=_random_relative_poses(6, seed=4))
+    metrics = evaluate_pose.main(["--load_weights_folder", weights, "--data_path", str(tmp_path / "data"),
+                                  "--eval_split", str(split), "--gt_poses_file", str(tmp_path / "my_clip_poses.npz")])
+    assert metrics["num_snippets"] == 5 and np.isfinite(metrics["ate_mean"])
+
+
 def test_model_path_end_to_end(tmp_path, tiny_opts):
     import torch
 
@@ -184,7 +202,7 @@ def test_model_path_end_to_end(tmp_path, tiny_opts):
     # the saved poses are PoseNet([I_f, I_{f+1}]) without inversion
     opts, nets = load_networks(weights, ("pose",))
     opts.data_path, opts.eval_split = str(tmp_path / "data"), str(split)
-    ds = build_dataset(opts, "test", is_train=False, frame_ids=[0, 1])
+    ds = build_dataset(opts, "test", is_train=False, frame_ids=[0, 1], check_depth=False)
     with torch.no_grad():
         a, t = nets["pose"](ds[3][("color", 0, 0)][None], ds[3][("color", 1, 0)][None])
         ref = transformation_from_parameters(a, t, invert=False)[0].double().numpy()

@@ -5,7 +5,6 @@ import pytest
 from endoufm.datasets.splits import (
     SPLITS_ROOT,
     DatasetError,
-    is_pose_sequence_file,
     read_split_file,
     resolve_split_folder,
     split_file_path,
@@ -72,7 +71,7 @@ def test_split_values_resolve(tmp_path):
     assert split_file_path(str(folder / "val_files.txt"), "test") == str(folder / "val_files.txt")
     assert split_file_path("endovis", "val") == os.path.join(SPLITS_ROOT, "endovis", "val_files.txt")
     seq2 = split_file_path("sequence2", "test")
-    assert seq2 == os.path.join(SPLITS_ROOT, "endovis", "test_files_sequence2.txt") and is_pose_sequence_file(seq2)
+    assert seq2 == os.path.join(SPLITS_ROOT, "endovis", "test_files_sequence2.txt")
     assert split_file_path("endovis/test_files_sequence1.txt", "test").endswith("test_files_sequence1.txt")
     assert split_file_path("all", "test") is None
     assert resolve_split_folder("endovis") == os.path.join(SPLITS_ROOT, "endovis")

@@ -61,7 +61,7 @@ def test_layout_splits_and_gt_exports_are_readable(synthetic):
         np.testing.assert_allclose(poses[i], relative_gt_pose(P[line.frame - 1], P[line.frame]), atol=1e-5)
     seq = options_from_dict(dict(data_path=data, eval_split=os.path.join(split, "test_files_sequence1.txt"),
                                  height=64, width=96, lambda_mes=0.0))
-    assert len(build_dataset(seq, "test", False, frame_ids=[0, 1])) == 5
+    assert len(build_dataset(seq, "test", False, frame_ids=[0, 1], check_depth=False)) == 5
 
 
 def test_views_have_parallax_depth_range_and_consistent_gt(tmp_path):

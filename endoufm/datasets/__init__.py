@@ -22,7 +22,6 @@ from .servct import SERVCTDataset
 from .splits import (
     DatasetError,
     SplitLine,
-    is_pose_sequence_file,
     read_split_file,
     split_file_path,
 )
@@ -104,12 +103,12 @@ def build_dataset(opts: argparse.Namespace, split: str, is_train: bool, check: b
     train/val lines come from ``opts.split``, test lines from ``opts.eval_split`` (see
     ``endoufm.datasets.splits``). Label maps are loaded iff ``opts.lambda_mes > 0`` and ``split`` is train or
     val. ``frame_ids`` overrides ``opts.frame_ids`` (evaluation: ``[0]`` for depth, ``[0, 1]`` for pose).
-    ``check_depth`` (default: test splits except pose-sequence files) makes the check require depth GT.
+    ``check_depth`` (default: the test split) makes the check require depth GT; pose evaluation passes False.
     """
     path, lines = split_lines(opts, split)
     use_masks = split in ("train", "val") and float(getattr(opts, "lambda_mes", 0.0) or 0.0) > 0
     if check_depth is None:
-        check_depth = split == "test" and not is_pose_sequence_file(path)
+        check_depth = split == "test"
     ds = dataset_from_lines(opts, lines, path, is_train, frame_ids=frame_ids, use_masks=use_masks,
                             check_depth=check_depth)
     if check:

@@ -36,7 +36,6 @@ __all__ = [
     "write_split_file",
     "resolve_split_folder",
     "split_file_path",
-    "is_pose_sequence_file",
     "split_folder_fingerprint",
 ]
 
@@ -167,11 +166,6 @@ def split_file_path(value: str, split: str, splits_root: str = SPLITS_ROOT) -> O
         option = "--eval_split" if split == "test" else "--split"
         raise DatasetError(f"{option} {value!r}: {folder} holds no {_FILE_OF[split]}")
     return path
-
-
-def is_pose_sequence_file(path: Optional[str]) -> bool:
-    """True for a pose-evaluation split file (``test_files_sequence*.txt``): no depth GT is needed."""
-    return path is not None and os.path.basename(path).startswith("test_files_sequence")
 
 
 def frame_lines_in_folders(data_path: str, dataset: str, subfolder: str, pattern: str, example: str) -> List[SplitLine]:

@@ -87,7 +87,8 @@ def _model_poses(opts, split_file: Optional[str], gt_file: str, num_gt: int) -> 
     data_opts = overlay_options(opts, stored, frame_ids=[0, 1])
     if not data_opts.data_path:
         raise PoseEvalError("the model path needs the frames: give --data_path")
-    dataset = build_dataset(data_opts, "test", is_train=False, frame_ids=[0, 1])
+    # pose evaluation reads frames only: a pose split of any name needs no depth GT
+    dataset = build_dataset(data_opts, "test", is_train=False, frame_ids=[0, 1], check_depth=False)
     if len(dataset) != num_gt:
         raise PoseEvalError(f"{split_file} has {len(dataset)} lines but {gt_file} holds {num_gt} poses")
     pred = predict_relative_poses(nets["pose"], dataset, device, opts.batch_size,
