@@ -256,3 +256,18 @@ def test_make_synthetic_script(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "10 frames" in printed and "gt_depths.npz" in printed
     assert NpzStreamReader(os.path.join(out, "splits", "gt_depths.npz")).shape == (2, 32, 40)
+
+
+def test_export_gt_pose_finds_frame_data_beside_the_frames(tmp_path):
+    """An AF-layout copy that keeps frame_data/ inside image_02/data/ (as the rendered lit scene ships)."""
+    out = str(tmp_path / "scared")
+    _script("prepare_scared").main(["--release", _fake_release(tmp_path), "--out", out, "--split", "none",
+                                    "--quiet"])
+    keyframe = os.path.join(out, "dataset1", "keyframe1")
+    os.rename(os.path.join(keyframe, "data", "frame_data"), os.path.join(keyframe, "image_02", "data", "frame_data"))
+    seq = tmp_path / "my_clip.txt"
+    seq.write_text("".join(f"dataset1/keyframe1\t{f}\tl\n" for f in (1, 2, 3, 4)))
+    assert _script("export_gt_pose").main(["--data_path", out, "--eval_split", str(seq), "--output_dir",
+                                           str(tmp_path / "p")]) == 0
+    poses = np.load(str(tmp_path / "p" / "gt_poses_my_clip.npz"))["data"]
+    np.testing.assert_allclose(poses[:, :3, 3], [[1, 2, 0]] * 4)  # P(k) translates by (k, 2k, 0)

@@ -18,13 +18,15 @@ def translation_over_depth(T, depth) -> float:
 
 
 def frame_data_path(data_path: str, folder: str, frame: int) -> str:
-    """The ``frame_data`` JSON of split frame ``frame`` (file index frame − 1), AF or release layout."""
-    for template in ("{folder}/image_02/data/frame_data/frame_data{k:06d}.json",
-                     "{folder}/data/frame_data/frame_data{k:06d}.json"):
-        path = os.path.join(data_path, template.format(folder=folder, k=frame - 1))
-        if os.path.isfile(path):
-            return path
-    raise FileNotFoundError(f"no frame_data JSON for {folder} frame {frame} under {data_path}")
+    """The ``frame_data`` JSON of split frame ``frame`` (file index frame − 1), where the SCARED dataset looks
+    for it (``endoufm.datasets.scared.FRAME_DATA_TEMPLATES``; left view)."""
+    from endoufm.datasets.scared import find_frame_data
+    from endoufm.datasets.splits import SplitLine
+
+    path = find_frame_data(data_path, SplitLine(folder, frame, "l", "", 0))
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no frame_data JSON for {folder} frame {frame} under {data_path}")
+    return path
 
 
 def frame_pose(data_path: str, folder: str, frame: int):

@@ -45,6 +45,7 @@ __all__ = [
     "template_fields",
     "read_scene_points_depth",
     "read_frame_pose",
+    "find_frame_data",
     "read_frame_calibration",
     "relative_gt_pose",
     "gt_poses_for_lines",
@@ -67,7 +68,10 @@ DEPTH_TEMPLATES: Tuple[str, ...] = (
 FRAME_DATA_TEMPLATES: Tuple[str, ...] = (
     "{folder}/data/frame_data/frame_data{frame0:06d}.json",
     "{release_split}/{folder}/data/frame_data/frame_data{frame0:06d}.json",
+    "{folder}/image_0{side_num}/data/frame_data/frame_data{frame0:06d}.json",
 )
+"""Where a frame's ``frame_data`` JSON is looked for, in order: prepare_scared's folder, the release's, and
+beside the frames of an AF-layout copy (as the rendered lit scene of docs/training.md ships them)."""
 
 SCARED_K = np.array([[0.82, 0.0, 0.5, 0.0],
                      [0.0, 1.02, 0.5, 0.0],
@@ -209,6 +213,13 @@ def gt_poses_for_lines(lines: Sequence[SplitLine], frame_data_path: Callable[[Sp
     return out
 
 
+def find_frame_data(data_path: str, line: SplitLine, offset: int = 0,
+                    templates: Sequence[str] = FRAME_DATA_TEMPLATES) -> str:
+    """The ``frame_data`` JSON of split frame ``line.frame + offset``: the first of ``templates`` that exists
+    under ``data_path`` (else the first candidate, which ``read_frame_pose`` reports as not found)."""
+    return _first_existing(templates, template_fields(line, offset, ".png"), data_path)[0]
+
+
 def _first_existing(templates: Sequence[str], fields: Dict[str, Any], root: str) -> Tuple[str, bool]:
     candidates = [os.path.join(root, t.format(**fields)) for t in templates]
     for c in candidates:
@@ -257,7 +268,7 @@ class SCAREDDataset(MonoDataset):
         return _first_existing(self.depth_templates, self._fields(line, 0), self.data_path)[0]
 
     def frame_data_path(self, line: SplitLine, offset: int = 0) -> str:
-        return _first_existing(self.frame_data_templates, self._fields(line, offset), self.data_path)[0]
+        return find_frame_data(self.data_path, line, offset, self.frame_data_templates)
 
     def read_depth(self, path: str, line: SplitLine) -> np.ndarray:
         return read_scene_points_depth(path)
