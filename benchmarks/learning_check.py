@@ -82,14 +82,34 @@ def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Opti
     return results
 
 
-def zero_shot(config: str, data_path: str, eval_split: str, alignment: str) -> Dict[str, float]:
-    """The zero-shot Depth Anything stand-in of ``config`` (``evaluate_depth.py --baseline depth_anything``,
-    in-process) on the test split."""
-    from endoufm.evaluation.run_depth import run_depth_evaluation  # --help: no torch
+def run_depth_anything_ckpt(run_dir: str) -> Optional[str]:
+    """The Depth Anything checkpoint the run was trained from (its ``opts.json``), or None (none recorded):
+    the zero-shot reference of a run with ``-- --depth_anything_ckpt FILE`` is that file's, not the config's."""
+    path = RunFolder(run_dir).opts_json
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f).get("depth_anything_ckpt") or None
+
+
+def zero_shot_options(config: str, data_path: str, eval_split: str, alignment: str,
+                      checkpoint: Optional[str] = None):
+    """``evaluate_depth.py``'s options for the zero-shot stand-in of ``config`` (``demo.zero_shot_argv``), with
+    ``checkpoint`` in place of the config's Depth Anything file when given."""
     from scripts import demo  # the zero-shot stand-in's command (demo.zero_shot_argv)
 
-    argv = demo.zero_shot_argv(config, data_path, eval_split, alignment, ["--num_threads", "1"])
-    cli = parse_options(argv, groups=EVAL_DEPTH_GROUPS, extra=add_evaluate_depth_options)
+    extra = ["--num_threads", "1"] + (["--depth_anything_ckpt", checkpoint] if checkpoint else [])
+    argv = demo.zero_shot_argv(config, data_path, eval_split, alignment, extra)
+    return parse_options(argv, groups=EVAL_DEPTH_GROUPS, extra=add_evaluate_depth_options)
+
+
+def zero_shot(config: str, data_path: str, eval_split: str, alignment: str,
+              checkpoint: Optional[str] = None) -> Dict[str, float]:
+    """The zero-shot Depth Anything stand-in (``zero_shot_options``; ``evaluate_depth.py --baseline
+    depth_anything``, in-process) on the test split."""
+    from endoufm.evaluation.run_depth import run_depth_evaluation  # --help: no torch
+
+    cli = zero_shot_options(config, data_path, eval_split, alignment, checkpoint)
     with contextlib.redirect_stdout(io.StringIO()):
         return run_depth_evaluation(cli)
 
@@ -186,12 +206,14 @@ def check_data(args, train_extra: List[str]) -> dict:
 
     constant = constant_depth_abs_rel(gt_file)
     print(f"constant depth: AbsRel {constant:.4f}; evaluating {run_dir}/models/weights_*", flush=True)
-    reference, zero_shots = constant, {}
+    reference, zero_shots, checkpoint = constant, {}, None
     if args.recipe == "standin":
         config = RECIPES["standin"][1]
-        zero_shots = {a: zero_shot(config, data, splits, a)["abs_rel"] for a in ("median", "lstsq")}
+        checkpoint = run_depth_anything_ckpt(run_dir)  # the stand-in the run was trained from
+        zero_shots = {a: zero_shot(config, data, splits, a, checkpoint)["abs_rel"] for a in ("median", "lstsq")}
         reference = zero_shots["median"]
-        print(f"zero-shot stand-in: AbsRel {zero_shots['median']:.4f} (median), {zero_shots['lstsq']:.4f} "
+        which = checkpoint or "the config's file"
+        print(f"zero-shot stand-in ({which}): AbsRel {zero_shots['median']:.4f} (median), {zero_shots['lstsq']:.4f} "
               f"(lstsq); {zero_shots['median'] / constant:.3f} x constant depth", flush=True)
     run = RunFolder(run_dir)
     per_epoch = evaluate_folders(run.models_dir, data, splits)
@@ -206,7 +228,8 @@ def check_data(args, train_extra: List[str]) -> dict:
     if zero_shots:
         passed = passed and zero_shots["median"] <= args.zero_shot_ratio * constant
     summary = {"data": data, "run": run_dir, "recipe": args.recipe, "train_args": train_extra,
-               "abs_rel_constant": constant, "abs_rel_zero_shot": zero_shots, "abs_rel_reference": reference,
+               "abs_rel_constant": constant, "abs_rel_zero_shot": zero_shots, "zero_shot_checkpoint": checkpoint,
+               "abs_rel_reference": reference,
                "abs_rel_per_epoch": {k: v["abs_rel"] for k, v in per_epoch.items()}, "abs_rel_last": last,
                "best_epoch": best_name, "abs_rel_best": best, "max_ratio": args.max_ratio,
                "max_drop": args.max_drop, "passed": bool(passed)}

@@ -62,6 +62,11 @@ def parse_args(argv=None):
     p.add_argument("--point_light_fraction", type=float, default=0.5,
                    help="share of source views lit by a lamp 5-30 mm beside the camera (inverse-square falloff, "
                         "no highlights) instead of a distant light; the shipped files: 0.5 (docs/standin.md)")
+    p.add_argument("--depth_head_bias", default="pytorch", choices=["pytorch", "positive"],
+                   help="how the last conv before the depth head's final ReLU starts: pytorch (PyTorch's draw; the "
+                        "shipped files, seed 0) or positive (the same draw, its bias made non-negative). With "
+                        "pytorch the output starts at 0 on nearly every pixel for most seeds and the build dies "
+                        "(seeds 1 and 2: docs/standin.md, \"A head that starts dead\")")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num_threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--overwrite", action="store_true", help="replace existing stand-in files in --out")
@@ -96,7 +101,7 @@ def main(argv=None):
         depth_steps=args.depth_steps, sam_steps=args.sam_steps, batch_size=args.batch_size,
         learning_rate=args.learning_rate, baseline_size=args.baseline_size,
         shift_free_weight=args.shift_free_weight, depth_loss=args.depth_loss, seed=args.seed,
-        num_threads=args.num_threads,
+        num_threads=args.num_threads, depth_head_bias=args.depth_head_bias,
         domain=SourceDomain(tilt_deg=tuple(args.tilt_deg), roll_deg=tuple(args.roll_deg),
                             point_light_fraction=args.point_light_fraction))
     manifest = pretrain_standins(args.out, settings, STANDIN_FILES)

@@ -284,3 +284,37 @@ def test_sam_mlp_recomputes_instead_of_keeping_activations(recompute):
             h.remove()
     for a, b in zip(*grads):
         assert torch.equal(a, b)
+
+
+def test_depth_head_start_reports_the_pre_activation_before_the_in_place_relu(capsys):
+    rows = _load_script("depth_head_start").main(["--seeds", "1", "3", "--encoder", "tiny", "--views", "2",
+                                                  "--baseline_size", "32", "--num_threads", "1"])
+    assert [(r["seed"], r["depth_head_bias"]) for r in rows] == [(1, "pytorch"), (1, "positive"), (3, "pytorch"),
+                                                                 (3, "positive")]
+    for r in rows:
+        assert (r["bias"] >= 0) if r["depth_head_bias"] == "positive" else True
+        # the share of live pixels agrees with the pre-activation's range (a copy taken before the ReLU zeroes it)
+        assert r["positive_share"] == (1.0 if r["pre_min"] > 0 else 0.0 if r["pre_max"] <= 0 else r["positive_share"])
+        assert r["pre_min"] < r["pre_max"]
+    dead = [r for r in rows if r["depth_head_bias"] == "pytorch" and r["bias"] < 0]
+    assert dead and all(r["pre_min"] < 0 for r in dead)
+    assert capsys.readouterr().out.count("\n") == 2 + len(rows)
+
+
+def test_learning_check_compares_a_run_with_the_zero_shot_of_the_stand_in_it_was_trained_from(tmp_path):
+    import shutil
+
+    check = _load_script("learning_check")
+    other = str(tmp_path / "other_standin.pth")
+    shutil.copy(os.path.join(ROOT, "pretrained", "standin_depth_anything_vit_standin.pth"), other)
+    run = tmp_path / "run"
+    run.mkdir()
+    assert check.run_depth_anything_ckpt(str(run)) is None  # no opts.json
+    (run / "opts.json").write_text(json.dumps({"depth_anything_ckpt": other}))
+    assert check.run_depth_anything_ckpt(str(run)) == other
+    config = check.RECIPES["standin"][1]
+    opts = check.zero_shot_options(config, str(tmp_path), str(tmp_path), "lstsq", other)
+    assert opts.depth_anything_ckpt == other and opts.baseline == "depth_anything"
+    default = check.zero_shot_options(config, str(tmp_path), str(tmp_path), "lstsq")
+    assert os.path.samefile(default.depth_anything_ckpt,
+                            os.path.join(ROOT, "pretrained", "standin_depth_anything_vit_standin.pth"))

@@ -47,6 +47,7 @@ EXPECTED_GROUPS = {
     "benchmarks/step_trajectory.py": [],
     "benchmarks/pose_supervised.py": [],
     "benchmarks/content_probe.py": [],
+    "benchmarks/depth_head_start.py": [],
     "benchmarks/train_with_true_poses.py": TRAINING,
 }
 

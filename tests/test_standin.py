@@ -343,6 +343,8 @@ def test_the_scripts_defaults_rebuild_the_shipped_settings():
                 assert domain[k] == v, k
         else:
             assert args[key] == value, key
+    # built before --depth_head_bias existed, with PyTorch's draw: the default
+    assert "depth_head_bias" not in shipped and args["depth_head_bias"] == "pytorch"
     # the shipped recipe (docs/standin.md): Depth Anything's loss, cameras rolled any way, a lamp in half the views
     assert shipped["depth_loss"] == "median_mad" and shipped["depth_steps"] == 2700
     assert shipped["domain"]["roll_deg"] == [-180.0, 180.0] and shipped["domain"]["point_light_fraction"] == 0.5
@@ -364,7 +366,7 @@ def test_a_depth_stand_in_whose_output_is_constant_is_refused():
         def forward(self, x):
             return torch.relu(x[:, :1]) + 0.1
 
-    with pytest.raises(EndoUFMError, match="disparity is constant .* on every held-out view"):
+    with pytest.raises(EndoUFMError, match="disparity is constant on every held-out view"):
         check_depth_output_varies(Constant(), val, 24)
     check_depth_output_varies(Varying(), val, 24)
 
@@ -381,3 +383,63 @@ def test_the_same_stand_in_tensors_give_the_same_file_bytes(tmp_path):
     assert sha256_file(str(tmp_path / "one.pth")) == sha256_file(str(tmp_path / "two" / "other.pth"))
     loaded = torch.load(str(tmp_path / "one.pth"), map_location="cpu", weights_only=True)
     assert set(loaded) == {"a", "b"} and torch.equal(loaded["a"], state["a"])
+
+
+def _tiny_settings(**overrides):
+    from endoufm.datasets.source_domain import SourceDomain
+    from endoufm.training.standin import StandinSettings
+
+    values = dict(depth_encoder="tiny", sam_encoder="tiny", views=4, val_views=2, depth_steps=10, sam_steps=1,
+                  batch_size=2, learning_rate=5e-4, baseline_size=32, shift_free_weight=0.0, depth_loss="median_mad",
+                  seed=1, num_threads=1, domain=SourceDomain(height=24, width=32, views_per_scene=2),
+                  depth_head_bias="pytorch")
+    values.update(overrides)
+    return StandinSettings(**values)
+
+
+@pytest.mark.parametrize("bias", ["pytorch", "positive"])
+def test_a_head_that_starts_dead_stops_at_the_second_record_unless_its_bias_starts_positive(monkeypatch, bias):
+    """The final conv's bias drawn at -10 (a dead ReLU from step 0): with PyTorch's draw the run stops once two
+    successive val records see a constant disparity, before its 10 steps; with --depth_head_bias positive the same
+    draw starts alive, so all 10 steps run and the disparity varies."""
+    from endoufm.datasets.source_domain import render_source_views
+    from endoufm.errors import EndoUFMError
+    from endoufm.networks.depth_anything import DepthAnythingRelative
+    from endoufm.training import standin
+
+    class DrawnDead(DepthAnythingRelative):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            with torch.no_grad():
+                self.depth_head.scratch.output_conv2[2].bias.fill_(-10.0)
+
+    monkeypatch.setattr(standin, "DepthAnythingRelative", DrawnDead)
+    settings = _tiny_settings(depth_head_bias=bias)
+    views = render_source_views(settings.domain, 4, seed=2)
+    val = render_source_views(settings.domain, 2, seed=3)
+    records = []
+    if bias == "pytorch":
+        with pytest.raises(EndoUFMError, match=r"constant on every held-out view since step 1 of 10 .* "
+                                               r"--depth_head_bias positive"):
+            standin.pretrain_depth_anything(views, val, settings, records.append)
+        assert [r["step"] for r in records] == [1, 2]  # the second record stops it
+    else:
+        net = standin.pretrain_depth_anything(views, val, settings, records.append)
+        assert [r["step"] for r in records] == list(range(1, 11))
+        assert float(standin.final_depth_conv(net).bias) > 0
+        assert not standin.depth_output_is_constant(net, val, settings.baseline_size)
+
+
+def test_depth_head_bias_positive_is_the_same_draw_with_a_non_negative_bias():
+    from endoufm.datasets.source_domain import render_source_views
+    from endoufm.training import standin
+
+    val = render_source_views(_tiny_settings().domain, 2, seed=3)
+    nets = {b: standin.pretrain_depth_anything(val, val, _tiny_settings(depth_steps=0, depth_head_bias=b),
+                                               lambda r: None)
+            for b in ("pytorch", "positive")}
+    a, b = nets["pytorch"].state_dict(), nets["positive"].state_dict()
+    bias_key = "depth_head.scratch.output_conv2.2.bias"
+    assert float(a[bias_key]) < 0  # seed 1 draws a negative bias: the option has something to change
+    assert all(torch.equal(a[k], b[k]) for k in a if k != bias_key)
+    assert torch.equal(b[bias_key], a[bias_key].abs())

@@ -24,7 +24,7 @@ import os
 import platform
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Dict, List
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 import torch
@@ -41,7 +41,8 @@ from ..networks.sam_encoder import SAMImageEncoder
 
 __all__ = ["StandinSettings", "DEPTH_LOSSES", "affine_invariant_loss", "median_mad_loss", "shift_free_loss",
            "pretrain_depth_anything", "pretrain_medsam", "sam_checkpoint_state", "pretrain_standins",
-           "save_state", "STANDIN_MANIFEST"]
+           "save_state", "STANDIN_MANIFEST", "DEPTH_HEAD_BIASES", "final_depth_conv", "depth_output_is_constant",
+           "check_depth_output_varies", "source_images"]
 
 STANDIN_MANIFEST = "standin.json"
 """The manifest beside the stand-in files: settings, source domain, log, time, SHA-256 of each file."""
@@ -66,6 +67,7 @@ class StandinSettings:
     seed: int
     num_threads: int
     domain: SourceDomain
+    depth_head_bias: str
 
     def as_dict(self) -> Dict[str, Any]:
         d = asdict(self)
@@ -168,6 +170,11 @@ def _batch(views: SourceViews, idx: np.ndarray, rng: np.random.Generator, augmen
     return images, depth, refl, shade
 
 
+def source_images(views: SourceViews, idx: np.ndarray) -> torch.Tensor:
+    """The images of views ``idx`` as the stand-ins read them, unaugmented: B×3×H×W in [0, 1]."""
+    return _batch(views, idx, np.random.default_rng(0), augment=False)[0]
+
+
 BATCH_STREAMS = {"depth_anything": 14, "medsam": 6}
 """Which random stream (``default_rng([seed, 11, stream])``) draws each stand-in's batches and flips (the
 numbers the shipped files were drawn with)."""
@@ -183,9 +190,10 @@ def _schedule(optimizer: torch.optim.Optimizer, steps: int) -> torch.optim.lr_sc
 
 
 def _train(net: nn.Module, loss_fn: Callable, views: SourceViews, val: SourceViews, steps: int,
-           settings: StandinSettings, name: str, log: Callable[[Dict[str, Any]], None]) -> None:
+           settings: StandinSettings, name: str, log: Callable[[Dict[str, Any]], None],
+           after_record: Optional[Callable[[nn.Module, int], None]] = None) -> None:
     """Adam on every parameter of ``net`` for ``steps`` batches of ``views`` (``_schedule``); logs the val loss
-    every 10 %."""
+    every 10 %, then calls ``after_record(net, step)`` (which may raise to stop the run)."""
     net.requires_grad_(True).train()
     optimizer = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
     schedule = _schedule(optimizer, steps)
@@ -207,6 +215,8 @@ def _train(net: nn.Module, loss_fn: Callable, views: SourceViews, val: SourceVie
             net.train()
             log({"network": name, "step": step + 1, "train_loss": float(loss.detach()), "val_loss": val_loss,
                  "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.time() - start, 1)})
+            if after_record is not None:
+                after_record(net, step + 1)
 
 
 def _depth_loss(size: int, shift_free_weight: float, depth_loss: str) -> Callable:
@@ -231,15 +241,59 @@ def _decomposition_loss(net: nn.Module, batch) -> torch.Tensor:
     return (r - refl).abs().mean() + (s - shade).abs().mean()
 
 
+DEPTH_HEAD_BIASES = ("pytorch", "positive")
+"""How the last 1×1 conv of Depth Anything's head (before its final ReLU) starts: ``pytorch``, PyTorch's draw
+(the shipped files); ``positive``, the same draw with its bias made non-negative. The head's features start small,
+so the pre-activation is about that bias: with a negative one the output is 0 on (nearly) every pixel and the
+ReLU passes no gradient (docs/standin.md, "A head that starts dead")."""
+
+
+def final_depth_conv(net: DepthAnythingRelative) -> nn.Conv2d:
+    """The 1×1 conv 32→1 before the head's final ReLU (``depth_head.scratch.output_conv2.2``)."""
+    return net.depth_head.scratch.output_conv2[2]
+
+
 def pretrain_depth_anything(views: SourceViews, val: SourceViews, settings: StandinSettings,
                             log: Callable[[Dict[str, Any]], None]) -> DepthAnythingRelative:
     """The Depth-Anything-shaped stand-in, trained with ``settings.depth_loss`` (:func:`affine_invariant_loss`
-    or :func:`median_mad_loss`) and the zero-point term :func:`shift_free_loss` (seeded)."""
+    or :func:`median_mad_loss`) and the zero-point term :func:`shift_free_loss` (seeded). Stops with
+    ``EndoUFMError`` once the disparity has been constant on every held-out view at two successive val records
+    (a dead final ReLU: no gradient reaches the network, so it cannot come back)."""
+    if settings.depth_head_bias not in DEPTH_HEAD_BIASES:
+        raise EndoUFMError(f"depth_head_bias: expected one of {', '.join(DEPTH_HEAD_BIASES)}, "
+                           f"got {settings.depth_head_bias!r}")
     torch.manual_seed(settings.seed)
     net = DepthAnythingRelative(settings.depth_encoder, "v1", attention_impl="fused")
+    if settings.depth_head_bias == "positive":
+        with torch.no_grad():
+            final_depth_conv(net).bias.abs_()
     loss = _depth_loss(settings.baseline_size, settings.shift_free_weight, settings.depth_loss)
-    _train(net, loss, views, val, settings.depth_steps, settings, "depth_anything", log)
+    dead_at: List[int] = []
+
+    def stop_if_dead(model: nn.Module, step: int) -> None:
+        if not depth_output_is_constant(model, val, settings.baseline_size):
+            dead_at.clear()
+            return
+        dead_at.append(step)
+        if len(dead_at) >= 2:
+            raise EndoUFMError(f"the Depth Anything stand-in's disparity has been constant on every held-out view "
+                               f"since step {dead_at[0]} of {settings.depth_steps} (its final ReLU is dead and "
+                               f"gets no gradient): stopped, nothing is written; give --depth_head_bias positive "
+                               f"or another --seed (docs/standin.md)")
+
+    _train(net, loss, views, val, settings.depth_steps, settings, "depth_anything", log, stop_if_dead)
     return net.eval()
+
+
+def depth_output_is_constant(net: nn.Module, val: SourceViews, size: int) -> bool:
+    """Whether the depth stand-in's disparity is constant (std/|mean| ≤ 1e-5) on each of up to 16 held-out views."""
+    was_training = net.training
+    with torch.no_grad():
+        images = source_images(val, np.arange(min(16, len(val))))
+        pred = net.eval()(preprocess_for_depth_anything(images, size)).flatten(1).double()
+    net.train(was_training)
+    spread = pred.std(dim=1) / pred.mean(dim=1).abs().clamp_min(1e-12)
+    return bool((spread <= 1e-5).all())
 
 
 def check_depth_output_varies(net: nn.Module, val: SourceViews, size: int) -> None:
@@ -247,15 +301,12 @@ def check_depth_output_varies(net: nn.Module, val: SourceViews, size: int) -> No
 
     Depth Anything's head ends in a ReLU; a run whose pre-activation goes negative everywhere outputs 0 on every
     pixel and gets no gradient again (measured: ``--depth_loss median_mad`` with a lamp in every view, seed 0;
-    docs/standin.md). Such a file holds no relief, so it is refused before anything is written."""
-    with torch.no_grad():
-        images = _batch(val, np.arange(min(16, len(val))), np.random.default_rng(0), augment=False)[0]
-        pred = net.eval()(preprocess_for_depth_anything(images, size)).flatten(1).double()
-    spread = pred.std(dim=1) / pred.mean(dim=1).abs().clamp_min(1e-12)
-    if bool((spread <= 1e-5).all()):
-        raise EndoUFMError(f"the Depth Anything stand-in's disparity is constant ({float(pred.mean()):.3g}) on "
-                           f"every held-out view (its final ReLU died in training): nothing is written; try "
-                           f"another --seed or a lower --learning_rate")
+    seeds 1 and 2 of the shipped recipe from the start; docs/standin.md). Such a file holds no relief, so it is
+    refused before anything is written."""
+    if depth_output_is_constant(net, val, size):
+        raise EndoUFMError("the Depth Anything stand-in's disparity is constant on every held-out view (its final "
+                           "ReLU died in training): nothing is written; give --depth_head_bias positive, another "
+                           "--seed or a lower --learning_rate")
 
 
 def pretrain_medsam(views: SourceViews, val: SourceViews, settings: StandinSettings,
