@@ -29,15 +29,11 @@ def head_start(seed: int, bias: str, images, encoder: str, size: int) -> Dict[st
     """The head's state at initialisation for ``seed`` and ``--depth_head_bias bias``."""
     import torch
 
-    from endoufm.networks.depth_anything import DepthAnythingRelative, preprocess_for_depth_anything
-    from endoufm.training.standin import final_depth_conv
+    from endoufm.networks.depth_anything import preprocess_for_depth_anything
+    from endoufm.training.standin import draw_depth_stand_in, final_depth_conv
 
-    torch.manual_seed(seed)  # as pretrain_depth_anything draws it
-    net = DepthAnythingRelative(encoder, "v1", attention_impl="fused").eval()
+    net = draw_depth_stand_in(encoder, seed, bias).eval()  # as pretrain_depth_anything draws it
     conv = final_depth_conv(net)
-    if bias == "positive":
-        with torch.no_grad():
-            conv.bias.abs_()
     seen: Dict[str, torch.Tensor] = {}
     # copies: the ReLU after the conv works in place
     hook = conv.register_forward_hook(lambda m, i, o: seen.update(features=i[0].detach().clone(),

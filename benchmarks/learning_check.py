@@ -47,6 +47,7 @@ from endoufm.io.atomic import write_json  # noqa: E402
 from endoufm.options import (  # noqa: E402
     EVAL_DEPTH_GROUPS,
     add_evaluate_depth_options,
+    load_options,
     new_parser,
     parse_options,
     unify_booleans,
@@ -85,11 +86,9 @@ def evaluate_folders(models_dir: str, data_path: Optional[str], eval_split: Opti
 def run_depth_anything_ckpt(run_dir: str) -> Optional[str]:
     """The Depth Anything checkpoint the run was trained from (its ``opts.json``), or None (none recorded):
     the zero-shot reference of a run with ``-- --depth_anything_ckpt FILE`` is that file's, not the config's."""
-    path = RunFolder(run_dir).opts_json
-    if not os.path.isfile(path):
+    if not os.path.isfile(RunFolder(run_dir).opts_json):
         return None
-    with open(path) as f:
-        return json.load(f).get("depth_anything_ckpt") or None
+    return load_options(run_dir).depth_anything_ckpt or None
 
 
 def zero_shot_options(config: str, data_path: str, eval_split: str, alignment: str,

@@ -41,7 +41,7 @@ from ..networks.sam_encoder import SAMImageEncoder
 
 __all__ = ["StandinSettings", "DEPTH_LOSSES", "affine_invariant_loss", "median_mad_loss", "shift_free_loss",
            "pretrain_depth_anything", "pretrain_medsam", "sam_checkpoint_state", "pretrain_standins",
-           "save_state", "STANDIN_MANIFEST", "DEPTH_HEAD_BIASES", "final_depth_conv", "depth_output_is_constant",
+           "save_state", "STANDIN_MANIFEST", "DEPTH_HEAD_BIASES", "draw_depth_stand_in", "final_depth_conv", "depth_output_is_constant",
            "check_depth_output_varies", "source_images"]
 
 STANDIN_MANIFEST = "standin.json"
@@ -253,20 +253,26 @@ def final_depth_conv(net: DepthAnythingRelative) -> nn.Conv2d:
     return net.depth_head.scratch.output_conv2[2]
 
 
+def draw_depth_stand_in(encoder: str, seed: int, head_bias: str) -> DepthAnythingRelative:
+    """The untrained Depth-Anything-shaped stand-in of ``seed``, its head started as ``head_bias`` says
+    (``DEPTH_HEAD_BIASES``): what :func:`pretrain_depth_anything` trains."""
+    if head_bias not in DEPTH_HEAD_BIASES:
+        raise EndoUFMError(f"depth_head_bias: expected one of {', '.join(DEPTH_HEAD_BIASES)}, got {head_bias!r}")
+    torch.manual_seed(seed)
+    net = DepthAnythingRelative(encoder, "v1", attention_impl="fused")
+    if head_bias == "positive":
+        with torch.no_grad():
+            final_depth_conv(net).bias.abs_()
+    return net
+
+
 def pretrain_depth_anything(views: SourceViews, val: SourceViews, settings: StandinSettings,
                             log: Callable[[Dict[str, Any]], None]) -> DepthAnythingRelative:
     """The Depth-Anything-shaped stand-in, trained with ``settings.depth_loss`` (:func:`affine_invariant_loss`
     or :func:`median_mad_loss`) and the zero-point term :func:`shift_free_loss` (seeded). Stops with
     ``EndoUFMError`` once the disparity has been constant on every held-out view at two successive val records
     (a dead final ReLU: no gradient reaches the network, so it cannot come back)."""
-    if settings.depth_head_bias not in DEPTH_HEAD_BIASES:
-        raise EndoUFMError(f"depth_head_bias: expected one of {', '.join(DEPTH_HEAD_BIASES)}, "
-                           f"got {settings.depth_head_bias!r}")
-    torch.manual_seed(settings.seed)
-    net = DepthAnythingRelative(settings.depth_encoder, "v1", attention_impl="fused")
-    if settings.depth_head_bias == "positive":
-        with torch.no_grad():
-            final_depth_conv(net).bias.abs_()
+    net = draw_depth_stand_in(settings.depth_encoder, settings.seed, settings.depth_head_bias)
     loss = _depth_loss(settings.baseline_size, settings.shift_free_weight, settings.depth_loss)
     dead_at: List[int] = []
 
