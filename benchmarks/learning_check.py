@@ -12,7 +12,8 @@ ViT trained at lr 3e-4, the previous releases' demo). Two modes:
   ``../shared/data/scenes/lit_seed11``.
 
 Both save ``weights_N`` after every epoch and evaluate every one of them (median-scaled AbsRel on the test
-split), so a run that learns and then degrades shows it. Options after ``--`` go to ``train.py`` (e.g.
+split), so a run that learns and then degrades shows it; with ``--data`` also the run's start (its depth network
+before the first step, ``start_depth_net``; ``abs_rel_start``, not part of the verdict). Options after ``--`` go to ``train.py`` (e.g.
 ``-- --loss_variant monodepth2`` for the photometric control, ``--learning_rate 1e-4``)::
 
     python benchmarks/learning_check.py [--steps 450] [--max_ratio 0.8] [--output_json FILE]
@@ -89,6 +90,34 @@ def run_depth_anything_ckpt(run_dir: str) -> Optional[str]:
     if not os.path.isfile(RunFolder(run_dir).opts_json):
         return None
     return load_options(run_dir).depth_anything_ckpt or None
+
+
+def start_depth_net(run_dir: str):
+    """The run's depth network before its first step: ``build_seeded`` of its ``opts.json`` (the Trainer's own
+    build; the depth net is the first it draws: seeded random parts, the pretrained files the options name), then
+    ``--load_weights_folder``'s depth.pth when the run started from one, as the Trainer does."""
+    from endoufm.checkpoints import build_seeded, folder_networks, load_network_state  # --help: no torch
+
+    opts = load_options(run_dir)
+    net = build_seeded(opts, ("depth",))["depth"]
+    if opts.load_weights_folder and "depth" in folder_networks(opts.load_weights_folder)[0]:
+        load_network_state(net, os.path.join(opts.load_weights_folder, "depth.pth"))
+    return opts, net
+
+
+def start_abs_rel(run_dir: str, data_path: str, eval_split: str) -> Dict[str, float]:
+    """The depth metrics of ``start_depth_net``, written to a temporary ``weights_init`` and evaluated as the
+    epochs are. With ``--disp_heads_init depth_anything`` this is the stand-in's reading through the fine-tune's
+    own depth path; with new heads, about a constant map."""
+    import tempfile
+
+    from endoufm.checkpoints import save_networks  # --help: no torch
+    from endoufm.training.run_folder import WEIGHTS_INIT
+
+    opts, net = start_depth_net(run_dir)
+    with tempfile.TemporaryDirectory() as tmp:
+        save_networks(os.path.join(tmp, WEIGHTS_INIT), {"depth": net}, opts)
+        return evaluate_folders(tmp, data_path, eval_split, [WEIGHTS_INIT])[WEIGHTS_INIT]
 
 
 def zero_shot_options(config: str, data_path: str, eval_split: str, alignment: str,
@@ -215,6 +244,8 @@ def check_data(args, train_extra: List[str]) -> dict:
         print(f"zero-shot stand-in ({which}): AbsRel {zero_shots['median']:.4f} (median), {zero_shots['lstsq']:.4f} "
               f"(lstsq); {zero_shots['median'] / constant:.3f} x constant depth", flush=True)
     run = RunFolder(run_dir)
+    print("the run's start (its depth network before the first step):", flush=True)
+    start = start_abs_rel(run_dir, data, splits)["abs_rel"]
     per_epoch = evaluate_folders(run.models_dir, data, splits)
     epoch_names = [n for n in epoch_folders(run.models_dir) if n in per_epoch]  # in epoch order
     epochs = {k: per_epoch[k]["abs_rel"] for k in epoch_names}
@@ -228,7 +259,7 @@ def check_data(args, train_extra: List[str]) -> dict:
         passed = passed and zero_shots["median"] <= args.zero_shot_ratio * constant
     summary = {"data": data, "run": run_dir, "recipe": args.recipe, "train_args": train_extra,
                "abs_rel_constant": constant, "abs_rel_zero_shot": zero_shots, "zero_shot_checkpoint": checkpoint,
-               "abs_rel_reference": reference,
+               "abs_rel_reference": reference, "abs_rel_start": start,
                "abs_rel_per_epoch": {k: v["abs_rel"] for k, v in per_epoch.items()}, "abs_rel_last": last,
                "best_epoch": best_name, "abs_rel_best": best, "max_ratio": args.max_ratio,
                "max_drop": args.max_drop, "passed": bool(passed)}

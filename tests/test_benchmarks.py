@@ -318,3 +318,26 @@ def test_learning_check_compares_a_run_with_the_zero_shot_of_the_stand_in_it_was
     default = check.zero_shot_options(config, str(tmp_path), str(tmp_path), "lstsq")
     assert os.path.samefile(default.depth_anything_ckpt,
                             os.path.join(ROOT, "pretrained", "standin_depth_anything_vit_standin.pth"))
+
+
+def test_learning_check_rebuilds_the_depth_network_a_run_started_from(tmp_path):
+    """``start_depth_net`` of a run folder holds the tensors the Trainer's depth net had before its first step."""
+    from data_fixtures import tiny_options
+    from test_trainer import small_opts
+
+    from endoufm.datasets.synthetic import make_synthetic_dataset
+    from endoufm.training.trainer import Trainer
+
+    check = _load_script("learning_check")
+    synthetic = make_synthetic_dataset(str(tmp_path / "data"), num_sequences=1, frames_per_sequence=8, height=64,
+                                       width=80, seed=5)
+    opts = small_opts(tiny_options(), synthetic, tmp_path, lambda_mes=0.0, num_epochs=1, batch_size=1, max_steps=1)
+    trainer = Trainer(opts)
+    before = {k: v.clone() for k, v in trainer.nets["depth"].state_dict().items()}
+    trainer.train()
+    _, rebuilt = check.start_depth_net(trainer.run_dir)
+    state = rebuilt.state_dict()
+    assert state.keys() == before.keys()
+    assert all(torch.equal(state[k], before[k]) for k in before)
+    after = trainer.nets["depth"].state_dict()
+    assert any(not torch.equal(after[k], before[k]) for k in before)  # the step changed it: the check can fail

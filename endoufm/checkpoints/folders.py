@@ -267,6 +267,8 @@ def load_networks(folder: str, names: Iterable[str] = ("depth",), device: Any = 
         opt = pretrained_option(name, opts)
         if opt is not None and not needs_base:
             setattr(build_opts, opt, None)  # the file holds every tensor: the pretrained weights are overwritten
+            if opt == "depth_anything_ckpt":
+                build_opts.disp_heads_init = "random"  # the heads too: nothing to copy them from
         elif opt is not None and getattr(opts, opt):
             if not os.path.isfile(getattr(opts, opt)):
                 raise CheckpointNotFoundError(f"{path} leaves out the frozen pretrained tensors; they come from "

@@ -17,7 +17,7 @@ from typing import Dict, Optional
 from torch import nn
 
 from ..errors import EndoUFMError
-from ..options import OptionsError, check_values
+from ..options import OptionsError, check_disp_heads_init, check_values
 from .adapters import ADAPTER_KINDS, VECTOR_INITS
 from .adjust import ShadingAdjustNet
 from .decomposition import DecompositionNet
@@ -138,8 +138,9 @@ def build_depth_net(opts: argparse.Namespace) -> nn.Module:
     net = DepthNet(encoder=encoder, version=opts.depth_anything_version, res_dsc_blocks=res_dsc_blocks,
                    train_dpt=bool(opts.train_dpt), imagenet_normalize=bool(opts.depth_imagenet_normalize),
                    train_encoder=bool(opts.train_depth_encoder), head_padding=opts.disp_head_padding)
+    check_disp_heads_init(opts)
     if opts.depth_anything_ckpt:
-        load_depth_anything_checkpoint(net, opts.depth_anything_ckpt)
+        load_depth_anything_checkpoint(net, opts.depth_anything_ckpt, getattr(opts, "disp_heads_init", "random"))
     net.attach_adapters(opts.depth_adapter, rank=opts.adapter_rank, alpha=opts.adapter_alpha,
                         targets=opts.adapter_targets, init=opts.adapter_init,
                         dvlora_warmup_steps=dvlora_switch_step(opts))

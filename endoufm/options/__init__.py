@@ -19,7 +19,7 @@ This package imports no torch at module level (every ``--help`` returns at once)
 interface.
 """
 
-from .checks import NUM_OUTPUT_SCALES, OptionsError, check_options, check_values
+from .checks import NUM_OUTPUT_SCALES, OptionsError, check_disp_heads_init, check_options, check_values
 from .commands import (
     CAMERA_PRESETS,
     EVAL_STORED_DATA_KEYS,
@@ -58,7 +58,7 @@ __all__ = [
     "GROUPS", "TRAIN_GROUPS", "EVAL_DEPTH_GROUPS", "EVAL_POSE_GROUPS", "MASK_GROUPS", "parse_bool",
     "HelpFormatter", "BOOL_METAVAR", "build_parser", "new_parser", "unify_booleans", "parse_options",
     "options_from_dict", "load_config_file", "list_options", "known_actions",
-    "OptionsError", "check_options", "check_values", "NUM_OUTPUT_SCALES",
+    "OptionsError", "check_options", "check_values", "check_disp_heads_init", "NUM_OUTPUT_SCALES",
     "save_options", "load_options", "RETIRED_OPTIONS", "resume_differences",
     "BOOKKEEPING_OPTIONS", "EXECUTION_OPTIONS", "RESUME_MAY_CHANGE", "GROUPING_IGNORES",
     "apply_num_threads", "resolve_device",

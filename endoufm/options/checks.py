@@ -9,7 +9,7 @@ from typing import Any, Dict, Iterable
 
 from ..errors import EndoUFMError
 
-__all__ = ["OptionsError", "check_options", "check_values", "NUM_OUTPUT_SCALES"]
+__all__ = ["OptionsError", "check_options", "check_values", "check_disp_heads_init", "NUM_OUTPUT_SCALES"]
 
 
 class OptionsError(EndoUFMError, ValueError):
@@ -70,6 +70,20 @@ def check_values(opts: argparse.Namespace, names: Iterable[str]) -> None:
                                f"H/16 x W/16), got {value}")
 
 
+def check_disp_heads_init(opts: argparse.Namespace) -> None:
+    """``--disp_heads_init depth_anything`` copies ``--depth_anything_ckpt``'s relative head into the ViT depth
+    net's heads: it needs that file and ``--depth_net depth_anything``. Options without it pass."""
+    values = vars(opts)
+    if values.get("disp_heads_init", "random") == "random":
+        return
+    if values.get("depth_net", "depth_anything") != "depth_anything":
+        raise OptionsError(f"--disp_heads_init {values['disp_heads_init']}: starts the heads of --depth_net "
+                           f"depth_anything, not of {values['depth_net']}")
+    if not values.get("depth_anything_ckpt"):
+        raise OptionsError(f"--disp_heads_init {values['disp_heads_init']}: copies the relative head of "
+                           "--depth_anything_ckpt, and none is given")
+
+
 def check_options(opts: argparse.Namespace) -> argparse.Namespace:
     """Check option values once parsed (defaults, configs and command line together); raises
     ``OptionsError`` naming the first bad option and what it expects. Only the options ``opts`` has are
@@ -100,6 +114,7 @@ def check_options(opts: argparse.Namespace) -> argparse.Namespace:
                                f"net's {NUM_OUTPUT_SCALES} output scales), got {list(scales)}")
     if values.get("resume") is not None and values.get("overwrite"):
         raise OptionsError("--overwrite: cannot be combined with --resume (one deletes what the other continues)")
+    check_disp_heads_init(opts)
     if values.get("device") is not None:
         _check_device(values["device"])
     return opts

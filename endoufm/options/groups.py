@@ -137,6 +137,10 @@ def add_depth_options(p: argparse.ArgumentParser) -> None:
                    help="padding of the disparity heads' 3x3 convs: zeros (ref, as Depth Anything's output convs) "
                         "or reflect (monodepth2's decoder; no 1-3 px line along the image border, "
                         "docs/training.md)")
+    g.add_argument("--disp_heads_init", type=str, default="random", choices=["random", "depth_anything"],
+                   help="how the four disparity heads start: random (the paper and the authors' code: new heads) or "
+                        "depth_anything (each a copy of --depth_anything_ckpt's relative head, output_conv1/2, "
+                        "which has the heads' shapes; docs/paper_vs_code.md)")
 
 
 def add_finetuning_options(p: argparse.ArgumentParser) -> None:

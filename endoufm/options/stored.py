@@ -79,8 +79,9 @@ GROUPING_IGNORES = BOOKKEEPING_OPTIONS | {"seed"}
 BEFORE_THE_OPTION: Dict[str, Any] = {
     "sync_bn": False,                   # the first DDP trainer normalised each process's share alone
     "train_depth_encoder": False, "loss_variant": "endoufm", "automask": True, "disparity_smoothness": 1e-3,
-    "detach_adjust_input": False, "mask_perturbation": "none", "disp_head_padding": "zeros", "lambda_gc": 0.0,
-    "gc_start_epoch": 0, "decomp_input_resize": "reference", "hamlyn_crop": "auto", "hamlyn_intrinsics": "file",
+    "detach_adjust_input": False, "mask_perturbation": "none", "disp_head_padding": "zeros",
+    "disp_heads_init": "random", "lambda_gc": 0.0, "gc_start_epoch": 0, "decomp_input_resize": "reference",
+    "hamlyn_crop": "auto", "hamlyn_intrinsics": "file",
     "endonerf_depth_scaling": "max150", "endonerf_mask_tools": False, "pose_output_scale": 0.001,
     "train_pose": True,
 }
