@@ -13,8 +13,8 @@ ViT trained at lr 3e-4, the previous releases' demo). Two modes:
 
 Both save ``weights_N`` after every epoch and evaluate every one of them (median-scaled AbsRel on the test
 split), so a run that learns and then degrades shows it; with ``--data`` also the run's start (its depth network
-before the first step, ``start_depth_net``; ``abs_rel_start``, not part of the verdict). Options after ``--`` go to ``train.py`` (e.g.
-``-- --loss_variant monodepth2`` for the photometric control, ``--learning_rate 1e-4``)::
+before the first step, ``start_depth_net``; ``abs_rel_start``, not part of the verdict). Options after ``--`` go
+to ``train.py`` (e.g. ``-- --loss_variant monodepth2`` for the photometric control, ``--learning_rate 1e-4``)::
 
     python benchmarks/learning_check.py [--steps 450] [--max_ratio 0.8] [--output_json FILE]
     python benchmarks/learning_check.py --data ../shared/data/scenes/lit_seed11 --steps 500 -- --lambda_mes 0
@@ -108,7 +108,7 @@ def start_depth_net(run_dir: str):
 def start_abs_rel(run_dir: str, data_path: str, eval_split: str) -> Dict[str, float]:
     """The depth metrics of ``start_depth_net``, written to a temporary ``weights_init`` and evaluated as the
     epochs are. With ``--disp_heads_init depth_anything`` this is the stand-in's reading through the fine-tune's
-    own depth path; with new heads, about a constant map."""
+    own depth path; with new heads, what the untrained heads give."""
     import tempfile
 
     from endoufm.checkpoints import save_networks  # --help: no torch
