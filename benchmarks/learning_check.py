@@ -93,16 +93,13 @@ def run_depth_anything_ckpt(run_dir: str) -> Optional[str]:
 
 
 def start_depth_net(run_dir: str):
-    """The run's depth network before its first step: ``build_seeded`` of its ``opts.json`` (the Trainer's own
-    build; the depth net is the first it draws: seeded random parts, the pretrained files the options name), then
-    ``--load_weights_folder``'s depth.pth when the run started from one, as the Trainer does."""
-    from endoufm.checkpoints import build_seeded, folder_networks, load_network_state  # --help: no torch
+    """The run's depth network before its first step: ``starting_networks`` of its ``opts.json``, as the
+    Trainer starts (the depth net is the first it draws; ``--load_weights_folder``'s depth.pth when the run
+    started from one)."""
+    from endoufm.checkpoints import initial_networks, starting_networks  # --help: no torch
 
     opts = load_options(run_dir)
-    net = build_seeded(opts, ("depth",))["depth"]
-    if opts.load_weights_folder and "depth" in folder_networks(opts.load_weights_folder)[0]:
-        load_network_state(net, os.path.join(opts.load_weights_folder, "depth.pth"))
-    return opts, net
+    return opts, starting_networks(opts, ("depth",), initial_networks(opts, report=False))["depth"]
 
 
 def start_abs_rel(run_dir: str, data_path: str, eval_split: str) -> Dict[str, float]:

@@ -21,9 +21,10 @@ from .folders import (
     rng_state,
     save_networks,
     set_rng_state,
+    starting_networks,
 )
 
 __all__ = ["CONVERSION_RECORD", "folder_networks", "initial_networks", "missing_pretrained", "NETWORK_NAMES",
            "PRETRAINED_OPTIONS", "build_seeded", "load_network_state", "load_networks",
            "load_torch_file", "network_state", "nonfinite_tensors", "pretrained_base_keys", "pretrained_option",
-           "rng_state", "save_networks", "set_rng_state"]
+           "rng_state", "save_networks", "set_rng_state", "starting_networks"]

@@ -222,6 +222,17 @@ def build_seeded(opts: argparse.Namespace, names: Iterable[str]) -> Dict[str, nn
         torch.random.set_rng_state(state)
 
 
+def starting_networks(opts: argparse.Namespace, names: Iterable[str], loaded: Iterable[str]) -> Dict[str, nn.Module]:
+    """The networks ``names`` a run starts from: ``build_seeded`` (so a prefix of ``NETWORK_NAMES`` draws what
+    the whole set draws for it), then ``--load_weights_folder``'s file for each of ``loaded``
+    (``initial_networks``) that is among them."""
+    nets = build_seeded(opts, names)
+    for name in loaded:
+        if name in nets:
+            load_network_state(nets[name], os.path.join(opts.load_weights_folder, f"{name}.pth"))
+    return nets
+
+
 def load_network_state(net: nn.Module, path: str) -> None:
     """Load ``<name>.pth`` (full or trainable-only) into ``net``; every key mismatch is an error."""
     if not os.path.isfile(path):

@@ -24,13 +24,13 @@ from tqdm import tqdm
 from .. import devices
 from ..checkpoints import (
     NETWORK_NAMES,
-    build_seeded,
     initial_networks,
     load_network_state,
     load_torch_file,
     rng_state,
     save_networks,
     set_rng_state,
+    starting_networks,
 )
 from ..datasets import build_dataset
 from ..datasets.splits import DatasetError
@@ -120,9 +120,7 @@ class Trainer:
         """The networks (seeded build order, then ``--load_weights_folder``), the optimiser and scheduler, and
         the step's model (``EndoUFMModel``; its DDP wrapper when distributed)."""
         opts = self.opts
-        self.nets = build_seeded(opts, NETWORK_NAMES)
-        for name in self.loaded_networks:
-            load_network_state(self.nets[name], os.path.join(opts.load_weights_folder, f"{name}.pth"))
+        self.nets = starting_networks(opts, NETWORK_NAMES, self.loaded_networks)
         for net in self.nets.values():
             net.to(self.device)
         devices.compile_networks(self.nets, opts)
