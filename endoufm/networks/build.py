@@ -180,14 +180,14 @@ def build_decomposition_net(opts: argparse.Namespace) -> nn.Module:
 def build_pose_net(opts: argparse.Namespace) -> nn.Module:
     """PoseNet (``pose_encoder``), ``pose_ckpt`` loaded strictly: a torchvision ResNet-18 into the encoder (conv1
     duplicated and halved) or a whole pose network (the stand-in). Every parameter trains unless ``train_pose``
-    is false (frozen, evaluation mode)."""
+    is false (frozen, evaluation mode); ``pose_rotation`` none: translation-only motion."""
     if opts.pose_encoder not in POSE_PRESETS:
         raise ValueError(f"option pose_encoder: {opts.pose_encoder!r} is not one of {sorted(POSE_PRESETS)}")
     norm = getattr(opts, "pose_input_norm", "none")
     if norm not in INPUT_NORMS:
         raise ValueError(f"option pose_input_norm: {norm!r} is not one of {list(INPUT_NORMS)}")
     net = PoseNet(opts.pose_encoder, input_norm=norm, output_scale=getattr(opts, "pose_output_scale", 0.001),
-                  frozen=not getattr(opts, "train_pose", True))
+                  frozen=not getattr(opts, "train_pose", True), rotation=getattr(opts, "pose_rotation", "predicted"))
     if opts.pose_ckpt:
         load_pose_checkpoint(net, opts.pose_ckpt)
     return freeze_for_training(net)

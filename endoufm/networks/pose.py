@@ -27,7 +27,7 @@ from torchvision.models.resnet import BasicBlock
 
 from .resnet_depth import normalise_input
 
-__all__ = ["PoseEncoderConfig", "POSE_PRESETS", "BasicBlock", "ResNetPairEncoder", "PoseDecoder", "PoseNet"]
+__all__ = ["PoseEncoderConfig", "POSE_PRESETS", "POSE_ROTATIONS", "BasicBlock", "ResNetPairEncoder", "PoseDecoder", "PoseNet"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,10 @@ POSE_PRESETS: Dict[str, PoseEncoderConfig] = {
     "resnet18": PoseEncoderConfig(base_width=64, decoder_width=256),
     "tiny": PoseEncoderConfig(base_width=16, decoder_width=64),
 }
+
+POSE_ROTATIONS = ("predicted", "none")
+"""``--pose_rotation``: the decoder's axis-angle is the motion's rotation (the paper), or the motion is the predicted
+translation alone (docs/training.md, "The pose stand-in's rotation on the lit scene")."""
 
 
 class ResNetPairEncoder(tv_models.ResNet):
@@ -127,12 +131,18 @@ class PoseNet(nn.Module):
     evaluation mode while the others train (its BatchNorm keeps the statistics it was pretrained with; docs/
     standin.md, "The pose stand-in"). ``input_norm``: "none" ([0, 1] frames, IID-SfMLearner / EndoUFM) or "monodepth2"
     (``(x − 0.45) / 0.225``, monodepth2's ResnetEncoder, for pose files of repositories that keep it).
-    ``output_scale``: the decoder's output factor (0.001 IID-/AF-SfMLearner; monodepth2 0.01).
+    ``output_scale``: the decoder's output factor (0.001 IID-/AF-SfMLearner; monodepth2 0.01). ``rotation``:
+    "predicted" (the paper) or "none": the axis-angle returned is zero (no gradient reaches the decoder's rotation
+    outputs), so every caller — the training step, ``evaluate_pose.py``, the benchmarks — gets the translation-only
+    motion the run was trained with.
     """
 
     def __init__(self, config: "PoseEncoderConfig | str" = "resnet18", input_norm: str = "none",
-                 output_scale: float = 0.001, frozen: bool = False) -> None:
+                 output_scale: float = 0.001, frozen: bool = False, rotation: str = "predicted") -> None:
         super().__init__()
+        if rotation not in POSE_ROTATIONS:
+            raise ValueError(f"pose rotation {rotation!r} is not one of {list(POSE_ROTATIONS)}")
+        self.rotation = rotation
         self.frozen = bool(frozen)
         self.whole_pretrained = False  # set by pretrained.resnet.load_pose_checkpoint for a whole pose-net file
         normalise_input(torch.zeros(1), input_norm)  # checks the value
@@ -149,7 +159,10 @@ class PoseNet(nn.Module):
         if a.shape != b.shape or a.dim() != 4 or a.shape[1] != 3:
             raise ValueError(f"PoseNet expects two B×3×H×W frames of one shape, got {tuple(a.shape)} and "
                              f"{tuple(b.shape)}")
-        return self.decoder(self.encoder(normalise_input(torch.cat([a, b], dim=1), self.input_norm)))
+        axisangle, translation = self.decoder(self.encoder(normalise_input(torch.cat([a, b], dim=1), self.input_norm)))
+        if self.rotation == "none":
+            axisangle = torch.zeros_like(axisangle)
+        return axisangle, translation
 
     def train(self, mode: bool = True) -> "PoseNet":
         """``nn.Module.train``; a frozen pose net stays in evaluation mode."""

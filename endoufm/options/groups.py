@@ -207,6 +207,10 @@ def add_pose_options(p: argparse.ArgumentParser) -> None:
                    help="factor on the pose decoder's outputs: 0.001 (IID-/AF-SfMLearner, EndoUFM's code: SCARED's "
                         "slow camera) or 0.01 (monodepth2); it sets the initial translation per frame against the "
                         "depth range, docs/training.md 'The translation the pose net starts with'")
+    g.add_argument("--pose_rotation", type=str, default="predicted", choices=["predicted", "none"],
+                   help="the motion's rotation: predicted (the paper: the decoder's axis-angle) or none (the "
+                        "predicted translation alone; for a frozen pose stand-in whose rotation does not transfer, "
+                        "docs/training.md 'The pose stand-in's rotation on the lit scene')")
 
 
 def add_loss_options(p: argparse.ArgumentParser) -> None:

@@ -83,7 +83,7 @@ BEFORE_THE_OPTION: Dict[str, Any] = {
     "disp_heads_init": "random", "lambda_gc": 0.0, "gc_start_epoch": 0, "decomp_input_resize": "reference",
     "hamlyn_crop": "auto", "hamlyn_intrinsics": "file",
     "endonerf_depth_scaling": "max150", "endonerf_mask_tools": False, "pose_output_scale": 0.001,
-    "train_pose": True,
+    "train_pose": True, "pose_rotation": "predicted",
 }
 """How a run made before an option existed behaved, as that option's value (from the repository's history: the
 code path each option made switchable). ``lr_milestones`` is derived from the retired ``scheduler_step_size``
