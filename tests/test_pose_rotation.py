@@ -18,10 +18,11 @@ def _pair(seed=0):
     return torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 3, 64, 64, generator=g)
 
 
-def _twin_nets(rotation="none"):
+def _twin_nets():
+    """Two pose nets with the same weights, one predicting its rotation and one without (evaluation mode)."""
     torch.manual_seed(0)
     predicted = PoseNet("tiny", output_scale=0.01)
-    without = PoseNet("tiny", output_scale=0.01, rotation=rotation)
+    without = PoseNet("tiny", output_scale=0.01, rotation="none")
     without.load_state_dict(predicted.state_dict())
     return predicted.eval(), without.eval()
 
