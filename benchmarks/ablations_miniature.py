@@ -20,13 +20,15 @@ trainer, whose u, v never train, so that row would be RVLoRA's network exactly),
 the steps, EndoDAC's 20,000 of ~57,000).
 Heavy (minutes per run on 2 CPU cores): a benchmark, not a test. Results are appended run by run to
 ``--output_json`` (a rerun skips the runs already there); a file measured on other data (its split folder's
-fingerprint, ``data_sha256``), on another CPU (``cpu``: the same run ends a few per cent apart on another one),
-at another schedule or with another ``--num_threads`` is refused; ``--also_json`` pools such files in one table.
+fingerprint, ``data_sha256``), of another config (``config_sha256``: ``CONFIG``'s settings and the stand-in files
+it names), on another CPU (``cpu``: the same run ends a few per cent apart on another one), at another schedule or
+with another ``--num_threads`` is refused; ``--also_json`` pools such files in one table.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import statistics
@@ -148,6 +150,24 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def config_fingerprint(path: str = CONFIG) -> str:
+    """SHA-256 of a config's settings as written (comments and key order aside) and of the bytes of every file its
+    ``*_ckpt`` options name, resolved as ``train.py`` resolves them: the ``config_sha256`` of a results file."""
+    import yaml
+
+    from endoufm.io.checksum import sha256_of
+    from endoufm.options.parser import CONFIG_PATH_SUFFIX, resolve_config_path
+
+    with open(os.path.join(ROOT, path)) as f:
+        settings = yaml.safe_load(f) or {}
+    h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
+    for key in sorted(settings):
+        if key.endswith(CONFIG_PATH_SUFFIX) and isinstance(settings[key], str):
+            named = resolve_config_path(os.path.join(ROOT, path), settings[key])
+            h.update(f"{key}={sha256_of(named) if os.path.isfile(named) else settings[key]}".encode())
+    return h.hexdigest()
+
+
 def _json_out(cmd: List[str], path: str) -> dict:
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if out.returncode:
@@ -217,13 +237,18 @@ def this_cpu() -> str:
 
 def refuse_other_runs(args, held: dict, asked: dict) -> None:
     """Exit with one line if the results file ``held`` was measured on other data (``data_sha256``: the split
-    folder's fingerprint, ``endoufm.datasets.splits.split_folder_fingerprint``), on another CPU, at another
-    schedule or with another thread count than the runs ``asked`` would append."""
+    folder's fingerprint, ``endoufm.datasets.splits.split_folder_fingerprint``), of another config
+    (:func:`config_fingerprint`), on another CPU, at another schedule or with another thread count than the runs
+    ``asked`` would append."""
     if held.get("data_sha256") != asked["data_sha256"]:
         what = ("was written before data fingerprints" if "data_sha256" not in held
                 else f"holds runs on other data ({held.get('data')}: another split folder fingerprint)")
         raise SystemExit(f"ablations_miniature: {args.output_json} {what}, not --data {args.data}: "
                          "name another --output_json")
+    if held.get("config_sha256") != asked["config_sha256"]:
+        what = ("was written before config records" if "config_sha256" not in held
+                else f"holds runs of another {CONFIG} (its settings or the files it names have changed)")
+        raise SystemExit(f"ablations_miniature: {args.output_json} {what}: name another --output_json")
     if held.get("cpu") != asked["cpu"]:
         what = "was written before CPU records" if "cpu" not in held else f"was measured on {held['cpu']}"
         raise SystemExit(f"ablations_miniature: {args.output_json} {what}, not on this CPU ({asked['cpu']}): "
@@ -257,11 +282,11 @@ def pooled_results(paths: List[str]) -> dict:
                 held = json.load(f)
         except (OSError, ValueError) as exc:
             raise SystemExit(f"ablations_miniature: results file {path}: {exc}")
-        mine = (held.get("data_sha256"), *schedule(held))
+        mine = (held.get("data_sha256"), held.get("config_sha256"), *schedule(held))
         first = first or (path, mine)
         if mine != first[1]:
-            raise SystemExit(f"ablations_miniature: {path} holds runs of other data or another schedule than "
-                             f"{first[0]} (data_sha256, {', '.join(SCHEDULE_KEYS)}): {mine} against {first[1]}")
+            raise SystemExit(f"ablations_miniature: {path} holds runs of other data, config or schedule than "
+                             f"{first[0]} (data_sha256, config_sha256, {', '.join(SCHEDULE_KEYS)}): {mine} against {first[1]}")
         for r in held["runs"]:
             if (r["row"], r["seed"]) in where:
                 raise SystemExit(f"ablations_miniature: {r['row']} seed {r['seed']} is in both "
@@ -294,6 +319,7 @@ def main(argv=None) -> int:
     recorded = bool(names) or not held
     results = {"config": CONFIG, "data": os.path.abspath(args.data),
                "data_sha256": split_folder_fingerprint(split) if recorded else None,
+               "config_sha256": config_fingerprint() if recorded else None,
                "steps": args.steps, "lr_milestones": args.lr_milestones or [],
                "selection_metric": args.selection_metric, "num_threads": args.num_threads,
                "cpu": this_cpu() if recorded else None, "runs": [], "zero_shot": {}}

@@ -45,6 +45,11 @@ pose_encoder: tiny
 pose_ckpt: pretrained/standin_pose_tiny.pth
 train_pose: false
 pose_output_scale: 0.01
+# the motion is the pose stand-in's translation alone: its rotation does not transfer (held-out on the source
+# domain 1.06 deg of error against 1.17 for none; on the lit scene a yaw the camera does not make, which sends the
+# depth far), so --pose_rotation none (the paper: predicted; docs/paper_vs_code.md, docs/training.md 'The pose
+# stand-in's rotation on the lit scene')
+pose_rotation: none
 # the paper's loss weights, L_mes on (SLIC label maps stand in for SAM's automatic masks in the demo)
 lambda_ms: 1.0
 lambda_a: 0.2

@@ -9,8 +9,8 @@ paper's regime"):
 3. train ``configs/tiny_standin.yaml`` with ``train.py``: the paper's regime — the shipped stand-in foundation
    models of ``pretrained/`` (``scripts/pretrain_standin.py``, docs/standin.md: pretrained on a source domain
    unlike these frames) frozen; RVLoRA + Res-DSC + the disparity heads, the decomposition's adapters and
-   heads and Φ_L training; the pose stand-in (``scripts/pretrain_pose_standin.py``) frozen; the paper's
-   losses with L_mes; two epochs of the data (78 steps), lr ×0.1 after the first;
+   heads and Φ_L training; the pose stand-in (``scripts/pretrain_pose_standin.py``) frozen, its translation
+   alone the motion; the paper's losses with L_mes; two epochs of the data (78 steps), lr ×0.1 after the first;
 4. evaluate depth (``evaluate_depth.py``) of the zero-shot Depth Anything stand-in (``--baseline
    depth_anything``; median scaling, and least-squares scale-and-shift), of the epoch the validation split
    selected (``models/best.json``, by the val frames' photometric error) and of the last weights, and pose

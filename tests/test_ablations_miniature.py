@@ -95,6 +95,7 @@ def test_runs_take_the_demos_schedule_and_a_results_file_of_another_is_refused(t
     (tmp_path / "splits" / "test_files.txt").write_text("dataset1/keyframe1 0 l\n")
     fingerprint = split_folder_fingerprint(str(tmp_path / "splits"))
     (tmp_path / "r.json").write_text(json.dumps({"steps": 40, "data_sha256": fingerprint, "cpu": ablations.this_cpu(),
+                                                 "config_sha256": ablations.config_fingerprint(),
                                                  "runs": [], "zero_shot": {}}))
     with pytest.raises(SystemExit, match=r"r.json holds runs of --steps 40 --lr_milestones \[\] --selection_metric "
                                          r"auto --num_threads 2, not 78 \[1\] photometric 2"):
@@ -120,7 +121,8 @@ def test_a_results_file_of_other_data_is_refused_before_any_run(tmp_path):
     assert len({split_folder_fingerprint(f) for f in (a, other_gt, other_lines)}) == 3
 
     held = {"steps": 78, "lr_milestones": [1], "selection_metric": "photometric", "data": str(tmp_path / "a"),
-            "data_sha256": split_folder_fingerprint(a), "cpu": ablations.this_cpu(), "runs": [], "zero_shot": {}}
+            "data_sha256": split_folder_fingerprint(a), "cpu": ablations.this_cpu(),
+            "config_sha256": ablations.config_fingerprint(), "runs": [], "zero_shot": {}}
     results = tmp_path / "r.json"
     results.write_text(json.dumps(held))
     for data in ("gt", "lines"):
@@ -142,12 +144,39 @@ def test_a_results_file_of_other_data_is_refused_before_any_run(tmp_path):
             ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm",
                             "--out", str(tmp_path / "runs")])
     assert not (tmp_path / "runs").exists()
+    # a file is one config's (its settings and the stand-in files it names)
+    for config, what in (("0" * 64, "holds runs of another configs/tiny_standin.yaml"),
+                         (None, "was written before config records")):
+        results.write_text(json.dumps({k: v for k, v in dict(held, config_sha256=config).items() if v is not None}))
+        with pytest.raises(SystemExit, match=rf"r.json {what}.*: name another --output_json"):
+            ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm",
+                            "--out", str(tmp_path / "runs")])
+    assert not (tmp_path / "runs").exists()
     del held["data_sha256"]
     results.write_text(json.dumps(held))
     with pytest.raises(SystemExit, match="r.json was written before data fingerprints"):
         ablations.main(["--data", str(tmp_path / "a"), "--output_json", str(results), "--rows", "endoufm"])
     with pytest.raises(SystemExit, match="--data .*nowhere: expected a dataset folder holding splits/"):
         ablations.main(["--data", str(tmp_path / "nowhere"), "--output_json", str(results)])
+
+
+def test_the_config_fingerprint_follows_its_settings_and_the_files_it_names(tmp_path):
+    """``config_sha256``: a changed setting or changed bytes of a named checkpoint give another fingerprint;
+    comments and key order do not, and neither does the folder the config is read from."""
+    (tmp_path / "w.pth").write_bytes(b"weights")
+    (tmp_path / "c.yaml").write_text("depth_anything_ckpt: w.pth\npose_rotation: none\n")
+    base = ablations.config_fingerprint(str(tmp_path / "c.yaml"))
+    (tmp_path / "c.yaml").write_text("# a comment\npose_rotation: none\ndepth_anything_ckpt: w.pth\n")
+    assert ablations.config_fingerprint(str(tmp_path / "c.yaml")) == base
+    (tmp_path / "copy").mkdir()
+    (tmp_path / "copy" / "w.pth").write_bytes(b"weights")
+    (tmp_path / "copy" / "c.yaml").write_text("depth_anything_ckpt: w.pth\npose_rotation: none\n")
+    assert ablations.config_fingerprint(str(tmp_path / "copy" / "c.yaml")) == base
+    (tmp_path / "c.yaml").write_text("depth_anything_ckpt: w.pth\npose_rotation: predicted\n")
+    assert ablations.config_fingerprint(str(tmp_path / "c.yaml")) != base
+    (tmp_path / "c.yaml").write_text("depth_anything_ckpt: w.pth\npose_rotation: none\n")
+    (tmp_path / "w.pth").write_bytes(b"weights, rebuilt")
+    assert ablations.config_fingerprint(str(tmp_path / "c.yaml")) != base
 
 
 def test_the_table_of_runs_already_there_reads_no_data(tmp_path, monkeypatch):
@@ -202,7 +231,7 @@ def test_results_files_of_two_cpus_pool_into_one_table(tmp_path):
     assert lora[1:6] == ["0.300", "0.050", "0.175 ± 0.177", "1.17", "1 of 2"]
     assert "(seeds 1: a.json, CPU A): AbsRel 0.300 (median), 0.100 (lstsq)." in lines[-3]
     assert "(seeds 5: b.json, CPU B): AbsRel 0.310 (median), 0.110 (lstsq)." in lines[-1]
-    with pytest.raises(SystemExit, match=r"old.json holds runs of other data or another schedule than .*a.json"):
+    with pytest.raises(SystemExit, match=r"old.json holds runs of other data, config or schedule than .*a.json"):
         ablations.main(argv + ["--also_json", str(tmp_path / "old.json")])
     with pytest.raises(SystemExit, match=r"lora seed 1 is in both .*a.json and .*twice.json"):
         ablations.main(argv + ["--also_json", str(tmp_path / "twice.json")])

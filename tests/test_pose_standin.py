@@ -89,7 +89,7 @@ def test_a_frozen_pose_net_trains_nothing_and_stays_in_evaluation_mode(tmp_path)
     assert trained.training and len(trained.trainable_parameters()) == len(list(trained.parameters()))
 
 
-def test_the_stand_in_config_loads_the_pose_stand_in_frozen_from_any_directory(tmp_path, monkeypatch):
+def test_the_stand_in_config_loads_the_pose_stand_in_frozen_translation_only_from_any_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     opts = parse_options(["--config", CONFIG])
     assert os.path.samefile(opts.pose_ckpt, POSE_FILE) and opts.train_pose is False
@@ -98,6 +98,12 @@ def test_the_stand_in_config_loads_the_pose_stand_in_frozen_from_any_directory(t
     assert not any(p.requires_grad for p in pose.parameters())
     state = torch.load(POSE_FILE, map_location="cpu", weights_only=True)
     assert all(torch.equal(v, state[k]) for k, v in pose.state_dict().items())
+    # the motion is the stand-in's translation alone (--pose_rotation none): a zero axis-angle, a translation
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        rotation, translation = pose(torch.rand(2, 3, 64, 80, generator=g), torch.rand(2, 3, 64, 80, generator=g))
+    assert opts.pose_rotation == "none" and torch.equal(rotation, torch.zeros_like(rotation))
+    assert translation.abs().max() > 0
     # a trainable-only checkpoint of the frozen stand-in keeps its BatchNorm statistics, not its parameters
     saved = network_state(pose, True, opts.pose_ckpt)
     assert set(saved["base_weights"]) == {n for n, _ in pose.named_parameters()}
