@@ -158,12 +158,13 @@ def config_fingerprint(path: str = CONFIG) -> str:
     from endoufm.io.checksum import sha256_of
     from endoufm.options.parser import CONFIG_PATH_SUFFIX, resolve_config_path
 
-    with open(os.path.join(ROOT, path)) as f:
+    config = os.path.join(ROOT, path)
+    with open(config) as f:
         settings = yaml.safe_load(f) or {}
     h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
     for key in sorted(settings):
         if key.endswith(CONFIG_PATH_SUFFIX) and isinstance(settings[key], str):
-            named = resolve_config_path(os.path.join(ROOT, path), settings[key])
+            named = resolve_config_path(config, settings[key])
             h.update(f"{key}={sha256_of(named) if os.path.isfile(named) else settings[key]}".encode())
     return h.hexdigest()
 
