@@ -35,7 +35,7 @@ import statistics
 import subprocess
 import sys
 import time
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
@@ -150,22 +150,33 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def config_fingerprint(path: str = CONFIG) -> str:
-    """SHA-256 of a config's settings as written (comments and key order aside) and of the bytes of every file its
-    ``*_ckpt`` options name, resolved as ``train.py`` resolves them: the ``config_sha256`` of a results file."""
+def row_overlays() -> List[str]:
+    """The overlay files (``configs/ablations/*.yaml``) the rows of :func:`rows` name, in order."""
+    named = [argv[i + 1] for argv in rows(steps=1).values() for i, a in enumerate(argv) if a == "--config"]
+    return list(dict.fromkeys(named))
+
+
+def config_fingerprint(path: str = CONFIG, overlays: Optional[List[str]] = None) -> str:
+    """SHA-256 of a config's settings as written (comments and key order aside), of the settings of every overlay
+    the rows add to it (default :func:`row_overlays`) and of the bytes of every file their ``*_ckpt`` options
+    name, resolved as ``train.py`` resolves them: the ``config_sha256`` of a results file."""
     import yaml
 
     from endoufm.io.checksum import sha256_of
     from endoufm.options.parser import CONFIG_PATH_SUFFIX, resolve_config_path
 
-    config = os.path.join(ROOT, path)
-    with open(config) as f:
-        settings = yaml.safe_load(f) or {}
-    h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
-    for key in sorted(settings):
-        if key.endswith(CONFIG_PATH_SUFFIX) and isinstance(settings[key], str):
-            named = resolve_config_path(config, settings[key])
-            h.update(f"{key}={sha256_of(named) if os.path.isfile(named) else settings[key]}".encode())
+    h = hashlib.sha256()
+    for i, name in enumerate([path, *(row_overlays() if overlays is None else overlays)]):
+        config = os.path.join(ROOT, name)
+        with open(config) as f:
+            settings = yaml.safe_load(f) or {}
+        if i:  # the overlay's name is part of what a row runs; the base config's is not (the test's copies)
+            h.update(f"\noverlay {name}=".encode())
+        h.update(json.dumps(settings, sort_keys=True, default=str).encode())
+        for key in sorted(settings):
+            if key.endswith(CONFIG_PATH_SUFFIX) and isinstance(settings[key], str):
+                named = resolve_config_path(config, settings[key])
+                h.update(f"{key}={sha256_of(named) if os.path.isfile(named) else settings[key]}".encode())
     return h.hexdigest()
 
 

@@ -179,6 +179,25 @@ def test_the_config_fingerprint_follows_its_settings_and_the_files_it_names(tmp_
     assert ablations.config_fingerprint(str(tmp_path / "c.yaml")) != base
 
 
+def test_the_config_fingerprint_covers_the_row_overlays(tmp_path):
+    """A row's overlay (``configs/ablations/*.yaml``) is part of what its runs ran: an overlay's changed setting,
+    or another overlay in its place, gives another fingerprint; the shipped config's default covers every overlay
+    the rows name."""
+    (tmp_path / "c.yaml").write_text("pose_rotation: none\n")
+    (tmp_path / "lora.yaml").write_text("depth_adapter: lora\n")
+    (tmp_path / "vera.yaml").write_text("depth_adapter: lora\n")
+    config, lora, vera = (str(tmp_path / n) for n in ("c.yaml", "lora.yaml", "vera.yaml"))
+    base = ablations.config_fingerprint(config, [lora])
+    assert base != ablations.config_fingerprint(config, [])
+    assert base != ablations.config_fingerprint(config, [vera])  # the same settings under another name
+    (tmp_path / "lora.yaml").write_text("depth_adapter: lora\nadapter_rank: 8\n")
+    assert ablations.config_fingerprint(config, [lora]) != base
+    named = ablations.row_overlays()
+    assert "configs/ablations/lora.yaml" in named and "configs/ablations/no_mes.yaml" in named
+    assert len(named) == len(set(named)) == sum("--config" in argv for argv in ablations.rows(steps=9).values())
+    assert ablations.config_fingerprint() == ablations.config_fingerprint(ablations.CONFIG, named)
+
+
 def test_the_table_of_runs_already_there_reads_no_data(tmp_path, monkeypatch):
     """``--rows none --table_md`` redraws the table of a results file: it neither trains nor evaluates nor reads the
     data's GT arrays (their fingerprint is for runs to append); the same call without a results file starts one."""
