@@ -49,6 +49,7 @@ EXPECTED_GROUPS = {
     "benchmarks/content_probe.py": [],
     "benchmarks/depth_head_start.py": [],
     "benchmarks/train_with_true_poses.py": TRAINING,
+    "benchmarks/supervised_ceiling.py": [],
 }
 
 # runs the script's __main__ with --help, then reports whether torch got imported
