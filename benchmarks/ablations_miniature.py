@@ -20,8 +20,8 @@ trainer, whose u, v never train, so that row would be RVLoRA's network exactly),
 the steps, EndoDAC's 20,000 of ~57,000).
 Heavy (minutes per run on 2 CPU cores): a benchmark, not a test. Results are appended run by run to
 ``--output_json`` (a rerun skips the runs already there); a file measured on other data (its split folder's
-fingerprint, ``data_sha256``), of another config (``config_sha256``: ``CONFIG``'s settings and the stand-in files
-it names), on another CPU (``cpu``: the same run ends a few per cent apart on another one), at another schedule or
+fingerprint, ``data_sha256``), of another config (``config_sha256``: ``CONFIG``'s settings, the rows' overlays
+and the stand-in files they name), on another CPU (``cpu``: the same run ends a few per cent apart on another one), at another schedule or
 with another ``--num_threads`` is refused; ``--also_json`` pools such files in one table.
 """
 
@@ -156,27 +156,32 @@ def row_overlays() -> List[str]:
     return list(dict.fromkeys(named))
 
 
-def config_fingerprint(path: str = CONFIG, overlays: Optional[List[str]] = None) -> str:
-    """SHA-256 of a config's settings as written (comments and key order aside), of the settings of every overlay
-    the rows add to it (default :func:`row_overlays`) and of the bytes of every file their ``*_ckpt`` options
-    name, resolved as ``train.py`` resolves them: the ``config_sha256`` of a results file."""
+def _hash_settings(h, config: str) -> None:
+    """Add a YAML file's settings as written (comments and key order aside) and the bytes of every file its
+    ``*_ckpt`` options name, resolved as ``train.py`` resolves them, to the hash ``h``."""
     import yaml
 
     from endoufm.io.checksum import sha256_of
     from endoufm.options.parser import CONFIG_PATH_SUFFIX, resolve_config_path
 
+    with open(config) as f:
+        settings = yaml.safe_load(f) or {}
+    h.update(json.dumps(settings, sort_keys=True, default=str).encode())
+    for key in sorted(settings):
+        if key.endswith(CONFIG_PATH_SUFFIX) and isinstance(settings[key], str):
+            named = resolve_config_path(config, settings[key])
+            h.update(f"{key}={sha256_of(named) if os.path.isfile(named) else settings[key]}".encode())
+
+
+def config_fingerprint(path: str = CONFIG, overlays: Optional[List[str]] = None) -> str:
+    """SHA-256 of a config's settings and of every overlay the rows add to it (default :func:`row_overlays`),
+    each with the files it names (:func:`_hash_settings`): the ``config_sha256`` of a results file. An overlay's
+    name is part of what a row runs; the config's is not (the same config read from another folder)."""
     h = hashlib.sha256()
-    for i, name in enumerate([path, *(row_overlays() if overlays is None else overlays)]):
-        config = os.path.join(ROOT, name)
-        with open(config) as f:
-            settings = yaml.safe_load(f) or {}
-        if i:  # the overlay's name is part of what a row runs; the base config's is not (the test's copies)
-            h.update(f"\noverlay {name}=".encode())
-        h.update(json.dumps(settings, sort_keys=True, default=str).encode())
-        for key in sorted(settings):
-            if key.endswith(CONFIG_PATH_SUFFIX) and isinstance(settings[key], str):
-                named = resolve_config_path(config, settings[key])
-                h.update(f"{key}={sha256_of(named) if os.path.isfile(named) else settings[key]}".encode())
+    _hash_settings(h, os.path.join(ROOT, path))
+    for name in row_overlays() if overlays is None else overlays:
+        h.update(f"\noverlay {name}=".encode())
+        _hash_settings(h, os.path.join(ROOT, name))
     return h.hexdigest()
 
 
@@ -259,7 +264,7 @@ def refuse_other_runs(args, held: dict, asked: dict) -> None:
                          "name another --output_json")
     if held.get("config_sha256") != asked["config_sha256"]:
         what = ("was written before config records" if "config_sha256" not in held
-                else f"holds runs of another {CONFIG} (its settings or the files it names have changed)")
+                else f"holds runs of another {CONFIG} (its settings, the rows' overlays or the files they name have changed)")
         raise SystemExit(f"ablations_miniature: {args.output_json} {what}: name another --output_json")
     if held.get("cpu") != asked["cpu"]:
         what = "was written before CPU records" if "cpu" not in held else f"was measured on {held['cpu']}"

@@ -90,11 +90,13 @@ def main(argv=None) -> List[Tuple[float, Optional[float]]]:
         raise SystemExit(f"supervised_ceiling: --held_out {args.held_out}: the split has {len(images)} frames")
     fitted = torch.arange(len(images) - args.held_out)
 
+    def disparity(x):  # the finest scaled disparity, B×1×h×w
+        return disp_to_depth(net(x, scales=(0,))[("disp", 0)], opts.min_depth, opts.max_depth)[0]
+
     def frames_abs_rel(indices) -> float:
         evaluator = DepthEvaluator(protocol, "median")
         for i in indices:
-            disp = disp_to_depth(net(images[i:i + 1], scales=(0,))[("disp", 0)], opts.min_depth, opts.max_depth)[0]
-            evaluator.add(disp[0, 0].numpy(), gts[i], i)
+            evaluator.add(disparity(images[i:i + 1])[0, 0].numpy(), gts[i], i)
         return float(evaluator.finish().summary()["abs_rel"])
 
     def abs_rel() -> Tuple[float, Optional[float]]:
@@ -115,8 +117,7 @@ def main(argv=None) -> List[Tuple[float, Optional[float]]]:
     print(f"{sum(p.numel() for p in params):,} trainable; step 0: {line(scores[0])}", flush=True)
     for step in range(1, args.steps + 1):
         pick = fitted[torch.randperm(len(fitted), generator=generator)[:args.batch_size]]
-        disp = disp_to_depth(net(images[pick], scales=(0,))[("disp", 0)], opts.min_depth, opts.max_depth)[0]
-        depth = F.interpolate(1.0 / disp, size=gt.shape[-2:], mode="bilinear", align_corners=False)
+        depth = F.interpolate(1.0 / disparity(images[pick]), size=gt.shape[-2:], mode="bilinear", align_corners=False)
         loss = scale_invariant_log_loss(depth, gt[pick], valid[pick])
         optimiser.zero_grad()
         loss.backward()
